@@ -1,0 +1,596 @@
+"""`fd prepare`: a nuScenes dataroot (real or simulated) → the Parquet tables of BRIEF §3.
+
+Reading goes through nuscenes-devkit (`NuScenes`, official splits). Table building is vectorised
+over all annotations and sample_data records of the requested scenes; writing is per scene, one
+Parquet file per table under `<out>/<table>/<scene_name>.parquet`, each written atomically.
+
+Splits: for the official versions (`v1.0-mini`, `v1.0-trainval`, `v1.0-test`) the devkit's
+`create_splits_scenes()`; for any other version the dataset carries its own split definition in
+`<dataroot>/<version>/splits.json`, a JSON object mapping split name → list of scene names, e.g.
+`{"train": ["scene-0001", …], "val": [...]}` (what `fd synth` writes).
+
+Resume: a scene whose four table files exist is skipped (unless `overwrite`); an interrupted
+scene is rebuilt. The settings that shape the tables are recorded in `<out>/.prepare-progress.json`
+at the start and in `<out>/prepare.json` at the end; a rerun with different settings is refused
+unless `overwrite`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.errors import FdInputError
+from pipeline.geometry import motion_subclass, quaternion_matrix, rigid, yaw_from_quaternion
+from pipeline.io import check_writable_dir, read_table, write_json_atomic, write_parquet_atomic
+from pipeline.schemas import (
+    CATEGORY_TO_CLASS, GT_BOXES, GT_TRACKS, NUM_STEPS, SAMPLES, SWEEPS, ObjectClass,
+)
+from pipeline.workspace import DATASET_TABLES, PREPARE_CONFIG
+
+OFFICIAL_VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
+OFFICIAL_SPLITS = {
+    "v1.0-mini": ("mini_train", "mini_val"),
+    "v1.0-trainval": ("train", "val", "train_detect", "train_track"),
+    "v1.0-test": ("test",),
+}
+SPLITS_FILE = "splits.json"
+PROGRESS_FILE = ".prepare-progress.json"
+LIDAR = "LIDAR_TOP"
+VELOCITY_MAX_TIME_DIFF_S = 1.5  # as nuscenes-devkit NuScenes.box_velocity
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """Resolved settings of one `fd prepare` run."""
+
+    dataroot: Path
+    version: str
+    out: Path
+    split: str | None = None  # None: every scene of the version
+    scenes: tuple[str, ...] | None = None  # restrict to these scene names
+    nsweeps: int = 10  # keyframe included
+    classes: tuple[ObjectClass, ...] = (ObjectClass.CAR, ObjectClass.PEDESTRIAN)
+    allow_missing_sweeps: bool = False
+    workers: int = 1
+    overwrite: bool = False
+
+    def fingerprint(self, scene_names: list[str]) -> str:
+        """Hash of everything that shapes the tables (not out, workers, overwrite)."""
+        key = json.dumps({
+            "dataroot": str(Path(self.dataroot).resolve()), "version": self.version,
+            "scenes": sorted(scene_names), "nsweeps": self.nsweeps,
+            "classes": [c.value for c in self.classes],
+            "allow_missing_sweeps": self.allow_missing_sweeps,
+        }, sort_keys=True)
+        return hashlib.sha1(key.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class PrepareResult:
+    out: Path
+    tables: dict[str, Path]
+    counts: dict[str, int]  # rows per table
+    scenes: int
+    scenes_skipped: int  # already finished before this run
+    missing_sweeps: int
+    warnings: tuple[str, ...] = field(default=())
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _validate_paths(config: PrepareConfig) -> None:
+    root = Path(config.dataroot)
+    if not root.is_dir():
+        raise FdInputError(f"dataroot not found: {root}")
+    if not (root / config.version).is_dir():
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").exists())
+        raise FdInputError(f"unknown version {config.version!r} in {root} "
+                           f"(found: {', '.join(found) or 'none'})")
+    if config.nsweeps < 1:
+        raise FdInputError(f"--nsweeps must be ≥ 1, got {config.nsweeps}")
+    out = Path(config.out)
+    probe = out
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not _writable(probe):
+        raise FdInputError(f"output folder is not writable: {out}")
+
+
+def _writable(path: Path) -> bool:
+    import os
+
+    return os.access(path, os.W_OK | os.X_OK)
+
+
+def load_nuscenes(dataroot: Path, version: str):
+    """NuScenes(version, dataroot) with devkit errors turned into FdInputError."""
+    from nuscenes.nuscenes import NuScenes
+
+    try:
+        return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as exc:
+        raise FdInputError(f"nuscenes-devkit cannot load {version} from {dataroot}: {exc}") from exc
+
+
+def split_definition(nusc, dataroot: Path, version: str) -> dict[str, list[str]]:
+    """Split name → scene names, from the devkit (official versions) or `<version>/splits.json`."""
+    if version in OFFICIAL_VERSIONS:
+        from nuscenes.utils.splits import create_splits_scenes
+
+        all_splits = create_splits_scenes()
+        return {name: list(all_splits[name]) for name in OFFICIAL_SPLITS[version]}
+    path = Path(dataroot) / version / SPLITS_FILE
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise FdInputError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+        raise FdInputError(f"{path}: expected an object mapping split name → list of scene names")
+    return {str(k): [str(s) for s in v] for k, v in data.items()}
+
+
+def resolve_scenes(nusc, splits: dict[str, list[str]], config: PrepareConfig
+                   ) -> tuple[list[dict], dict[str, str], list[str]]:
+    """Scene records to prepare, scene name → split label, and warnings."""
+    by_name = {s["name"]: s for s in nusc.scene}
+    warnings: list[str] = []
+    if config.split is not None:
+        if config.split not in splits:
+            known = ", ".join(splits) or f"none (no {SPLITS_FILE} in the dataset)"
+            raise FdInputError(f"unknown split {config.split!r} for {config.version}; known: {known}")
+        names = [n for n in splits[config.split] if n in by_name]
+        absent = len(splits[config.split]) - len(names)
+        if absent:
+            warnings.append(f"{absent} scene(s) of split {config.split} are not in this dataset")
+        if not names:
+            raise FdInputError(f"split {config.split!r} has no scene in this dataset")
+    else:
+        names = [s["name"] for s in nusc.scene]
+    if config.scenes:
+        unknown = [n for n in config.scenes if n not in by_name]
+        if unknown:
+            raise FdInputError(f"unknown scene(s): {', '.join(unknown[:5])}")
+        outside = [n for n in config.scenes if n not in names]
+        if outside:
+            raise FdInputError(f"scene(s) not in split {config.split}: {', '.join(outside[:5])}")
+        names = [n for n in names if n in set(config.scenes)]
+    # label: the requested split, else the first defined split that holds the scene
+    label: dict[str, str] = {}
+    for name in names:
+        if config.split is not None:
+            label[name] = config.split
+        else:
+            label[name] = next((s for s, members in splits.items() if name in members), "")
+    return [by_name[n] for n in names], label, warnings
+
+
+# ----------------------------------------------------------------------------- array views
+
+
+def _pose_arrays(records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) translations and (N, 4) quaternions (w, x, y, z) of ego_pose/calibrated_sensor."""
+    t = np.array([r["translation"] for r in records], dtype=np.float64).reshape(-1, 3)
+    q = np.array([r["rotation"] for r in records], dtype=np.float64).reshape(-1, 4)
+    return t, q
+
+
+def _transforms(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    return rigid(quaternion_matrix(q[:, 0], q[:, 1], q[:, 2], q[:, 3]), t)
+
+
+def _chain(next_idx: np.ndarray, start: np.ndarray, steps: int) -> np.ndarray:
+    """(N, steps+1) indices following `next_idx` from `start`; -1 once the chain ends."""
+    out = np.full((start.shape[0], steps + 1), -1, dtype=np.int64)
+    cur = start.copy()
+    out[:, 0] = cur
+    for k in range(1, steps + 1):
+        cur = np.where(cur >= 0, next_idx[np.maximum(cur, 0)], -1)
+        out[:, k] = cur
+    return out
+
+
+def _index(tokens: list[str], refs: list[str]) -> np.ndarray:
+    """Position of each ref in tokens (-1 for '' or unknown)."""
+    pos = {t: i for i, t in enumerate(tokens)}
+    return np.fromiter((pos.get(r, -1) for r in refs), dtype=np.int64, count=len(refs))
+
+
+@dataclass(frozen=True)
+class _Tables:
+    samples: pa.Table
+    sweeps: pa.Table
+    gt_tracks: pa.Table
+    gt_boxes: pa.Table
+    sample_scene: np.ndarray  # scene name per row, for each table
+    sweep_scene: np.ndarray
+    track_scene: np.ndarray
+    box_scene: np.ndarray
+    missing_sweeps: int
+    first_missing: str | None
+
+
+def build_tables(nusc, scenes: list[dict], split_label: dict[str, str], config: PrepareConfig,
+                 check_files: bool = True) -> _Tables:
+    """All four tables for `scenes`, vectorised over records. Raises on missing sweep files
+    unless `config.allow_missing_sweeps`; a missing keyframe file is always an error."""
+    dataroot = Path(config.dataroot)
+    scene_tokens = {s["token"]: s["name"] for s in scenes}
+
+    # --- samples of the requested scenes, ordered by scene then time
+    samples = [s for s in nusc.sample if s["scene_token"] in scene_tokens]
+    samples.sort(key=lambda s: (s["scene_token"], s["timestamp"]))
+    n_s = len(samples)
+    s_tok = [s["token"] for s in samples]
+    s_scene = np.array([scene_tokens[s["scene_token"]] for s in samples], dtype=object)
+    s_time = np.array([s["timestamp"] for s in samples], dtype=np.int64)
+    frame_idx = np.zeros(n_s, dtype=np.int32)
+    if n_s:
+        new_scene = np.r_[True, s_scene[1:] != s_scene[:-1]]
+        starts = np.flatnonzero(new_scene)
+        frame_idx = (np.arange(n_s) - np.repeat(starts, np.diff(np.r_[starts, n_s]))).astype(np.int32)
+    sample_pos = {t: i for i, t in enumerate(s_tok)}
+
+    # --- LIDAR_TOP sample_data (all records of these scenes' samples, keyframes and sweeps)
+    # the devkit adds `channel` to every sample_data record when it indexes the tables
+    lidar_sd = [sd for sd in nusc.sample_data if sd["channel"] == LIDAR and sd["sample_token"] in sample_pos]
+    sd_tok = [sd["token"] for sd in lidar_sd]
+    sd_prev = _index(sd_tok, [sd["prev"] for sd in lidar_sd])
+    sd_time = np.array([sd["timestamp"] for sd in lidar_sd], dtype=np.int64)
+    sd_file = [sd["filename"] for sd in lidar_sd]
+    ego_t, ego_q = _pose_arrays([nusc.get("ego_pose", sd["ego_pose_token"]) for sd in lidar_sd])
+    cs_t, cs_q = _pose_arrays([nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+                               for sd in lidar_sd])
+    sensor_to_global = _transforms(ego_t, ego_q) @ _transforms(cs_t, cs_q)  # (M, 4, 4)
+
+    key_sd = _index(sd_tok, [s["data"][LIDAR] for s in samples])
+    if n_s and (key_sd < 0).any():
+        raise FdInputError(f"sample {s_tok[int(np.argmax(key_sd < 0))]} has no {LIDAR} record")
+
+    # --- sweeps: keyframe then `prev` records, up to nsweeps in all
+    chain = np.full((n_s, config.nsweeps), -1, dtype=np.int64)
+    if n_s:
+        chain[:, 0] = key_sd
+        for k in range(1, config.nsweeps):
+            prev = chain[:, k - 1]
+            chain[:, k] = np.where(prev >= 0, sd_prev[np.maximum(prev, 0)], -1)
+    rows_s, rows_k = np.nonzero(chain >= 0)
+    sd_rows = chain[rows_s, rows_k]
+    exists = np.ones(sd_rows.shape[0], dtype=bool)
+    if check_files:
+        exists = np.fromiter(((dataroot / sd_file[i]).is_file() for i in sd_rows), dtype=bool,
+                             count=sd_rows.shape[0])
+    key_missing = (~exists) & (rows_k == 0)
+    if key_missing.any():
+        first = sd_file[sd_rows[np.argmax(key_missing)]]
+        raise FdInputError(f"{int(key_missing.sum())} keyframe LiDAR file(s) missing, first: "
+                           f"{dataroot / first}")
+    missing = ~exists
+    n_missing = int(missing.sum())
+    first_missing = str(dataroot / sd_file[sd_rows[np.argmax(missing)]]) if n_missing else None
+    if n_missing and not config.allow_missing_sweeps:
+        raise FdInputError(
+            f"{n_missing} sweep file(s) missing, first: {first_missing} "
+            f"(use --allow-missing-sweeps to record the sweeps that exist, or --nsweeps 1)")
+    keep = exists
+    rows_s, rows_k, sd_rows = rows_s[keep], rows_k[keep], sd_rows[keep]
+    key_of_row = key_sd[rows_s]
+    sweep_to_key = np.linalg.inv(sensor_to_global[key_of_row]) @ sensor_to_global[sd_rows]
+    missing_per_sample = np.bincount(
+        np.nonzero(chain >= 0)[0][missing], minlength=n_s).astype(np.int16)
+    present_per_sample = np.bincount(rows_s, minlength=n_s).astype(np.int16)
+
+    sweeps = pa.Table.from_pydict({
+        "sample_token": pa.array([s_tok[i] for i in rows_s], pa.string()),
+        "sweep_idx": pa.array(rows_k.astype(np.int16)),
+        "sample_data_token": pa.array([sd_tok[i] for i in sd_rows], pa.string()),
+        "lidar_path": pa.array([sd_file[i] for i in sd_rows], pa.string()),
+        "timestamp_us": pa.array(sd_time[sd_rows]),
+        "dt_s": pa.array(((s_time[rows_s] - sd_time[sd_rows]) * 1e-6).astype(np.float32)),
+        "sweep_to_keyframe": _mat_array(sweep_to_key),
+    }, schema=SWEEPS)
+
+    e_t, e_q, c_t, c_q = ego_t[key_sd], ego_q[key_sd], cs_t[key_sd], cs_q[key_sd]
+    samples_tbl = pa.Table.from_pydict({
+        "sample_token": s_tok,
+        "scene_token": [s["scene_token"] for s in samples],
+        "scene_name": list(s_scene),
+        "split": [split_label[n] for n in s_scene],
+        "timestamp_us": s_time,
+        "frame_idx": frame_idx,
+        "prev_token": [s["prev"] or None for s in samples],
+        "next_token": [s["next"] or None for s in samples],
+        "lidar_token": [sd_tok[i] for i in key_sd],
+        "lidar_path": [sd_file[i] for i in key_sd],
+        "ego_x_m": e_t[:, 0], "ego_y_m": e_t[:, 1], "ego_z_m": e_t[:, 2],
+        "ego_qw": e_q[:, 0], "ego_qx": e_q[:, 1], "ego_qy": e_q[:, 2], "ego_qz": e_q[:, 3],
+        "ego_yaw_rad": yaw_from_quaternion(e_q[:, 0], e_q[:, 1], e_q[:, 2], e_q[:, 3]),
+        "lidar_x_m": c_t[:, 0], "lidar_y_m": c_t[:, 1], "lidar_z_m": c_t[:, 2],
+        "lidar_qw": c_q[:, 0], "lidar_qx": c_q[:, 1], "lidar_qy": c_q[:, 2], "lidar_qz": c_q[:, 3],
+        "lidar_to_global": _mat_array(sensor_to_global[key_sd]),
+        "num_sweeps": present_per_sample,
+        "num_missing_sweeps": missing_per_sample,
+    }, schema=SAMPLES)
+
+    tracks, boxes, t_scene, b_scene = _build_gt(nusc, samples, sample_pos, s_scene, s_time,
+                                                frame_idx, e_t, config)
+    return _Tables(samples_tbl, sweeps, tracks, boxes, s_scene, s_scene[rows_s], t_scene, b_scene,
+                   n_missing, first_missing)
+
+
+def _mat_array(mats: np.ndarray) -> pa.Array:
+    flat = pa.array(np.ascontiguousarray(mats, dtype=np.float64).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, 16).cast(pa.list_(pa.float64(), 16))
+
+
+def _build_gt(nusc, samples, sample_pos, s_scene, s_time, frame_idx, ego_t, config):
+    """gt_tracks and gt_boxes for every annotation of the requested classes."""
+    wanted = {cat for cat, cls in CATEGORY_TO_CLASS.items() if cls in config.classes}
+    # every annotation of these samples (any class: chains pass through them all)
+    anns = [a for a in nusc.sample_annotation if a["sample_token"] in sample_pos]
+    n_a = len(anns)
+    a_tok = [a["token"] for a in anns]
+    a_next = _index(a_tok, [a["next"] for a in anns])
+    a_prev = _index(a_tok, [a["prev"] for a in anns])
+    a_sample = np.fromiter((sample_pos[a["sample_token"]] for a in anns), dtype=np.int64, count=n_a)
+    xyz = np.array([a["translation"] for a in anns], dtype=np.float64).reshape(-1, 3)
+    wlh = np.array([a["size"] for a in anns], dtype=np.float64).reshape(-1, 3)
+    quat = np.array([a["rotation"] for a in anns], dtype=np.float64).reshape(-1, 4)
+    yaw = yaw_from_quaternion(quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3])
+    t_s = s_time[a_sample] * 1e-6 if n_a else np.zeros(0)
+
+    # velocity exactly as NuScenes.box_velocity (central difference over prev/next)
+    has_p, has_n = a_prev >= 0, a_next >= 0
+    first = np.where(has_p, a_prev, np.arange(n_a))
+    last = np.where(has_n, a_next, np.arange(n_a))
+    dt = t_s[last] - t_s[first] if n_a else np.zeros(0)
+    max_dt = np.where(has_p & has_n, 2 * VELOCITY_MAX_TIME_DIFF_S, VELOCITY_MAX_TIME_DIFF_S)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vel = (xyz[last, :2] - xyz[first, :2]) / dt[:, None]
+    bad = (~has_p & ~has_n) | (dt > max_dt)
+    vel[bad] = np.nan
+
+    sel = np.flatnonzero(np.fromiter((a["category_name"] in wanted for a in anns), bool, n_a)) \
+        if n_a else np.zeros(0, dtype=np.int64)
+    steps = _chain(a_next, sel, NUM_STEPS - 1)  # (N, 7)
+    # a step counts only on the keyframe exactly k frames later (a gap ends the trajectory)
+    base_frame = frame_idx[a_sample[sel]]
+    frames = np.where(steps >= 0, frame_idx[a_sample[np.maximum(steps, 0)]], -1)
+    same_scene = np.where(steps >= 0, s_scene[a_sample[np.maximum(steps, 0)]] ==
+                          s_scene[a_sample[sel]][:, None], False)
+    ok = (steps >= 0) & (frames == base_frame[:, None] + np.arange(NUM_STEPS)) & same_scene
+    steps_available = np.cumprod(ok, axis=1).sum(axis=1).astype(np.int8)
+    complete = steps_available == NUM_STEPS
+
+    # uncapped number of later annotations
+    after = np.zeros(n_a, dtype=np.int16)
+    cur = a_next.copy()
+    alive = cur >= 0
+    while alive.any():
+        after += alive
+        cur = np.where(alive, a_next[np.maximum(cur, 0)], -1)
+        alive = cur >= 0
+
+    sub = np.full(sel.shape[0], None, dtype=object)
+    if complete.any():
+        c = np.flatnonzero(complete)
+        i0, i6 = sel[c], steps[c, NUM_STEPS - 1]
+        first_box = (xyz[i0, 0], xyz[i0, 1], wlh[i0, 0], wlh[i0, 1], yaw[i0])
+        last_box = (xyz[i6, 0], xyz[i6, 1], wlh[i6, 0], wlh[i6, 1], yaw[i6])
+        sub[c] = motion_subclass(first_box, last_box, vel[i0, 0], vel[i0, 1], t_s[i6] - t_s[i0])
+
+    samp = a_sample[sel]
+    ego_dist = np.hypot(xyz[sel, 0] - ego_t[samp, 0], xyz[sel, 1] - ego_t[samp, 1])
+    cls = {cat: c.value for cat, c in CATEGORY_TO_CLASS.items()}
+    tracks = pa.Table.from_pydict({
+        "sample_token": [samples[i]["token"] for i in samp],
+        "instance_token": [anns[i]["instance_token"] for i in sel],
+        "annotation_token": [a_tok[i] for i in sel],
+        "category": [anns[i]["category_name"] for i in sel],
+        "class": [cls[anns[i]["category_name"]] for i in sel],
+        "num_lidar_pts": np.array([anns[i]["num_lidar_pts"] for i in sel], dtype=np.int32),
+        "num_radar_pts": np.array([anns[i]["num_radar_pts"] for i in sel], dtype=np.int32),
+        "visibility": np.array([int(anns[i]["visibility_token"] or 0) for i in sel], dtype=np.int8),
+        "ego_dist_m": ego_dist,
+        "steps_available": steps_available,
+        "annotations_after": after[sel],
+        "complete": complete,
+        "subclass": pa.array(list(sub), pa.string()),
+    }, schema=GT_TRACKS)
+
+    r, k = np.nonzero(np.arange(NUM_STEPS)[None, :] < steps_available[:, None])
+    idx = steps[r, k]
+    vx, vy = vel[idx, 0], vel[idx, 1]
+    boxes = pa.Table.from_pydict({
+        "sample_token": [samples[i]["token"] for i in samp[r]],
+        "instance_token": [anns[i]["instance_token"] for i in sel[r]],
+        "step": k.astype(np.int8),
+        "annotation_token": [a_tok[i] for i in idx],
+        "timestamp_us": s_time[a_sample[idx]],
+        "x_m": xyz[idx, 0], "y_m": xyz[idx, 1], "z_m": xyz[idx, 2],
+        "w_m": wlh[idx, 0], "l_m": wlh[idx, 1], "h_m": wlh[idx, 2], "yaw_rad": yaw[idx],
+        "vx_mps": pa.array(vx, mask=np.isnan(vx)), "vy_mps": pa.array(vy, mask=np.isnan(vy)),
+    }, schema=GT_BOXES)
+    return tracks, boxes, s_scene[samp], s_scene[samp[r]]
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def _scene_done(out: Path, scene: str) -> bool:
+    return all((out / t / f"{scene}.parquet").exists() for t in DATASET_TABLES)
+
+
+def prepare(dataroot: Path | str, version: str, out: Path | str, *, split: str | None = None,
+            scenes: list[str] | tuple[str, ...] | None = None, nsweeps: int = 10,
+            classes: list[str] | tuple[str, ...] = ("car", "pedestrian"),
+            allow_missing_sweeps: bool = False, workers: int = 1, overwrite: bool = False,
+            progress: bool = True, nusc=None) -> PrepareResult:
+    """Convert a nuScenes dataroot into the fd tables under `out`. Mirrors `fd prepare`.
+
+    Returns the table paths and row counts. Raises FdInputError on bad input (nothing written).
+    """
+    try:
+        cls = tuple(ObjectClass(c) for c in classes)
+    except ValueError as exc:
+        raise FdInputError(f"unknown class in {','.join(classes)}; known: "
+                           f"{', '.join(c.value for c in ObjectClass)}") from exc
+    config = PrepareConfig(Path(dataroot).resolve(), version, Path(out), split,
+                           tuple(scenes) if scenes else None, nsweeps, cls,
+                           allow_missing_sweeps, max(1, workers), overwrite)
+    _validate_paths(config)
+    if nusc is None:
+        nusc = load_nuscenes(config.dataroot, version)
+    splits = split_definition(nusc, config.dataroot, version)
+    scene_recs, label, warnings = resolve_scenes(nusc, splits, config)
+    names = [s["name"] for s in scene_recs]
+    fingerprint = config.fingerprint(names)
+
+    out_dir = Path(config.out)
+    prior = _prior_fingerprint(out_dir)
+    if prior is not None and prior != fingerprint and not overwrite:
+        raise FdInputError(f"{out_dir} holds tables prepared with other settings; "
+                           "use --overwrite to replace them or choose another --out")
+    todo = [s for s in scene_recs if overwrite or prior != fingerprint or
+            not _scene_done(out_dir, s["name"])]
+    # Build (and so validate: missing files) before anything is written.
+    tables = build_tables(nusc, todo, label, config) if todo else None
+
+    check_writable_dir(out_dir)
+    if overwrite:
+        for t in DATASET_TABLES:
+            shutil.rmtree(out_dir / t, ignore_errors=True)
+        (out_dir / PREPARE_CONFIG).unlink(missing_ok=True)
+    write_json_atomic({"fingerprint": fingerprint, "config": config}, out_dir / PROGRESS_FILE)
+    for t in DATASET_TABLES:
+        (out_dir / t).mkdir(parents=True, exist_ok=True)
+
+    if tables is not None:
+        _write_scenes(out_dir, tables, [s["name"] for s in todo], config.workers, progress)
+
+    counts, missing_total = _final_check(out_dir, nusc, scene_recs)
+    for w in warnings:
+        print(f"fd prepare: warning: {w}", file=sys.stderr)
+    record = {
+        "fingerprint": fingerprint, "config": config, "scenes": names,
+        "split_definition": "nuscenes-devkit create_splits_scenes" if version in OFFICIAL_VERSIONS
+        else f"{version}/{SPLITS_FILE}",
+        "counts": counts, "missing_sweeps": missing_total, "warnings": list(warnings),
+        "fd_version": _fd_version(),
+    }
+    write_json_atomic(record, out_dir / PREPARE_CONFIG)
+    (out_dir / PROGRESS_FILE).unlink(missing_ok=True)
+    return PrepareResult(out_dir, {t: out_dir / t for t in DATASET_TABLES}, counts, len(names),
+                         len(scene_recs) - len(todo), missing_total, tuple(warnings))
+
+
+def _fd_version() -> str:
+    from pipeline import __version__
+
+    return __version__
+
+
+def _prior_fingerprint(out: Path) -> str | None:
+    for name in (PROGRESS_FILE, PREPARE_CONFIG):
+        path = out / name
+        if path.exists():
+            try:
+                return json.loads(path.read_text())["fingerprint"]
+            except (json.JSONDecodeError, KeyError):
+                return None
+    if any((out / t).is_dir() and any((out / t).glob("*.parquet")) for t in DATASET_TABLES):
+        return "unknown"
+    return None
+
+
+def _write_scenes(out: Path, tables: _Tables, names: list[str], workers: int,
+                  progress: bool) -> None:
+    groups = {
+        "samples": (tables.samples, tables.sample_scene),
+        "sweeps": (tables.sweeps, tables.sweep_scene),
+        "gt_tracks": (tables.gt_tracks, tables.track_scene),
+        "gt_boxes": (tables.gt_boxes, tables.box_scene),
+    }
+    slices = {t: _scene_slices(scene) for t, (_, scene) in groups.items()}
+
+    def write(name: str) -> None:
+        # samples last: its file marks the scene as started-and-finished for readers
+        for t in ("sweeps", "gt_boxes", "gt_tracks", "samples"):
+            tbl, _ = groups[t]
+            start, stop = slices[t].get(name, (0, 0))
+            write_parquet_atomic(tbl.slice(start, stop - start), out / t / f"{name}.parquet")
+
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=False) as bar:
+        task = bar.add_task("fd prepare: writing scenes", total=len(names))
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for _ in pool.map(write, names):
+                bar.advance(task)
+
+
+def _scene_slices(scene: np.ndarray) -> dict[str, tuple[int, int]]:
+    """Rows of each table are grouped by scene (sorted build order): name → (start, stop)."""
+    if scene.shape[0] == 0:
+        return {}
+    change = np.flatnonzero(np.r_[True, scene[1:] != scene[:-1], True])
+    out = {}
+    for a, b in zip(change[:-1], change[1:]):
+        name = scene[a]
+        if name in out:
+            raise AssertionError(f"rows of scene {name} are not contiguous")
+        out[name] = (int(a), int(b))
+    return out
+
+
+def _final_check(out: Path, nusc, scene_recs: list[dict]) -> tuple[dict[str, int], int]:
+    """Every sample of every requested scene is present exactly once; returns row counts."""
+    counts: dict[str, int] = {}
+    missing = 0
+    expected: set[str] = set()
+    for s in scene_recs:
+        expected.update(_scene_sample_tokens(nusc, s))
+    for t in DATASET_TABLES:
+        files = [out / t / f"{s['name']}.parquet" for s in scene_recs]
+        lost = [f for f in files if not f.exists()]
+        if lost:
+            raise FdInputError(f"final check failed: {lost[0]} is missing")
+        tbl = _read_many(files, t)
+        counts[t] = tbl.num_rows
+        if t == "samples":
+            got = tbl.column("sample_token").to_pylist()
+            if len(got) != len(set(got)) or set(got) != expected:
+                raise FdInputError(f"final check failed: samples hold {len(set(got))} of "
+                                   f"{len(expected)} expected sample tokens")
+            missing = int(np.asarray(tbl.column("num_missing_sweeps")).sum())
+    return counts, missing
+
+
+def _read_many(files: list[Path], name: str) -> pa.Table:
+    if not files:
+        return {"samples": SAMPLES, "sweeps": SWEEPS, "gt_tracks": GT_TRACKS,
+                "gt_boxes": GT_BOXES}[name].empty_table()
+    return pa.concat_tables([read_table(f, name) for f in files])
+
+
+def _scene_sample_tokens(nusc, scene: dict) -> list[str]:
+    tokens, tok = [], scene["first_sample_token"]
+    while tok:
+        tokens.append(tok)
+        tok = nusc.get("sample", tok)["next"]
+    return tokens
+
+
+__all__ = ["PrepareConfig", "PrepareResult", "prepare", "build_tables", "split_definition",
+           "load_nuscenes"]

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# One set-up entry point: creates .venv, installs torch 2.13.0 (CPU wheel) first, then fd.
+# Idempotent: a second run checks and returns in seconds.
+# Usage: bash scripts/setup.sh [--dev]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${FD_VENV:-.venv}"
+PY="${PYTHON:-python3}"
+EXTRA=""
+[ "${1:-}" = "--dev" ] && EXTRA="[dev]"
+
+# open3d needs libusb-1.0 at import time.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing Debian package libusb-1.0-0 (needed by open3d)"
+    (apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || { apt-get update -qq >/dev/null && apt-get install -y -qq libusb-1.0-0 >/dev/null; })
+  else
+    echo "[setup] open3d needs libusb-1.0; run: sudo apt-get install -y libusb-1.0-0" >&2
+  fi
+fi
+
+[ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+stamp="$VENV/.fd-setup-stamp$EXTRA"
+want="$(cat pyproject.toml | sha1sum | cut -c1-12)"
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c "import pipeline, torch" 2>/dev/null; then
+  echo "[setup] $VENV is up to date"
+  exit 0
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q "torch==2.13.0"
+"$VENV/bin/python" -m pip install -q -e ".$EXTRA"
+echo "$want" > "$stamp"
+echo "[setup] done: $("$VENV/bin/fd" --version)"

@@ -1,0 +1,59 @@
+"""Rotated BEV IoU and the motion-subclass rule on constructed boxes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.geometry import bev_iou, motion_subclass, yaw_from_quaternion
+
+
+def _box(x, y, w=2.0, l=4.0, yaw=0.0):
+    return tuple(np.array([v], dtype=float) for v in (x, y, w, l, yaw))
+
+
+def test_iou_hand_values():
+    assert bev_iou(_box(0, 0), _box(0, 0))[0] == pytest.approx(1.0)
+    # half overlap along the length: inter 2×2=4, union 8+8-4=12
+    assert bev_iou(_box(0, 0), _box(2, 0))[0] == pytest.approx(4 / 12)
+    # touching edge: zero area overlap
+    assert bev_iou(_box(0, 0), _box(4, 0))[0] == 0.0
+    # rotated by 90°: 2×2 overlap of a 2×4 and a 4×2 box: inter 4, union 12
+    assert bev_iou(_box(0, 0), _box(0, 0, yaw=np.pi / 2))[0] == pytest.approx(4 / 12)
+
+
+def test_subclass_rule():
+    first = _box(0, 0)
+    # static: last overlaps first
+    assert motion_subclass(first, _box(3.9, 0), [0.0], [0.0], 3.0)[0] == "static"
+    # touching (exactly zero overlap) is not static; with zero velocity → non-linear
+    assert motion_subclass(first, _box(4.0, 0), [0.0], [0.0], 3.0)[0] == "nonlinear"
+    # constant velocity 10 m/s for 3 s lands on the last box → linear
+    assert motion_subclass(first, _box(30.0, 0), [10.0], [0.0], 3.0)[0] == "linear"
+    # same, but the last box turned 90° and is 3 m off to the side of the CV box → non-linear
+    assert motion_subclass(first, _box(30.0, 3.1, yaw=0.0), [10.0], [0.0], 3.0)[0] == "nonlinear"
+    # NaN velocity counts as zero
+    assert motion_subclass(first, _box(30.0, 0), [np.nan], [np.nan], 3.0)[0] == "nonlinear"
+    # rotated last box still overlapping the CV box → linear
+    assert motion_subclass(first, _box(30.0, 0, yaw=np.pi / 2), [10.0], [0.0], 3.0)[0] == "linear"
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-100, 100), st.floats(-100, 100), st.floats(-np.pi, np.pi),
+       st.floats(-30, 30), st.floats(-30, 30))
+def test_iou_symmetric_and_bounded(x, y, yaw, dx, dy):
+    a, b = _box(x, y, yaw=yaw), _box(x + dx, y + dy, 1.5, 3.0, -yaw)
+    ab, ba = bev_iou(a, b)[0], bev_iou(b, a)[0]
+    assert 0.0 <= ab <= 1.0 + 1e-12
+    assert ab == pytest.approx(ba, abs=1e-9)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-np.pi + 1e-6, np.pi - 1e-6))
+def test_yaw_from_quaternion_roundtrip(yaw):
+    from pyquaternion import Quaternion
+
+    q = Quaternion(axis=[0, 0, 1], angle=yaw)
+    assert yaw_from_quaternion(q.w, q.x, q.y, q.z) == pytest.approx(q.yaw_pitch_roll[0], abs=1e-9)
