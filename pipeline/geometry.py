@@ -41,6 +41,24 @@ def bev_iou(a: tuple, b: tuple) -> np.ndarray:
     return iou
 
 
+def bev_overlaps(a: tuple, b: tuple) -> np.ndarray:
+    """Element-wise: do rotated BEV boxes a[i] and b[i] overlap with positive area?
+
+    Equivalent to `bev_iou(a, b) > 0` (touching boxes do not overlap), computed exactly with the
+    separating-axis test on the 4 edge normals; (N,) bool. Fully vectorised, no shapely.
+    """
+    ca, cb = bev_corners(*a), bev_corners(*b)  # (N, 4, 2)
+    ya, yb = (np.asarray(t[4], dtype=np.float64).reshape(-1) for t in (a, b))
+    axes = np.stack([np.stack([np.cos(y), np.sin(y)], -1) for y in (ya, ya + np.pi / 2, yb, yb + np.pi / 2)],
+                    axis=1)  # (N, 4 axes, 2)
+    pa_ = np.einsum("nkd,ncd->nkc", axes, ca)  # (N, 4 axes, 4 corners)
+    pb_ = np.einsum("nkd,ncd->nkc", axes, cb)
+    overlap = np.minimum(pa_.max(-1), pb_.max(-1)) - np.maximum(pa_.min(-1), pb_.min(-1))
+    # rounding in the projections must not turn touching boxes into overlapping ones
+    scale = np.maximum(np.abs(ca).max(axis=(1, 2)), np.abs(cb).max(axis=(1, 2)))[:, None]
+    return (overlap > 1e-12 * np.maximum(scale, 1.0)).all(axis=1)
+
+
 def motion_subclass(first: tuple, last: tuple, vx, vy, dt_s) -> np.ndarray:
     """Motion subclass of N trajectories (paper appendix; BRIEF §2).
 
@@ -54,9 +72,9 @@ def motion_subclass(first: tuple, last: tuple, vx, vy, dt_s) -> np.ndarray:
     vx = np.nan_to_num(np.asarray(vx, dtype=np.float64).reshape(-1), nan=0.0)
     vy = np.nan_to_num(np.asarray(vy, dtype=np.float64).reshape(-1), nan=0.0)
     dt = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), fx.shape)
-    static = bev_iou((fx, fy, fw, fl, fyaw), last) > 0
+    static = bev_overlaps((fx, fy, fw, fl, fyaw), last)
     shifted = (fx + vx * dt, fy + vy * dt, fw, fl, fyaw)
-    linear = bev_iou(shifted, last) > 0
+    linear = bev_overlaps(shifted, last)
     out = np.full(fx.shape, Subclass.NONLINEAR.value, dtype=object)
     out[linear] = Subclass.LINEAR.value
     out[static] = Subclass.STATIC.value

@@ -30,7 +30,7 @@ import pyarrow as pa
 
 from pipeline.errors import FdInputError
 from pipeline.geometry import motion_subclass, quaternion_matrix, rigid, yaw_from_quaternion
-from pipeline.io import check_writable_dir, read_table, write_json_atomic, write_parquet_atomic
+from pipeline.io import check_writable_dir, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import (
     CATEGORY_TO_CLASS, GT_BOXES, GT_TRACKS, NUM_STEPS, SAMPLES, SWEEPS, ObjectClass,
 )
@@ -285,8 +285,8 @@ def build_tables(nusc, scenes: list[dict], split_label: dict[str, str], config: 
             f"(use --allow-missing-sweeps to record the sweeps that exist, or --nsweeps 1)")
     keep = exists
     rows_s, rows_k, sd_rows = rows_s[keep], rows_k[keep], sd_rows[keep]
-    key_of_row = key_sd[rows_s]
-    sweep_to_key = np.linalg.inv(sensor_to_global[key_of_row]) @ sensor_to_global[sd_rows]
+    global_to_key = _rigid_inverse(sensor_to_global[key_sd])  # (n_s, 4, 4)
+    sweep_to_key = global_to_key[rows_s] @ sensor_to_global[sd_rows]
     missing_per_sample = np.bincount(
         np.nonzero(chain >= 0)[0][missing], minlength=n_s).astype(np.int16)
     present_per_sample = np.bincount(rows_s, minlength=n_s).astype(np.int16)
@@ -327,6 +327,16 @@ def build_tables(nusc, scenes: list[dict], split_label: dict[str, str], config: 
                                                 frame_idx, e_t, config)
     return _Tables(samples_tbl, sweeps, tracks, boxes, s_scene, s_scene[rows_s], t_scene, b_scene,
                    n_missing, first_missing)
+
+
+def _rigid_inverse(m: np.ndarray) -> np.ndarray:
+    """Inverse of (N, 4, 4) rigid transforms: [R | t]⁻¹ = [Rᵀ | −Rᵀt]."""
+    out = np.zeros_like(m)
+    rt = np.transpose(m[:, :3, :3], (0, 2, 1))
+    out[:, :3, :3] = rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", rt, m[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def _mat_array(mats: np.ndarray) -> pa.Array:
@@ -555,9 +565,11 @@ def _scene_slices(scene: np.ndarray) -> dict[str, tuple[int, int]]:
 
 
 def _final_check(out: Path, nusc, scene_recs: list[dict]) -> tuple[dict[str, int], int]:
-    """Every sample of every requested scene is present exactly once; returns row counts."""
+    """Every sample of every requested scene is present exactly once; returns row counts
+    (from the Parquet footers) and the number of missing sweep files."""
+    import pyarrow.parquet as pq
+
     counts: dict[str, int] = {}
-    missing = 0
     expected: set[str] = set()
     for s in scene_recs:
         expected.update(_scene_sample_tokens(nusc, s))
@@ -566,22 +578,16 @@ def _final_check(out: Path, nusc, scene_recs: list[dict]) -> tuple[dict[str, int
         lost = [f for f in files if not f.exists()]
         if lost:
             raise FdInputError(f"final check failed: {lost[0]} is missing")
-        tbl = _read_many(files, t)
-        counts[t] = tbl.num_rows
-        if t == "samples":
-            got = tbl.column("sample_token").to_pylist()
-            if len(got) != len(set(got)) or set(got) != expected:
-                raise FdInputError(f"final check failed: samples hold {len(set(got))} of "
-                                   f"{len(expected)} expected sample tokens")
-            missing = int(np.asarray(tbl.column("num_missing_sweeps")).sum())
+        counts[t] = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+    got, missing = [], 0
+    for f in (out / "samples" / f"{s['name']}.parquet" for s in scene_recs):
+        tbl = pq.read_table(f, columns=["sample_token", "num_missing_sweeps"])
+        got.extend(tbl.column("sample_token").to_pylist())
+        missing += int(np.asarray(tbl.column("num_missing_sweeps")).sum())
+    if len(got) != len(set(got)) or set(got) != expected:
+        raise FdInputError(f"final check failed: samples hold {len(set(got))} of "
+                           f"{len(expected)} expected sample tokens")
     return counts, missing
-
-
-def _read_many(files: list[Path], name: str) -> pa.Table:
-    if not files:
-        return {"samples": SAMPLES, "sweeps": SWEEPS, "gt_tracks": GT_TRACKS,
-                "gt_boxes": GT_BOXES}[name].empty_table()
-    return pa.concat_tables([read_table(f, name) for f in files])
 
 
 def _scene_sample_tokens(nusc, scene: dict) -> list[str]:

@@ -57,3 +57,27 @@ def test_yaw_from_quaternion_roundtrip(yaw):
 
     q = Quaternion(axis=[0, 0, 1], angle=yaw)
     assert yaw_from_quaternion(q.w, q.x, q.y, q.z) == pytest.approx(q.yaw_pitch_roll[0], abs=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-10, 10), st.floats(-10, 10), st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi),
+       st.floats(0.3, 5), st.floats(0.3, 8))
+def test_separating_axis_overlap_equals_positive_iou(dx, dy, yaw_a, yaw_b, w, l):
+    from pipeline.geometry import bev_overlaps
+
+    a, b = _box(0, 0, 1.9, 4.5, yaw_a), _box(dx, dy, w, l, yaw_b)
+    iou = bev_iou(a, b)[0]
+    if 0 < iou < 1e-9:  # knife-edge contact: either answer is within rounding
+        return
+    assert bev_overlaps(a, b)[0] == (iou > 0)
+
+
+def test_overlap_touching_is_false():
+    from pipeline.geometry import bev_overlaps
+
+    assert not bev_overlaps(_box(0, 0), _box(4.0, 0))[0]
+    assert not bev_overlaps(_box(0, 0), _box(0, 2.0))[0]
+    assert bev_overlaps(_box(0, 0), _box(3.999, 0))[0]
+    # rotated 45°: the diamond's corner reaches x = 1 + sqrt(2)·… ; far enough apart → no overlap
+    assert not bev_overlaps(_box(0, 0, 2, 2), _box(1 + np.sqrt(2) + 1e-6, 0, 2, 2, np.pi / 4))[0]
+    assert bev_overlaps(_box(0, 0, 2, 2), _box(1 + np.sqrt(2) - 1e-3, 0, 2, 2, np.pi / 4))[0]
