@@ -26,8 +26,12 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c "
   echo "[setup] $VENV is up to date"
   exit 0
 fi
-"$VENV/bin/python" -m pip install -q --upgrade pip
-"$VENV/bin/python" -m pip install -q "torch==2.13.0"
-"$VENV/bin/python" -m pip install -q -e ".$EXTRA"
+log="$VENV/fd-setup.log"
+pipi() { "$VENV/bin/python" -m pip install -q "$@" >>"$log" 2>&1 || { cat "$log" >&2; echo "[setup] pip install $* failed (log: $log)" >&2; exit 1; }; }
+: > "$log"
+echo "[setup] installing into $VENV (log: $log)"
+pipi --upgrade pip
+pipi "torch==2.13.0"   # the CPU wheel first, so the range in pyproject.toml pulls no CUDA build
+pipi -e ".$EXTRA"
 echo "$want" > "$stamp"
 echo "[setup] done: $("$VENV/bin/fd" --version)"
