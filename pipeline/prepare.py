@@ -493,7 +493,8 @@ def prepare(dataroot: Path | str, version: str, out: Path | str, *, split: str |
     for w in warnings:
         print(f"fd prepare: warning: {w}", file=sys.stderr)
     record = {
-        "fingerprint": fingerprint, "config": config, "scenes": names,
+        "fingerprint": fingerprint, "dataroot": str(config.dataroot), "version": version,
+        "config": config, "scenes": names,
         "split_definition": "nuscenes-devkit create_splits_scenes" if version in OFFICIAL_VERSIONS
         else f"{version}/{SPLITS_FILE}",
         "counts": counts, "missing_sweeps": missing_total, "warnings": list(warnings),

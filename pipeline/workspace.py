@@ -38,7 +38,8 @@ class Workspace:
     @property
     def dataroot(self) -> Path:
         """The nuScenes dataroot the workspace was prepared from (lidar paths are relative to it)."""
-        return Path(self.prepare_config()["dataroot"])
+        cfg = self.prepare_config()
+        return Path(cfg.get("dataroot") or cfg["config"]["dataroot"])
 
     def require_dataset(self) -> None:
         self.prepare_config()

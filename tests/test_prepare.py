@@ -200,3 +200,13 @@ def test_cli_exit_code_and_stderr(real_root, tmp_path):
     assert proc.stderr.strip().splitlines() == [
         f"fd: error: unknown version 'v9.9' in {real_root} (found: {REAL_VERSION})"]
     assert not (tmp_path / "w").exists()
+
+
+def test_python_api_is_the_function_and_module_stays_importable(real_root, tmp_path):
+    import pipeline
+    import pipeline.prepare  # noqa: F401  (must not rebind pipeline.prepare to the module)
+    from pipeline.prepare import PrepareConfig  # noqa: F401
+
+    res = pipeline.prepare(real_root, REAL_VERSION, tmp_path, nsweeps=1, progress=False)
+    assert res.counts["samples"] == 41
+    assert Workspace(tmp_path).dataroot == real_root.resolve()
