@@ -1,0 +1,15 @@
+"""Forecasting baselines that turn a `detections` table into a `predictions` table."""
+
+from baselines.constant import (
+    Baseline,
+    BaselineConfig,
+    baseline_method_name,
+    keyframe_offsets,
+    run_baselines,
+    write_baselines,
+)
+
+__all__ = [
+    "Baseline", "BaselineConfig", "baseline_method_name", "keyframe_offsets", "run_baselines",
+    "write_baselines",
+]

@@ -1,0 +1,218 @@
+"""Constant-position (CP), stationary-only CP ("cp-static") and constant-velocity (CV) baselines.
+
+Each baseline maps every detection to one forecast (hypothesis 0) of `NUM_STEPS` boxes, step 0
+being the detection itself. Definitions:
+
+- `cp`: the detected box repeated at every step (velocity kept as detected).
+- `cp-static`: the paper's gaming variant (Table 1, §"Metric breakdown"): `cp`, reported only for
+  detections judged stationary: the detection's box shifted by its velocity × Δt₆ (the real time
+  to the 6th next keyframe) still overlaps the unshifted box (BEV IoU > `static_min_iou`, 0 by
+  default) — i.e. "the final position overlaps the initial position", the motion-subclass rule
+  of the paper applied to the CV trajectory. For a 4.5 m car over 3 s this is a speed threshold of
+  about 1.5 m/s along its heading (0.25 m/s for a 0.75 m pedestrian). Moving detections are dropped.
+- `cv`: position at step k = (x, y) + (vx, vy) · Δt_k, where Δt_k is the real keyframe offset
+  (timestamp of the k-th next sample of the scene minus the current one, following frame_idx);
+  where the scene ends before t+k, Δt_k = `fallback_dt_s` × k (0.5 s, the nuScenes 2 Hz
+  keyframe spacing). z, size, yaw and velocity are kept. A NULL/NaN velocity counts as zero.
+
+Scores: every baseline emits one deterministic hypothesis, so `forecast_score` =
+`detection_score` = the detection's `score` for all three ("high confidence" in cp-static is the
+stationarity filter itself; a monotone rescaling of scores would not change any AP).
+
+Method naming rule: the `method` column is `<detections method>+<baseline>`, e.g. `simdet+cv`,
+so results of the same baseline on different detectors never collide.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from pipeline.errors import FdInputError
+from pipeline.geometry import bev_iou
+from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
+from pipeline.schemas import DETECTIONS, NUM_STEPS, PREDICTIONS, SAMPLES, conform
+from pipeline.workspace import Workspace
+
+
+class Baseline(str, enum.Enum):
+    CP = "cp"
+    CP_STATIC = "cp-static"
+    CV = "cv"
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """Resolved options of `run_baselines` (written beside the output)."""
+
+    fallback_dt_s: float = 0.5  # per-step offset where the scene ends before t+6 (2 Hz keyframes)
+    static_min_iou: float = 0.0  # cp-static keeps a detection iff IoU(box, box + v·Δt₆) > this
+
+
+def baseline_method_name(detections_method: str, baseline: Baseline) -> str:
+    """The `method` value of a baseline's predictions: `<detections method>+<baseline>`."""
+    return f"{detections_method}+{Baseline(baseline).value}"
+
+
+def parse_baselines(text: str) -> list[Baseline]:
+    """"cp,cv" → [Baseline.CP, Baseline.CV]; raises FdInputError for an unknown name."""
+    out = []
+    for name in (t.strip() for t in text.split(",")):
+        if not name:
+            continue
+        try:
+            b = Baseline(name)
+        except ValueError:
+            raise FdInputError(f"unknown baseline {name!r}; choose from "
+                               + ", ".join(b.value for b in Baseline)) from None
+        if b not in out:
+            out.append(b)
+    if not out:
+        raise FdInputError("no baseline given (e.g. --methods cp,cp-static,cv)")
+    return out
+
+
+def keyframe_offsets(samples: pa.Table, fallback_dt_s: float = 0.5
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Real time offsets of the next keyframes of every sample.
+
+    Returns (tokens (M,) object, dt_s (M, NUM_STEPS) float64, real (M, NUM_STEPS) bool):
+    dt_s[i, k] = timestamp of the k-th next keyframe of the same scene minus sample i's
+    (seconds), or `fallback_dt_s` · k where that keyframe does not exist (real False).
+    """
+    order = pc.sort_indices(samples, [("scene_token", "ascending"), ("frame_idx", "ascending")])
+    s = samples.take(order)
+    tokens = np.asarray(s.column("sample_token").to_pylist(), dtype=object)
+    scene = np.asarray(s.column("scene_token").to_pylist(), dtype=object)
+    frame = s.column("frame_idx").to_numpy().astype(np.int64)
+    ts = s.column("timestamp_us").to_numpy().astype(np.int64)
+    m = len(tokens)
+    dt = np.zeros((m, NUM_STEPS))
+    real = np.zeros((m, NUM_STEPS), dtype=bool)
+    real[:, 0] = True
+    for k in range(1, NUM_STEPS):
+        ok = np.zeros(m, dtype=bool)
+        if m > k:
+            ok[:-k] = (scene[k:] == scene[:-k]) & (frame[k:] - frame[:-k] == k)
+        dt[:, k] = k * fallback_dt_s
+        idx = np.nonzero(ok)[0]
+        dt[idx, k] = (ts[idx + k] - ts[idx]) / 1e6
+        real[:, k] = ok
+    return tokens, dt, real
+
+
+def _num(table: pa.Table, name: str) -> np.ndarray:
+    """Float column → (N,) float64 with NULL/NaN as 0."""
+    col = table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+    return np.nan_to_num(col, nan=0.0)
+
+
+def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Baseline],
+                  config: BaselineConfig = BaselineConfig()) -> pa.Table:
+    """Detections (DETECTIONS schema) + their samples → one PREDICTIONS table, all methods.
+
+    Rows are sorted by (method, sample_token, detection_id, step); every detection of a method
+    yields NUM_STEPS rows. Raises FdInputError when a detection's sample is not in `samples`.
+    """
+    det = conform(detections, DETECTIONS, "detections")
+    det = det.select(DETECTIONS.names)
+    samples = conform(samples, SAMPLES, "samples")
+    tokens, dt_all, _ = keyframe_offsets(samples, config.fallback_dt_s)
+    pos = pc.index_in(det.column("sample_token"), value_set=pa.array(tokens.tolist(), pa.string()))
+    if pos.null_count:
+        bad = pc.filter(det.column("sample_token"), pc.is_null(pos)).unique()
+        raise FdInputError(f"detections reference {len(bad)} sample(s) not in the samples table, "
+                           f"e.g. {bad[0].as_py()}")
+    dt = dt_all[pos.to_numpy()]  # (N, NUM_STEPS)
+    n = det.num_rows
+    x, y = _num(det, "x_m"), _num(det, "y_m")
+    vx, vy = _num(det, "vx_mps"), _num(det, "vy_mps")
+    w, l, yaw = _num(det, "w_m"), _num(det, "l_m"), _num(det, "yaw_rad")
+
+    parts = []
+    for baseline in methods:
+        baseline = Baseline(baseline)
+        if baseline is Baseline.CP_STATIC:
+            moved = (x + vx * dt[:, -1], y + vy * dt[:, -1], w, l, yaw)
+            keep = bev_iou((x, y, w, l, yaw), moved) > config.static_min_iou
+        else:
+            keep = np.ones(n, dtype=bool)
+        idx = np.nonzero(keep)[0]
+        rows = np.repeat(idx, NUM_STEPS)
+        step = np.tile(np.arange(NUM_STEPS, dtype=np.int8), len(idx))
+        sub = det.take(pa.array(rows, pa.int64()))
+        if baseline is Baseline.CV:
+            t = dt[rows, step]
+            px, py = x[rows] + vx[rows] * t, y[rows] + vy[rows] * t
+        else:
+            px, py = x[rows], y[rows]
+        # same string as baseline_method_name(), built column-wise
+        names = pc.binary_join_element_wise(sub.column("method"), baseline.value, "+")
+        score = sub.column("score")
+        cols = {
+            "method": names,
+            "sample_token": sub.column("sample_token"),
+            "detection_id": sub.column("detection_id"),
+            "hypothesis": pa.array(np.zeros(len(rows), np.int16)),
+            "step": pa.array(step),
+            "class": sub.column("class"),
+            "x_m": pa.array(px), "y_m": pa.array(py),
+            **{c: sub.column(c) for c in ("z_m", "w_m", "l_m", "h_m", "yaw_rad")},
+            "vx_mps": pa.array(vx[rows]), "vy_mps": pa.array(vy[rows]),
+            "detection_score": score, "forecast_score": score,
+        }
+        parts.append(pa.table({k: cols[k] for k in PREDICTIONS.names}).cast(PREDICTIONS))
+    out = pa.concat_tables(parts) if parts else PREDICTIONS.empty_table()
+    return out.sort_by([("method", "ascending"), ("sample_token", "ascending"),
+                        ("detection_id", "ascending"), ("step", "ascending")])
+
+
+def resolve_detections(workspace: Path, detections: str) -> Path:
+    """`NAME_OR_PATH` → an existing path: a file/folder as given, else W/detections/NAME.parquet."""
+    p = Path(detections)
+    if p.exists():
+        return p
+    cand = Path(workspace) / "detections" / f"{detections}.parquet"
+    if cand.exists():
+        return cand
+    raise FdInputError(f"detections {detections!r} not found (neither a path nor {cand})")
+
+
+def write_baselines(workspace: Path, detections: str, methods: Sequence[Baseline],
+                    out: Path | None = None, split: str | None = None,
+                    config: BaselineConfig = BaselineConfig()) -> tuple[Path, pa.Table]:
+    """Read W's samples and the detections, run the baselines, write `out` atomically.
+
+    `out` defaults to W/predictions/<detections stem>-baselines.parquet; the resolved config is
+    written beside it as <out stem>.json. `split` keeps the detections of that split's samples.
+    Returns (out path, predictions table).
+    """
+    ws = Workspace(Path(workspace))
+    samples = ws.read("samples")
+    det_path = resolve_detections(ws.root, detections)
+    det = read_table(det_path, "detections")
+    if split is not None:
+        splits = set(samples.column("split").to_pylist())
+        if split not in splits:
+            raise FdInputError(f"split {split!r} not in the workspace (has: "
+                               + ", ".join(sorted(map(str, splits))) + ")")
+        in_split = pc.filter(samples.column("sample_token"), pc.equal(samples.column("split"), split))
+        det = det.filter(pc.is_in(det.column("sample_token"), value_set=in_split.combine_chunks()))
+    preds = run_baselines(det, samples, methods, config)
+    if out is None:
+        out = ws.root / "predictions" / f"{det_path.stem}-baselines.parquet"
+    out = Path(out)
+    write_parquet_atomic(preds, out)
+    write_json_atomic({
+        "command": "run-baselines", "workspace": str(ws.root), "detections": str(det_path),
+        "methods": [Baseline(m).value for m in methods], "split": split, "config": config,
+        "method_naming": "<detections method>+<baseline>",
+        "forecast_score": "= detection_score (one deterministic hypothesis per detection)",
+    }, out.with_suffix(".json"))
+    return out, preds

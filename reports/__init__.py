@@ -1,0 +1,1 @@
+"""Reports over fd tables: DuckDB SQL files (reports/sql), rendering, `fd query`, plots."""

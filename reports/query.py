@@ -1,0 +1,159 @@
+"""`fd query`: read-only DuckDB SQL over every table of a workspace.
+
+Every folder of `.parquet` files and every `.parquet` file directly under the workspace, and
+under `W/eval/`, becomes a view named after it (folder name, or file stem), if that name is a
+plain SQL identifier: `samples`, `sweeps`, `gt_tracks`, `gt_boxes`, `detections`,
+`predictions`, `metrics`, `matches`, `train_log`, … A name found at the top level wins over the
+same name under `eval/`. The database is in memory; after the views are made, file access is
+limited to exactly the registered files and then external access is switched off, so a query can
+neither read other files nor write anything. Only one SELECT (or WITH … SELECT) statement runs.
+"""
+
+from __future__ import annotations
+
+import decimal
+import enum
+import json
+import math
+import re
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+
+from pipeline.errors import FdInputError
+
+_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+class OutputFormat(str, enum.Enum):
+    MARKDOWN = "markdown"
+    CSV = "csv"
+    JSON = "json"
+
+
+def _parquet_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob("*.parquet") if p.is_file() and not p.name.startswith("."))
+
+
+def workspace_tables(root: Path) -> dict[str, list[Path]]:
+    """Table name → its Parquet files (absolute paths), for a workspace folder."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FdInputError(f"workspace not found: {root}")
+    tables: dict[str, list[Path]] = {}
+    for base in (root, root / "eval"):
+        if not base.is_dir():
+            continue
+        for entry in sorted(base.iterdir()):
+            if entry.name.startswith(".") or (base == root and entry.name == "eval"):
+                continue
+            if entry.is_dir():
+                name, files = entry.name, _parquet_files(entry)
+            elif entry.is_file() and entry.suffix == ".parquet":
+                name, files = entry.stem, [entry]
+            else:
+                continue
+            if files and _IDENT.match(name) and name not in tables:
+                tables[name] = [f.resolve() for f in files]
+    return tables
+
+
+def _sql_str(s: str) -> str:
+    return "'" + s.replace("'", "''") + "'"
+
+
+def connect(tables: dict[str, list[Path]]) -> duckdb.DuckDBPyConnection:
+    """In-memory DuckDB with one view per table and external access then disabled."""
+    con = duckdb.connect(":memory:")
+    allowed: list[str] = []
+    for name, files in tables.items():
+        lst = "[" + ", ".join(_sql_str(str(f)) for f in files) + "]"
+        con.execute(f'CREATE VIEW "{name}" AS SELECT * FROM read_parquet({lst}, '
+                    "union_by_name = true)")
+        allowed += [str(f) for f in files]
+    if allowed:
+        con.execute("SET allowed_paths = [" + ", ".join(_sql_str(a) for a in allowed) + "]")
+    con.execute("SET enable_external_access = false")
+    con.execute("SET lock_configuration = true")
+    return con
+
+
+def connect_workspace(root: Path) -> duckdb.DuckDBPyConnection:
+    return connect(workspace_tables(root))
+
+
+def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    """Raise FdInputError unless `sql` is exactly one SELECT / WITH … SELECT statement."""
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise FdInputError(f"bad SQL: {_one_line(exc)}") from exc
+    if len(statements) != 1:
+        raise FdInputError(f"give exactly one SQL statement (got {len(statements)})")
+    if statements[0].type != duckdb.StatementType.SELECT:
+        raise FdInputError("only SELECT / WITH queries are allowed (read-only), got "
+                           f"{statements[0].type.name}")
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split())
+
+
+def execute(con: duckdb.DuckDBPyConnection, sql: str, params: dict | None = None) -> pa.Table:
+    """Run one read-only query → Arrow table; bad SQL raises FdInputError."""
+    check_read_only(con, sql)
+    try:
+        return con.sql(sql, params=params or None).to_arrow_table()
+    except duckdb.Error as exc:
+        raise FdInputError(f"query failed: {_one_line(exc)}") from exc
+
+
+def _json_default(v):
+    """DuckDB values JSON lacks: DECIMAL/HUGEINT sums → int or float, dates etc. → text."""
+    if isinstance(v, decimal.Decimal):
+        return int(v) if v == v.to_integral_value() else float(v)
+    return str(v)
+
+
+def _cell(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.6g}"
+    return str(v)
+
+
+def format_table(table: pa.Table, fmt: OutputFormat) -> str:
+    """Arrow table → markdown (pipe table), CSV, or JSON (list of records)."""
+    fmt = OutputFormat(fmt)
+    rows = table.to_pylist()
+    cols = table.column_names
+    if fmt is OutputFormat.JSON:
+        return json.dumps(rows, indent=2, default=_json_default) + "\n"
+    if fmt is OutputFormat.CSV:
+        import csv
+        import io
+
+        buf = io.StringIO()
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(cols)
+        for r in rows:
+            wr.writerow(["" if r[c] is None else r[c] for c in cols])
+        return buf.getvalue()
+    cells = [[_cell(r[c]).replace("|", "\\|") for c in cols] for r in rows]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in cells]
+    return "\n".join(lines) + "\n"
+
+
+def query_workspace(root: Path, sql: str, fmt: OutputFormat = OutputFormat.MARKDOWN) -> str:
+    """Run `sql` over the views of workspace `root`; return the formatted result."""
+    tables = workspace_tables(root)
+    if not tables:
+        raise FdInputError(f"no tables (Parquet files or folders) in workspace {root}")
+    con = connect(tables)
+    try:
+        return format_table(execute(con, sql), fmt)
+    finally:
+        con.close()

@@ -1,0 +1,254 @@
+"""`fd report --table …`: run a report's DuckDB SQL file over `metrics`, render it.
+
+A report is `reports/sql/<name>.sql`: one SELECT whose columns are the table's columns (already
+scaled and rounded: AP in percent); header comments carry its presentation:
+
+    -- @title: text
+    -- @lower: col | col …        best = lowest (marked)
+    -- @higher: col | col …       best = highest (marked)
+    -- @decimals N: col | col …   printed with N decimals
+
+Python only formats and marks the best value per column (bold in markdown and LaTeX; CSV stays
+plain numbers); no metric is computed here. Methods built on simulated detections (a
+W/detections/<name>.json with `simulated: true`) get a dagger and a footnote.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import re
+from pathlib import Path
+
+import pyarrow as pa
+
+from pipeline.errors import FdInputError
+from reports.query import connect, execute, workspace_tables
+
+_DIRECTIVE = re.compile(r"^--\s*@(\w+)(?:\s+(\d+))?\s*:\s*(.*)$")
+DAGGER = "†"
+SQL_DIR = Path(__file__).resolve().parent / "sql"
+
+
+class ReportTable(str, enum.Enum):
+    BREAKDOWN = "breakdown"
+    RESULTS = "results"
+
+
+class ReportFormat(str, enum.Enum):
+    MARKDOWN = "markdown"
+    CSV = "csv"
+    LATEX = "latex"
+
+
+@dataclasses.dataclass(frozen=True)
+class SqlReport:
+    """A parsed report SQL file."""
+
+    name: str
+    sql: str
+    title: str
+    lower: tuple[str, ...] = ()
+    higher: tuple[str, ...] = ()
+    decimals: tuple[tuple[str, int], ...] = ()
+
+    def digits(self, column: str) -> int | None:
+        return dict(self.decimals).get(column)
+
+
+def parse_report(name: str, sql: str) -> SqlReport:
+    """Read the `-- @…` directives of a report SQL text."""
+    title, lower, higher, decimals = name, (), (), []
+    for line in sql.splitlines():
+        m = _DIRECTIVE.match(line.strip())
+        if not m:
+            continue
+        key, num, rest = m.group(1), m.group(2), m.group(3)
+        cols = tuple(c.strip() for c in rest.split("|") if c.strip())
+        if key == "title":
+            title = rest.strip()
+        elif key == "lower":
+            lower = cols
+        elif key == "higher":
+            higher = cols
+        elif key == "decimals" and num is not None:
+            decimals += [(c, int(num)) for c in cols]
+    return SqlReport(name, sql, title, lower, higher, tuple(decimals))
+
+
+def load_report(table: ReportTable) -> SqlReport:
+    name = ReportTable(table).value
+    sql = (SQL_DIR / f"{name}.sql").read_text()
+    return parse_report(name, sql)
+
+
+def eval_tables(eval_dir: Path | None = None, workspace: Path | None = None
+                ) -> dict[str, list[Path]]:
+    """The tables a report reads: those of a workspace (its eval/ included) or, with `eval_dir`,
+    E/metrics.parquet and E/matches.parquet (E may also be a metrics .parquet file)."""
+    if (eval_dir is None) == (workspace is None):
+        raise FdInputError("give exactly one of --eval E or --workspace W")
+    if workspace is not None:
+        tables = workspace_tables(Path(workspace))
+    else:
+        e = Path(eval_dir)
+        if e.is_file():
+            tables = {"metrics": [e.resolve()]}
+        elif e.is_dir():
+            tables = {n: [(e / f"{n}.parquet").resolve()] for n in ("metrics", "matches")
+                      if (e / f"{n}.parquet").is_file()}
+        else:
+            raise FdInputError(f"evaluation folder not found: {e}")
+    if "metrics" not in tables:
+        where = workspace if workspace is not None else eval_dir
+        raise FdInputError(f"no metrics table in {where}; run `fd evaluate` first")
+    return tables
+
+
+def run_report(report: SqlReport, tables: dict[str, list[Path]], params: dict) -> pa.Table:
+    """Execute the report SQL with the parameters it names (`$class`, `$k`, …)."""
+    used = set(re.findall(r"\$(\w+)", report.sql))
+    missing = used - params.keys()
+    if missing:
+        raise FdInputError(f"report {report.name} needs parameter(s) {', '.join(sorted(missing))}")
+    con = connect(tables)
+    try:
+        return execute(con, report.sql, {k: v for k, v in params.items() if k in used})
+    finally:
+        con.close()
+
+
+def best_rows(table: pa.Table, report: SqlReport) -> dict[str, set[int]]:
+    """Column → row indices holding its best value (ties all marked; needs ≥ 2 values)."""
+    out: dict[str, set[int]] = {}
+    for col, pick in [(c, min) for c in report.lower] + [(c, max) for c in report.higher]:
+        if col not in table.column_names:
+            continue
+        vals = table.column(col).to_pylist()
+        present = [v for v in vals if v is not None]
+        if len(present) < 2:
+            continue
+        best = pick(present)
+        out[col] = {i for i, v in enumerate(vals) if v is not None and v == best}
+    return out
+
+
+def simulated_detectors(workspace: Path | None) -> list[str]:
+    """Detection methods of W marked simulated in their W/detections/*.json."""
+    if workspace is None or not (Path(workspace) / "detections").is_dir():
+        return []
+    names = []
+    for p in sorted((Path(workspace) / "detections").glob("*.json")):
+        try:
+            cfg = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue
+        if cfg.get("simulated"):
+            names.append(str(cfg.get("config", {}).get("method", p.stem)))
+    return names
+
+
+def is_simulated(method: str, sims: list[str]) -> bool:
+    return any(method == s or method.startswith(s + "+") for s in sims)
+
+
+def _fmt(v, digits: int | None) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and digits is not None:
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+_LATEX_ESC = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
+              "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}", "\\": r"\textbackslash{}"}
+
+
+def _latex(s: str) -> str:
+    return "".join(_LATEX_ESC.get(ch, ch) for ch in s).replace(DAGGER, r"$^\dagger$")
+
+
+def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
+           simulated: list[str] = (), caption: str = "") -> str:
+    """Format a report result; best value per column marked (markdown/LaTeX)."""
+    fmt = ReportFormat(fmt)
+    cols = table.column_names
+    rows = table.to_pylist()
+    if fmt is ReportFormat.CSV:
+        import csv
+        import io
+
+        buf = io.StringIO()
+        wr = csv.writer(buf, lineterminator="\n")
+        wr.writerow(cols)
+        for r in rows:
+            wr.writerow(["" if r[c] is None else _fmt(r[c], report.digits(c)) for c in cols])
+        return buf.getvalue()
+    best = best_rows(table, report)
+    sim_used = False
+    cells = []
+    for i, r in enumerate(rows):
+        line = []
+        for j, c in enumerate(cols):
+            text = _fmt(r[c], report.digits(c))
+            if j == 0 and isinstance(r[c], str) and is_simulated(r[c], list(simulated)):
+                text += DAGGER
+                sim_used = True
+            if fmt is ReportFormat.LATEX:
+                text = _latex(text)
+                if i in best.get(c, ()):
+                    text = r"\textbf{" + text + "}"
+            elif i in best.get(c, ()):
+                text = f"**{text}**"
+            line.append(text)
+        cells.append(line)
+    arrows = {c: " ↓" for c in report.lower} | {c: " ↑" for c in report.higher}
+    notes = []
+    if sim_used:
+        notes.append(f"{DAGGER} on simulated detections (noisy ground truth, "
+                     "`fd detect --simulated`), not a real detector.")
+    if caption:
+        notes.append(caption)
+    if fmt is ReportFormat.MARKDOWN:
+        head = [c + arrows.get(c, "") for c in cols]
+        align = ["---"] + ["---:"] * (len(cols) - 1)
+        out = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
+        out += ["| " + " | ".join(c.replace("|", "\\|") for c in line) + " |" for line in cells]
+        text = "\n".join(out) + "\n"
+        if notes:
+            text += "\n" + "\n".join(notes) + "\n"
+        return text
+    arrow_tex = {" ↓": r" ($\downarrow$)", " ↑": r" ($\uparrow$)"}
+    head = [_latex(c) + arrow_tex.get(arrows.get(c, ""), "") for c in cols]
+    out = [r"\begin{tabular}{l" + "c" * (len(cols) - 1) + "}", r"\toprule",
+           " & ".join(head) + r" \\", r"\midrule"]
+    out += [" & ".join(line) + r" \\" for line in cells]
+    out += [r"\bottomrule", r"\end{tabular}"]
+    out += ["% " + n for n in notes]
+    return "\n".join(out) + "\n"
+
+
+def report_table(table: ReportTable, *, eval_dir: Path | None = None,
+                 workspace: Path | None = None, fmt: ReportFormat = ReportFormat.MARKDOWN,
+                 k: int = 1, cls: str = "car") -> str:
+    """The rendered report `table` for one class and K, from W/eval or an eval folder."""
+    report = load_report(table)
+    tables = eval_tables(eval_dir, workspace)
+    result = run_report(report, tables, {"class": cls, "k": k})
+    if result.num_rows == 0:
+        con = connect(tables)
+        try:
+            have = execute(con, 'SELECT DISTINCT "class", k FROM metrics ORDER BY ALL').to_pylist()
+        finally:
+            con.close()
+        avail = ", ".join(f"{r['class']}/k={r['k']}" for r in have) or "none"
+        raise FdInputError(f"no metrics for class {cls!r}, k={k} (available: {avail})")
+    if workspace is not None:
+        ws = Path(workspace)
+    else:  # E = W/eval, or E = W/eval/metrics.parquet
+        e = Path(eval_dir).resolve()
+        ws = e.parent if e.is_dir() else e.parent.parent
+    sims = simulated_detectors(ws)
+    caption = f"{report.title}; class {cls}" + (f", K={k}" if "$k" in report.sql else "")
+    return render(result, report, fmt, sims, caption)
