@@ -1,0 +1,496 @@
+"""Evaluator tests: hand-computable AP, identity fixtures, forecasting thresholds, top-K,
+subclass assignment, profiles, input validation, CLI, property tests."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pytest
+from evaluate_fixtures import (
+    Obj,
+    Pred,
+    as_prediction,
+    gt_tables,
+    line,
+    predictions_table,
+    samples_table,
+)
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from pipeline.errors import FdInputError
+from pipeline.evaluate import (
+    GroundTruth,
+    average_precision,
+    boxes_overlap,
+    evaluate,
+    evaluate_workspace,
+    make_config,
+)
+from pipeline.geometry import bev_iou
+from pipeline.io import write_parquet_atomic
+from pipeline.schemas import DETECTIONS, MATCHES, METRICS
+
+
+def world(objs, n_samples=None, **kw):
+    n = n_samples or (max(o.sample for o in objs) + 1)
+    tr, bx = gt_tables(objs)
+    return GroundTruth.from_tables(samples_table(n, **kw), tr, bx)
+
+
+def run(objs, preds, *, profile="paper", ks=(1,), classes=("car",), horizon=6, n_samples=None,
+        allow_subset=True):
+    gt = world(objs, n_samples)
+    table = preds if isinstance(preds, pa.Table) else predictions_table(preds)
+    return evaluate(gt, table, make_config(profile, classes, ks, horizon), split="val",
+                    allow_subset=allow_subset)
+
+
+def ap_formula(points, npos):
+    """AP from PR points [(recall, precision)] as nuScenes does, written out by hand."""
+    rec = [r for r, _ in points]
+    prec = [p for _, p in points]
+    total = 0.0
+    for i in range(11, 101):
+        x = i / 100
+        total += max(float(np.interp(x, rec, prec, right=0)) - 0.1, 0.0)
+    return total / 90 / 0.9
+
+
+# four static cars in one sample, far apart
+CARS = [Obj(0, f"c{i}", line(10.0 * i - 15, 5.0)) for i in range(4)]
+
+
+# ----------------------------------------------------------------------------- AP by hand
+
+
+def test_ap_all_true_positives_is_one():
+    res = run(CARS, [as_prediction(o, i, 0.9 - 0.1 * i) for i, o in enumerate(CARS)])
+    assert res.value("AP_det") == pytest.approx(1.0, abs=1e-12)
+    assert res.value("AP_f") == pytest.approx(1.0, abs=1e-12)
+
+
+def test_ap_low_scored_false_positive_after_all_true_positives():
+    preds = [as_prediction(o, i, 0.9 - 0.1 * i) for i, o in enumerate(CARS)]
+    preds.append(Pred(0, 99, line(-30, -25), 0.01))  # far from every GT
+    res = run(CARS, preds)
+    # PR points (¼,1) (½,1) (¾,1) (1,1) (1,⅘): only recall 1.0 reads the last point
+    expected = (89 * 0.9 + (0.8 - 0.1)) / 90 / 0.9
+    assert res.value("AP_det", threshold_m=2.0) == pytest.approx(expected, abs=1e-12)
+    assert expected == pytest.approx(0.997530864, abs=1e-9)
+
+
+def test_ap_false_positive_first_and_duplicate():
+    objs = CARS[:2]
+    preds = [Pred(0, 0, line(-30, -25), 0.95),  # FP, highest score
+             as_prediction(objs[0], 1, 0.9),
+             as_prediction(objs[0], 2, 0.85),  # duplicate of GT 0 → FP
+             as_prediction(objs[1], 3, 0.8)]
+    res = run(objs, preds)
+    # ranks: FP, TP, FP, TP → PR (0,0) (½,½) (½,⅓) (1,½)
+    expected = ap_formula([(0, 0), (0.5, 0.5), (0.5, 1 / 3), (1.0, 0.5)], 2)
+    assert res.value("AP_det", threshold_m=0.5) == pytest.approx(expected, abs=1e-12)
+    m = res.matches.filter(pc.equal(res.matches["threshold_m"], 0.5)).to_pylist()
+    by_id = {r["detection_id"]: r for r in m}
+    assert [by_id[i]["tp_det"] for i in range(4)] == [False, True, False, True]
+    assert by_id[2]["instance_token"] is None
+
+
+def test_ap_ties_form_one_operating_point():
+    obj = CARS[:1]
+    preds = [as_prediction(obj[0], 0, 0.5), Pred(0, 1, line(-30, -25), 0.5)]
+    res = run(obj, preds)
+    # one point (recall 1, precision ½) whatever the order of the tied rows
+    assert res.value("AP_det") == pytest.approx((0.5 - 0.1) / 0.9, abs=1e-12)
+    res2 = run(obj, preds[::-1])
+    assert res2.value("AP_det") == res.value("AP_det")
+
+
+def test_average_precision_function_no_gt_and_no_tp():
+    assert average_precision(np.array([True]), np.array([1.0]), 0) == 0.0
+    assert average_precision(np.array([False, False]), np.array([1.0, 0.5]), 3) == 0.0
+
+
+def test_threshold_is_strict_and_per_threshold_values():
+    obj = [Obj(0, "a", line(10, 0))]
+    pred = [Pred(0, 0, line(11.0, 0), 0.9)]  # 1.0 m off at every step
+    res = run(obj, pred)
+    values = [res.value("AP_det", threshold_m=t) for t in (0.5, 1.0, 2.0, 4.0)]
+    assert values == pytest.approx([0.0, 0.0, 1.0, 1.0], abs=1e-12)  # 1.0 is not < 1.0
+    assert res.value("AP_det") == pytest.approx(0.5, abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- identity
+
+
+def _mixed_world():
+    objs = [Obj(0, "st", line(5, 5)),  # static
+            Obj(0, "li", line(-10, 0, vx=6.0)),  # linear
+            Obj(1, "nl", np.array([[0, 20], [3, 20], [6, 21], [8, 23], [9, 26], [9, 29], [9, 32]],
+                                  float), v=(6.0, 0.0)),  # turning → non-linear
+            Obj(1, "p1", line(3, -3, vy=1.5), cls="pedestrian", size=(0.6, 0.7)),
+            Obj(1, "p2", line(-3, -3), cls="pedestrian", size=(0.6, 0.7))]
+    return objs
+
+
+def test_identity_predictions_score_perfectly():
+    objs = _mixed_world()
+    preds = [as_prediction(o, i, 1.0 - 0.1 * i) for i, o in enumerate(objs)]
+    res = run(objs, preds, classes=("car", "pedestrian"), ks=(1, 5))
+    gt_sub = res.summary["ground_truth"]["car"]["positives"]
+    assert gt_sub == {"all": 3, "static": 1, "linear": 1, "nonlinear": 1}
+    for cls in ("car", "pedestrian"):
+        for k in (1, 5):
+            assert res.value("AP_det", cls=cls, k=k) == pytest.approx(1.0, abs=1e-12)
+            assert res.value("AP_f", cls=cls, k=k) == pytest.approx(1.0, abs=1e-12)
+            assert res.value("ADE", cls=cls, k=k) == 0.0
+            assert res.value("FDE", cls=cls, k=k) == 0.0
+            assert res.value("MR", cls=cls, k=k) == 0.0
+    for sc in ("static", "linear", "nonlinear", "mean"):
+        assert res.value("AP_f", subclass=sc) == pytest.approx(1.0, abs=1e-12)
+    assert res.metrics.schema.equals(METRICS)
+    assert res.matches.schema.equals(MATCHES)
+    m = res.matches.filter(pc.equal(res.matches["class"], "car")).to_pylist()
+    assert all(r["pred_subclass"] == r["gt_subclass"] for r in m)
+
+
+def test_pedestrian_thresholds_differ_by_profile():
+    obj = [Obj(0, "p", line(3, 3), cls="pedestrian", size=(0.6, 0.6), annotations_after=7)]
+    pred = [Pred(0, 0, line(3.3, 3), 0.9, cls="pedestrian", size=(0.6, 0.6))]  # 0.3 m off
+    paper = run(obj, pred, classes=("pedestrian",))
+    ref = run(obj, pred, classes=("pedestrian",), profile="reference")
+    # paper: current thresholds 0.125, 0.25, 0.5, 1 → TP at 0.5 and 1 only
+    assert paper.value("AP_det", cls="pedestrian") == pytest.approx(0.5, abs=1e-12)
+    # reference: 0.5, 1, 2, 4 → TP everywhere; final thresholds 0.25 … 2 → 0.3 m fails 0.25
+    assert ref.value("AP_det", cls="pedestrian") == pytest.approx(1.0, abs=1e-12)
+    assert ref.value("AP_f", cls="pedestrian") == pytest.approx(0.75, abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- forecasting
+
+
+def test_final_step_shift_of_1p5m_fails_only_the_tightest_pair():
+    objs = [Obj(0, "a", line(10, 0, vx=4.0)), Obj(0, "b", line(-10, 8))]
+    preds = []
+    for i, o in enumerate(objs):
+        xy = np.array(o.xy, float)
+        xy[6, 1] += 1.5
+        preds.append(Pred(0, i, xy, 0.9 - 0.1 * i, v=(4.0, 0.0) if i == 0 else (0, 0)))
+    res = run(objs, preds)
+    assert res.value("AP_det") == pytest.approx(1.0, abs=1e-12)
+    per_pair = [res.value("AP_f", threshold_m=t) for t in (0.5, 1.0, 2.0, 4.0)]
+    assert per_pair == pytest.approx([0.0, 1.0, 1.0, 1.0], abs=1e-12)
+    assert res.value("AP_f") == pytest.approx(0.75, abs=1e-12)
+    assert res.value("FDE") == pytest.approx(1.5, abs=1e-12)
+    assert res.value("ADE") == pytest.approx(1.5 / 7, abs=1e-12)
+    assert res.value("MR") == 0.0
+    row = res.metrics.filter(pc.and_(pc.equal(res.metrics["metric"], "AP_f"),
+                                     pc.equal(res.metrics["threshold_m"], 0.5))).to_pylist()[0]
+    assert row["final_threshold_m"] == 1.0
+
+
+def test_top_k_counts_only_when_the_right_hypothesis_is_in_the_top_k():
+    obj = [Obj(0, "a", line(10, 0, vx=5.0))]
+    right = np.array(obj[0].xy)
+    wrong = right.copy()
+    wrong[1:, 1] += np.arange(1, 7) * 2.0  # 12 m off at the end
+    preds = [Pred(0, 7, right if h == 2 else wrong, 0.9, hyp=h, fscore=1.0 - 0.1 * h)
+             for h in range(5)]
+    res = run(obj, preds, ks=(1, 5))
+    assert res.value("AP_det", k=1) == pytest.approx(1.0, abs=1e-12)
+    assert res.value("AP_f", k=1) == 0.0
+    assert res.value("AP_f", k=5) == pytest.approx(1.0, abs=1e-12)
+    assert res.value("FDE", k=1) == pytest.approx(12.0, abs=1e-12)
+    assert res.value("MR", k=1) == 1.0 and res.value("MR", k=5) == 0.0
+    m5 = res.matches.filter(pc.equal(res.matches["k"], 5)).to_pylist()
+    assert {r["hypothesis"] for r in m5} == {2}
+    # hypotheses are ranked by forecast score, not by their id: give #2 the best score
+    preds2 = [Pred(0, 7, right if h == 2 else wrong, 0.9, hyp=h, fscore=2.0 if h == 2 else 0.5)
+              for h in range(5)]
+    assert run(obj, preds2).value("AP_f", k=1) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_reference_topk_gated_choice():
+    obj = [Obj(0, "a", line(10, 0, vx=5.0), annotations_after=7)]
+    right = np.array(obj[0].xy)
+    wrong = right.copy()
+    wrong[6, 1] += 3.0
+    preds = [Pred(0, 0, right if h == 3 else wrong, 0.9, hyp=h, fscore=1.0 - 0.1 * h)
+             for h in range(5)]
+    res = run(obj, preds, ks=(1, 5), profile="reference")
+    assert res.value("AP_f", k=1) == pytest.approx(0.5, abs=1e-12)  # 3 m: passes 4 and 8
+    assert res.value("AP_f", k=5) == pytest.approx(1.0, abs=1e-12)
+    # a final error of 1.2 m is outside the 1 m gate: rank 0 stays
+    near = right.copy()
+    near[6, 1] += 1.2
+    preds = [Pred(0, 0, near if h == 3 else wrong, 0.9, hyp=h, fscore=1.0 - 0.1 * h)
+             for h in range(5)]
+    res = run(obj, preds, ks=(5,), profile="reference")
+    assert {r["hypothesis"] for r in res.matches.to_pylist()} == {0}
+
+
+def test_false_positive_takes_its_own_subclass():
+    objs = [Obj(0, "st", line(5, 5)), Obj(0, "li", line(-10, -10, vx=6.0))]
+    preds = [as_prediction(o, i, 0.9 - 0.1 * i) for i, o in enumerate(objs)]
+    preds.append(Pred(0, 10, line(20, -20), 0.95))  # static FP with the top score
+    preds.append(Pred(0, 11, line(-20, 20, vy=-3.0), 0.2))  # linear FP, lowest score
+    res = run(objs, preds)
+    m = {r["detection_id"]: r for r in res.matches.filter(
+        pc.equal(res.matches["threshold_m"], 2.0)).to_pylist()}
+    assert m[10]["pred_subclass"] == "static" and m[10]["gt_subclass"] is None
+    assert m[11]["pred_subclass"] == "linear"
+    assert m[0]["gt_subclass"] == "static" and m[1]["gt_subclass"] == "linear"
+    # static: FP (score .95) before the TP → PR (0,0) (1,½)
+    assert res.value("AP_det", subclass="static", threshold_m=2.0) == pytest.approx(
+        ap_formula([(0, 0), (1, 0.5)], 1), abs=1e-12)
+    # linear: TP then a lower FP → PR (1,1) (1,½)
+    assert res.value("AP_det", subclass="linear", threshold_m=2.0) == pytest.approx(
+        (89 * 0.9 + 0.4) / 90 / 0.9, abs=1e-12)
+    assert res.value("AP_det", subclass="nonlinear") == 0.0  # no GT
+    mean = res.value("AP_det", subclass="mean")
+    parts = [res.value("AP_det", subclass=s) for s in ("static", "linear", "nonlinear")]
+    assert mean == pytest.approx(sum(parts) / 3, abs=1e-12)
+
+
+def test_incomplete_future_ignored_in_paper_dropped_in_reference():
+    objs = [Obj(0, "a", line(10, 0), annotations_after=7), Obj(0, "short", line(-10, 0, steps=4))]
+    preds = [as_prediction(objs[0], 0, 0.9), Pred(0, 1, line(-10, 0), 0.8)]
+    paper = run(objs, preds)
+    assert paper.summary["ground_truth"]["car"] == {
+        "positives": {"all": 1, "static": 1, "linear": 0, "nonlinear": 0}, "ignored": 1}
+    assert paper.value("AP_det") == pytest.approx(1.0, abs=1e-12)
+    ign = [r for r in paper.matches.to_pylist() if r["detection_id"] == 1]
+    assert all(r["ignored"] and not r["tp_det"] and r["instance_token"] == "short" for r in ign)
+    ref = run(objs, preds, profile="reference")
+    assert ref.value("AP_det") < 1.0  # the detection of the short track is a false positive
+    # reference needs an annotation at t+7: a 7-step track with nothing after counts as short
+    objs7 = [Obj(0, "a", line(10, 0), annotations_after=6)]
+    assert run(objs7, preds[:1], profile="reference").summary["ground_truth"]["car"][
+        "positives"]["all"] == 0
+    # horizon 0: every box counts
+    det = run(objs, preds, horizon=0)
+    assert det.summary["ground_truth"]["car"]["positives"]["all"] == 2
+    assert det.value("AP_det") == pytest.approx(1.0, abs=1e-12)
+
+
+def test_range_points_and_box_cap():
+    objs = [Obj(0, "near", line(10, 0)), Obj(0, "far", line(60, 0)),
+            Obj(0, "empty", line(0, 20), points=0)]
+    preds = [as_prediction(o, i, 0.9 - 0.1 * i) for i, o in enumerate(objs)]
+    res = run(objs, preds)
+    assert res.summary["ground_truth"]["car"]["positives"]["all"] == 1
+    assert res.summary["predictions"]["car"]["out_of_range"] == 1
+    # the detection on the zero-point GT is an FP below the TP
+    assert res.value("AP_det") == pytest.approx((89 * 0.9 + 0.4) / 90 / 0.9, abs=1e-12)
+    many = [Pred(0, i, line(-30 + 0.01 * i, -30), 0.5 - i * 1e-4) for i in range(510)]
+    res = run(objs[:1], many + [as_prediction(objs[0], 1000, 0.001)])
+    assert res.summary["predictions"]["car"]["over_max_boxes_per_sample"] == 11
+    assert res.value("AP_det") == 0.0  # the TP was the 511th by score
+
+
+def test_several_methods_in_one_table():
+    objs = CARS[:2]
+    good = [as_prediction(o, i, 0.9, method="good") for i, o in enumerate(objs)]
+    bad = [Pred(0, i, line(-25, -25 + i * 5), 0.9, method="bad") for i in range(2)]
+    res = run(objs, good + bad)
+    assert res.value("AP_det", method="good") == pytest.approx(1.0, abs=1e-12)
+    assert res.value("AP_det", method="bad") == 0.0
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _valid():
+    objs = CARS[:2]
+    gt = world(objs, 2)
+    preds = [as_prediction(o, i, 0.9) for i, o in enumerate(objs)] + [
+        Pred(1, 0, line(0, 0), 0.5)]
+    return gt, predictions_table(preds)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda t: t.drop_columns(["yaw_rad"]), "missing column"),
+    (lambda t: t.set_column(t.schema.get_field_index("x_m"), "x_m",
+                            pa.array(["a"] * t.num_rows)), "has type"),
+    (lambda t: t.set_column(t.schema.get_field_index("y_m"), "y_m",
+                            pa.array([np.nan] + [0.0] * (t.num_rows - 1))), "NaN/inf"),
+    (lambda t: t.set_column(t.schema.get_field_index("detection_score"), "detection_score",
+                            pa.array([np.inf] * t.num_rows)), "NaN/inf"),
+    (lambda t: pa.concat_tables([t, t.slice(0, 1)]), "duplicate"),
+    (lambda t: t.slice(1), "without all steps"),
+    (lambda t: t.set_column(1, "sample_token", pa.array(["nope"] * t.num_rows)),
+     "unknown sample token"),
+    (lambda t: t.set_column(5, "class", pa.array(["truck"] * t.num_rows)), "unknown class"),
+])
+def test_bad_predictions_raise_clear_errors(mutate, message):
+    gt, table = _valid()
+    with pytest.raises(FdInputError, match=message):
+        evaluate(gt, mutate(table), make_config(), split="val")
+
+
+def test_partial_coverage_is_an_error_unless_allowed():
+    gt, table = _valid()
+    part = table.filter(pc.equal(table["sample_token"], "s0000"))
+    with pytest.raises(FdInputError, match="cover 1 of the 2 samples"):
+        evaluate(gt, part, make_config(), split="val")
+    res = evaluate(gt, part, make_config(), split="val", allow_subset=True)
+    assert "restricted to the 1 covered samples of the 2" in res.summary["subset"]
+    with pytest.raises(FdInputError, match="split"):
+        evaluate(gt, table, make_config(), split="train")
+
+
+def test_coverage_is_the_union_of_methods():
+    """A method silent on a sample another method covers predicted nothing there (no error),
+    and the ground truth of that sample still counts against it."""
+    gt, table = _valid()
+    other = table.filter(pc.equal(table["sample_token"], "s0001"))  # the FP only; GT is in s0000
+    other = other.set_column(0, "method", pa.array(["silent"] * other.num_rows))
+    both = pa.concat_tables([table, other])
+    res = evaluate(gt, both, make_config(), split="val")
+    assert res.summary["methods"]["silent"]["samples_with_predictions"] == 1
+    full = evaluate(gt, table, make_config(), split="val")
+    method = table["method"][0].as_py()
+    assert res.value("AP_det", method=method) == full.value("AP_det", method=method)
+    assert full.value("AP_det", method=method) > 0.99
+    assert res.value("AP_det", method="silent") == 0.0  # s0000's cars are its misses
+
+
+def test_detections_table_is_a_one_step_prediction():
+    objs = CARS[:2]
+    gt = world(objs)
+    det = pa.Table.from_pylist([
+        {"method": "d", "sample_token": "s0000", "detection_id": i, "class": "car",
+         "x_m": float(o.xy[0][0]), "y_m": float(o.xy[0][1]), "z_m": 0.0, "w_m": 2.0,
+         "l_m": 4.0, "h_m": 1.5, "yaw_rad": 0.0, "vx_mps": None, "vy_mps": None, "score": 0.8}
+        for i, o in enumerate(objs)], schema=DETECTIONS)
+    res = evaluate(gt, det, make_config(horizon_steps=0, classes=("car",)), split="val")
+    assert res.value("AP_det") == pytest.approx(1.0, abs=1e-12)
+    assert set(res.metrics["metric"].to_pylist()) == {"AP_det"}
+    with pytest.raises(FdInputError, match="without all steps"):
+        evaluate(gt, det, make_config(classes=("car",)), split="val")
+
+
+def test_bad_options():
+    with pytest.raises(FdInputError, match="profile"):
+        make_config("best")
+    with pytest.raises(FdInputError, match="class"):
+        make_config(classes=("bus",))
+    with pytest.raises(FdInputError, match="horizon"):
+        make_config(horizon_steps=7)
+    with pytest.raises(FdInputError, match="k"):
+        make_config(ks=(0,))
+
+
+# ----------------------------------------------------------------------------- workspace + CLI
+
+
+def _workspace(tmp_path, objs, preds, n_samples):
+    ws = tmp_path / "ws"
+    tr, bx = gt_tables(objs)
+    write_parquet_atomic(samples_table(n_samples), ws / "samples" / "x.parquet")
+    write_parquet_atomic(tr, ws / "gt_tracks" / "x.parquet")
+    write_parquet_atomic(bx, ws / "gt_boxes" / "x.parquet")
+    write_parquet_atomic(predictions_table(preds), ws / "predictions" / "m.parquet")
+    return ws
+
+
+def test_cli_writes_results_and_fails_cleanly(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    objs = _mixed_world()
+    preds = [as_prediction(o, i, 1.0 - 0.1 * i) for i, o in enumerate(objs)]
+    ws = _workspace(tmp_path, objs, preds, 2)
+    out = tmp_path / "eval"
+    r = CliRunner().invoke(app, ["evaluate", "--data", str(ws), "--predictions",
+                                 str(ws / "predictions"), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "mAP_f" in r.output
+    doc = json.loads((out / "evaluate.json").read_text())
+    from pipeline.io import read_table
+    back = read_table(out / "matches.parquet")
+    assert back.schema.equals(MATCHES) and back.num_rows > 0
+    assert doc["config"]["profile"] == "paper"
+    assert doc["config"]["classes"][1]["current_thresholds_m"] == [0.125, 0.25, 0.5, 1.0]
+    res = evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=(1,))
+    assert res.value("AP_f", subclass="mean") == pytest.approx(1.0, abs=1e-12)
+    # bad input: exit 2 via main(), nothing written
+    out2 = tmp_path / "eval2"
+    with pytest.raises(SystemExit) as e:
+        from pipeline.cli import main
+        main(["evaluate", "--data", str(ws), "--predictions", str(ws / "predictions"),
+              "--split", "test", "--out", str(out2)])
+    assert e.value.code == 2
+    assert not (out2 / "metrics.parquet").exists()
+
+
+# ----------------------------------------------------------------------------- properties
+
+
+def _random_case(seed: int, n_samples=3):
+    rng = np.random.default_rng(seed)
+    objs, preds = [], []
+    for s in range(n_samples):
+        for j in range(int(rng.integers(1, 5))):
+            v = rng.normal(0, 3, 2) * (rng.random() < 0.5)
+            o = Obj(s, f"i{s}-{j}", line(*rng.uniform(-30, 30, 2), *v))
+            objs.append(o)
+            if rng.random() < 0.8:
+                xy = np.asarray(o.xy) + rng.normal(0, 0.6, (7, 2)) * np.arange(7)[:, None] * 0.3
+                preds.append(Pred(s, j, xy, float(rng.random())))
+        for j in range(int(rng.integers(0, 3))):
+            preds.append(Pred(s, 100 + j, line(*rng.uniform(-30, 30, 2), *rng.normal(0, 2, 2)),
+                              float(rng.random())))
+    return objs, preds
+
+
+def _metric_dict(res):
+    return {(r["method"], r["class"], r["subclass"], r["metric"], r["k"], r["threshold_m"],
+             r["final_threshold_m"]): r["value"] for r in res.metrics.to_pylist()}
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), perm_seed=st.integers(0, 10_000))
+def test_row_permutation_does_not_change_metrics(seed, perm_seed):
+    objs, preds = _random_case(seed)
+    table = predictions_table(preds)
+    perm = np.random.default_rng(perm_seed).permutation(table.num_rows)
+    a = _metric_dict(run(objs, table, ks=(1, 5)))
+    b = _metric_dict(run(objs, table.take(pa.array(perm)), ks=(1, 5)))
+    assert a.keys() == b.keys()
+    for key in a:
+        if a[key] is None:
+            assert b[key] is None
+        else:
+            assert b[key] == pytest.approx(a[key], abs=1e-12), key
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), x=st.floats(-30, 30), y=st.floats(-30, 30))
+def test_adding_a_lowest_scored_false_positive_never_raises_ap(seed, x, y):
+    objs, preds = _random_case(seed)
+    # a false positive at every threshold: ≥ 4 m from every GT of its sample
+    assume(all(np.hypot(o.xy[0][0] - x, o.xy[0][1] - y) >= 4.0 for o in objs if o.sample == 0))
+    low = min([p.score for p in preds] + [1.0]) / 2
+    before = _metric_dict(run(objs, preds))
+    after = _metric_dict(run(objs, preds + [Pred(0, 999, line(x, y), low)]))
+    for key, v in before.items():
+        if key[3] in ("AP_det", "AP_f"):
+            assert after[key] <= v + 1e-12, key
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-3, 3), min_size=10, max_size=10),
+       st.lists(st.floats(0.2, 4), min_size=4, max_size=4))
+def test_boxes_overlap_equals_shapely_iou_positive(c, size):
+    a = np.array([[c[0], c[1], size[0], size[1], c[2]]])
+    b = np.array([[c[3], c[4], size[2], size[3], c[5]]])
+    iou = bev_iou(tuple(a.T), tuple(b.T))[0]
+    if 1e-9 < iou or iou == 0.0:  # skip boundary grazes where float rounding decides
+        ov = boxes_overlap(a, b)[0]
+        assert ov == (iou > 0) or math.isclose(iou, 0.0, abs_tol=1e-9)
