@@ -1,0 +1,288 @@
+"""fd synth: devkit loading, num_lidar_pts, chains, kinematics, determinism, motion mix."""
+
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+
+from pipeline.errors import FdInputError
+from pipeline.synth import (
+    LidarParams,
+    MotionMix,
+    SynthConfig,
+    simulate_scene,
+    splits_for,
+    synthesize,
+)
+from pipeline.synth.agents import CAR, EGO, PED, annotated_keyframes, keyframe_subclasses
+from pipeline.synth.config import KEYFRAME_EVERY, SWEEP_HZ
+from pipeline.synth.world import _rect_corners
+
+TINY = SynthConfig(scenes=2, duration_s=4.0, seed=3, lidar=LidarParams(azimuth_steps=500))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "a"
+    synthesize(TINY, out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def nusc(tiny):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes(version=TINY.version, dataroot=str(tiny), verbose=False)
+
+
+def test_devkit_loads_all_tables(nusc, tiny):
+    assert len(nusc.scene) == 2 and len(nusc.log) == 2 and len(nusc.map) == 2
+    assert len(nusc.sample) == 2 * 9  # keyframes at 0, 0.5, … 4 s
+    assert len(nusc.sample_data) == len(nusc.ego_pose) == 2 * 81
+    assert {c["name"] for c in nusc.category} == {"vehicle.car", "human.pedestrian.adult"}
+    assert {v["token"] for v in nusc.visibility} == {"1", "2", "3", "4"}
+    assert {"vehicle.parked", "vehicle.moving", "pedestrian.moving", "pedestrian.standing"} <= {
+        a["name"] for a in nusc.attribute}
+    for m in nusc.map:
+        assert (tiny / m["filename"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for sd in nusc.sample_data:
+        assert sd["channel"] == "LIDAR_TOP"
+        assert sd["filename"].startswith("samples/" if sd["is_key_frame"] else "sweeps/")
+        assert (tiny / sd["filename"]).is_file()
+        assert len(sd["token"]) == 32 and int(sd["token"], 16) >= 0
+    cs = nusc.calibrated_sensor[0]
+    assert cs["translation"] == pytest.approx([0.943713, 0.0, 1.84023])
+    assert splits_for(TINY) == {"train": ["synth-0000"], "val": ["synth-0001"]}
+    assert splits_for(SynthConfig()) == {"train": [f"synth-{i:04d}" for i in range(16)],
+                                         "val": [f"synth-{i:04d}" for i in range(16, 20)]}
+
+
+def test_sweeps_20hz_every_10th_keyframe(nusc):
+    for scene in nusc.scene:
+        sample = nusc.get("sample", scene["first_sample_token"])
+        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        chain = [sd]
+        while chain[-1]["next"]:
+            chain.append(nusc.get("sample_data", chain[-1]["next"]))
+        assert len(chain) == 81
+        assert np.all(np.diff([c["timestamp"] for c in chain]) == 1_000_000 // SWEEP_HZ)
+        assert [c["is_key_frame"] for c in chain] == [i % KEYFRAME_EVERY == 0 for i in range(81)]
+        for i, c in enumerate(chain):  # a sweep belongs to the next keyframe's sample
+            key = chain[-(-i // KEYFRAME_EVERY) * KEYFRAME_EVERY]
+            assert c["sample_token"] == key["sample_token"]
+
+
+def test_point_files(nusc, tiny):
+    from nuscenes.utils.data_classes import LidarPointCloud
+
+    counts = []
+    for sd in nusc.sample_data[::7]:
+        raw = np.fromfile(tiny / sd["filename"], dtype=np.float32).reshape(-1, 5)
+        counts.append(len(raw))
+        assert set(np.unique(raw[:, 4])) <= set(range(32))
+        assert raw[:, 3].min() >= 0 and raw[:, 3].max() <= 255
+        r = np.linalg.norm(raw[:, :3], axis=1)
+        assert r.min() >= 0.9 and r.max() <= 80.5
+        assert np.median(raw[:, 2]) == pytest.approx(-1.84, abs=0.3)  # ground, sensor frame
+        pc = LidarPointCloud.from_file(str(tiny / sd["filename"]))
+        assert pc.points.shape == (4, len(raw))
+    # 32 beams × 500 steps: half of nuScenes-like 20–35k points
+    assert 9_000 < np.mean(counts) < 17_500
+
+
+def test_num_lidar_pts_equals_points_in_box(nusc):
+    from nuscenes.utils.data_classes import LidarPointCloud
+    from nuscenes.utils.geometry_utils import points_in_box
+    from pyquaternion import Quaternion
+
+    n_checked = n_nonzero = 0
+    for sample in nusc.sample:
+        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pc = LidarPointCloud.from_file(nusc.get_sample_data_path(sd["token"]))
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        pc.rotate(Quaternion(cs["rotation"]).rotation_matrix)
+        pc.translate(np.array(cs["translation"]))
+        pc.rotate(Quaternion(pose["rotation"]).rotation_matrix)
+        pc.translate(np.array(pose["translation"]))
+        for tok in sample["anns"]:
+            ann = nusc.get("sample_annotation", tok)
+            n = int(points_in_box(nusc.get_box(tok), pc.points[:3]).sum())
+            assert ann["num_lidar_pts"] == n, tok
+            assert ann["num_radar_pts"] == 0
+            n_checked += 1
+            n_nonzero += n > 0
+    assert n_checked > 200 and n_nonzero > 0.6 * n_checked
+
+
+def test_chains_and_instances(nusc):
+    for scene in nusc.scene:
+        tok, n = scene["first_sample_token"], 0
+        prev = ""
+        while tok:
+            s = nusc.get("sample", tok)
+            assert s["prev"] == prev and s["scene_token"] == scene["token"]
+            prev, tok, n = tok, s["next"], n + 1
+        assert n == scene["nbr_samples"] and prev == scene["last_sample_token"]
+    for inst in nusc.instance:
+        tok, seen, prev, times = inst["first_annotation_token"], 0, "", []
+        while tok:
+            ann = nusc.get("sample_annotation", tok)
+            assert ann["prev"] == prev and ann["instance_token"] == inst["token"]
+            times.append(nusc.get("sample", ann["sample_token"])["timestamp"])
+            prev, tok, seen = tok, ann["next"], seen + 1
+        assert seen == inst["nbr_annotations"] and prev == inst["last_annotation_token"]
+        assert np.all(np.diff(times) == 500_000)  # consecutive keyframes, no gaps
+    assert sum(i["nbr_annotations"] for i in nusc.instance) == len(nusc.sample_annotation)
+    chained = [a["token"] for a in nusc.sample_annotation if a["prev"] or a["next"]][:50]
+    assert np.isfinite(np.asarray([nusc.box_velocity(t) for t in chained])[:, :2]).all()
+
+
+def test_annotation_kinematics_at_2hz(nusc):
+    """Second differences of annotated centres (2 Hz) stay physical."""
+    for inst in nusc.instance:
+        tok, xy = inst["first_annotation_token"], []
+        while tok:
+            ann = nusc.get("sample_annotation", tok)
+            xy.append(ann["translation"][:2])
+            tok = ann["next"]
+        xy = np.asarray(xy)
+        if len(xy) >= 3:
+            acc = np.linalg.norm(np.diff(xy, 2, axis=0), axis=1) / 0.25
+            assert acc.max() < 4.5
+
+
+@pytest.mark.parametrize("mix", list(MotionMix))
+def test_kinematic_bounds_and_no_collisions(mix):
+    cfg = SynthConfig(scenes=2, duration_s=20.0, motion_mix=mix, seed=1)
+    for i in range(cfg.scenes):
+        _, a = simulate_scene(cfg, i)
+        dt = 1.0 / SWEEP_HZ
+        moving = ~a.parked
+        along = np.diff(a.speed[moving], axis=1) / dt
+        assert np.abs(along).max() <= 3.5 + 1e-6
+        yaw_rate = np.abs(np.diff(np.unwrap(a.yaw[moving], axis=1), axis=1)) / dt
+        cars = a.kind[moving] != PED
+        assert yaw_rate[cars].max() < 1.0
+        lateral = yaw_rate * a.speed[moving][:, 1:]
+        assert lateral[cars].max() < 3.5
+        assert a.speed[a.kind == PED].max() <= 1.6 + 1e-9
+        assert a.speed.min() >= 0.0
+        # footprints never overlap (checked at every keyframe)
+        for t in range(0, a.x.shape[1], KEYFRAME_EVERY):
+            polys = shapely.polygons(_rect_corners(a.x[:, t], a.y[:, t], a.size[:, 1], a.size[:, 0],
+                                                   a.yaw[:, t]))
+            tree = shapely.STRtree(polys)
+            pairs = tree.query(polys, predicate="intersects")
+            assert np.all(pairs[0] == pairs[1]), (i, t)
+
+
+def _mix(mix: MotionMix, scenes: int):
+    cfg = SynthConfig(scenes=scenes, motion_mix=mix, seed=11)
+    counts, choices = collections.Counter(), collections.Counter()
+    for i in range(scenes):
+        _, a = simulate_scene(cfg, i)
+        counts.update(keyframe_subclasses(a, annotated_keyframes(a, cfg), CAR))
+        choices.update(a.choice[(a.kind == CAR) & ~a.parked & (a.choice >= 0) & (a.choice < 3)])
+    n = sum(counts.values())
+    return {k: v / n for k, v in counts.items()}, n, choices
+
+
+def test_motion_mix_default_resembles_nuscenes():
+    frac, n, _ = _mix(MotionMix.DEFAULT, 6)
+    assert n > 1500
+    assert 0.45 <= frac["static"] <= 0.72
+    assert 0.18 <= frac["linear"] <= 0.42
+    assert 0.04 <= frac["nonlinear"] <= 0.22
+
+
+def test_motion_mix_multimodal():
+    frac, n, choices = _mix(MotionMix.MULTIMODAL, 6)
+    assert n > 800
+    assert frac["nonlinear"] >= 0.3 and frac["static"] <= 0.35
+    total = sum(choices.values())  # straight / left / right at the first junction ahead
+    assert all(choices[c] >= 0.2 * total for c in (0, 1, 2)), choices
+
+
+def test_same_seed_same_bytes_any_workers(tiny, tmp_path):
+    other = tmp_path / "b"
+    synthesize(TINY, other, workers=2, progress=False)
+    files_a = sorted(p.relative_to(tiny) for p in tiny.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file())
+    assert files_a == files_b and len(files_a) > 170
+    for rel in files_a:
+        assert (tiny / rel).read_bytes() == (other / rel).read_bytes(), rel
+
+
+def test_other_seed_differs_and_overwrite(tmp_path):
+    small = SynthConfig(scenes=1, duration_s=3.5, seed=0, lidar=LidarParams(beams=4, azimuth_steps=64))
+    synthesize(small, tmp_path, progress=False)
+    first = (tmp_path / "v1.0-synth" / "sample_annotation.json").read_bytes()
+    files = {p.name for p in (tmp_path / "sweeps" / "LIDAR_TOP").iterdir()}
+    with pytest.raises(FdInputError, match="already exists"):
+        synthesize(small, tmp_path, progress=False)
+    synthesize(SynthConfig(scenes=1, duration_s=3.5, seed=5, lidar=small.lidar), tmp_path,
+               overwrite=True, progress=False)
+    assert (tmp_path / "v1.0-synth" / "sample_annotation.json").read_bytes() != first
+    assert not (tmp_path / ".tmp-v1.0-synth").exists()
+    # the old dataset's files are gone, only the new one's remain
+    new_files = {p.name for p in (tmp_path / "sweeps" / "LIDAR_TOP").iterdir()}
+    assert len(new_files) == len(files) and new_files != files
+
+
+@pytest.mark.parametrize("kwargs", [{"scenes": 0}, {"duration_s": 1.0},
+                                    {"lidar": LidarParams(beams=0)}, {"version": "../x"}])
+def test_bad_input(tmp_path, kwargs):
+    with pytest.raises(FdInputError):
+        synthesize(SynthConfig(**kwargs), tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
+
+
+def test_prepare_reads_synth(tiny, tmp_path):
+    """fd prepare's subclasses equal the ones computed from the simulation itself."""
+    prepare = pytest.importorskip("pipeline.prepare")
+    import pyarrow.compute as pc
+
+    from pipeline.io import read_table
+
+    prepare.prepare(dataroot=tiny, version=TINY.version, out=tmp_path / "ws")
+    tracks = read_table(tmp_path / "ws" / "gt_tracks")
+    cars = tracks.filter(pc.equal(tracks["class"], "car"))
+    got = collections.Counter(v for v in cars["subclass"].to_pylist() if v is not None)
+    want = collections.Counter()
+    for i in range(TINY.scenes):
+        _, a = simulate_scene(TINY, i)
+        want.update(keyframe_subclasses(a, annotated_keyframes(a, TINY), CAR))
+    assert got == want and sum(got.values()) > 0
+
+
+def test_cli_preview_and_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    runner = CliRunner()
+    png = tmp_path / "p.png"
+    res = runner.invoke(app, ["synth", "--preview", str(png), "--duration-s", "4"])
+    assert res.exit_code == 0, res.output
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    res = runner.invoke(app, ["synth", "--out", str(tmp_path / "d"), "--scenes", "0"])
+    assert isinstance(res.exception, FdInputError)
+    res = runner.invoke(app, ["synth"])
+    assert isinstance(res.exception, FdInputError)
+
+
+def test_ego_not_annotated_and_attributes(nusc):
+    names = {a["token"]: a["name"] for a in nusc.attribute}
+    cats = {c["token"]: c["name"] for c in nusc.category}
+    for ann in nusc.sample_annotation:
+        cat = cats[nusc.get("instance", ann["instance_token"])["category_token"]]
+        attr = names[ann["attribute_tokens"][0]]
+        assert attr.split(".")[0] == ("vehicle" if cat == "vehicle.car" else "pedestrian")
+        assert ann["visibility_token"] in {"1", "2", "3", "4"}
+    _, a = simulate_scene(TINY, 0)
+    assert not annotated_keyframes(a, TINY)[EGO].any()
