@@ -51,9 +51,9 @@ class SimDetConfig:
 
     method: str = "simdet"
     seed: int = 0
-    p_max: float = 0.95
+    p_max: float = 0.97
     max_range_m: float = 60.0
-    range_half_m: float = 45.0
+    range_half_m: float = 55.0
     range_width_m: float = 6.0
     points_scale: float = 3.0
     pos_sigma_m: float = 0.10

@@ -100,17 +100,18 @@ def test_recall_falls_with_range(world, dets):
               for a, b in itertools.pairwise(edges)]
     assert recall[0] > 0.85 and recall[1] > 0.75
     assert all(np.diff(recall) < 0.02)  # non-increasing up to sampling noise
-    assert recall[3] < 0.35 and recall[4] == 0.0  # beyond max_range_m nothing is detected
+    assert 0.3 < recall[3] < 0.7  # 50–60 m straddles range_half_m = 55 m
+    assert recall[4] == 0.0  # beyond max_range_m nothing is detected
     # objects without LiDAR points are never detected
     assert not np.isin(np.flatnonzero(~has_pts), idx).any()
 
 
 def test_detection_probability_points_and_range():
     c = SimDetConfig()
-    p = detection_probability(np.array([0, 0, 0, 45, 70]), np.array([1, 10, 1000, 1000, 1000]), c)
+    p = detection_probability(np.array([0, 0, 0, 55, 70]), np.array([1, 10, 1000, 1000, 1000]), c)
     assert p[0] < p[1] < p[2]
-    assert p[2] == pytest.approx(0.95 / (1 + np.exp(-45 / 6)), rel=1e-9)
-    assert p[3] == pytest.approx(0.95 * 0.5, rel=1e-9)
+    assert p[2] == pytest.approx(0.97 / (1 + np.exp(-55 / 6)), rel=1e-9)
+    assert p[3] == pytest.approx(0.97 * 0.5, rel=1e-9)
     assert p[4] == 0.0
     assert detection_probability(np.array([10.0]), np.array([0]), c)[0] == 0.0
 

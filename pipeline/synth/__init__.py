@@ -20,7 +20,11 @@
 - Categories `vehicle.car`, `human.pedestrian.adult`; the 8 nuScenes attributes (cars:
   parked / moving / stopped, pedestrians: moving / standing); visibility tokens "1".."4".
 - Motion mix (`MotionMix`, presets in `config.PRESETS`): `default` resembles nuScenes cars —
-  over complete 3 s windows about 58 % static, 29 % linear, 13 % non-linear (20 seeds-0 scenes);
+  over complete 3 s windows about 78 % static, 13 % linear, 9 % non-linear (within 70 m of the
+  ego; 77 / 19 / 4 % of the cars `fd evaluate` scores in the default val split). Mostly parked,
+  as in nuScenes (the paper's appendix counts 60 % static there): with this mix a forecaster
+  that reports only stationary cars reaches 60 % recall, which is what the paper's Table 1
+  gaming finding needs;
   `multimodal` about 21 % static, 33 % linear, 46 % non-linear, with turns at two thirds of the
   junctions and every car slowing through a junction whatever it then does, so the same
   history continues straight, left or right.

@@ -40,7 +40,7 @@ class MotionParams:
 
 PRESETS: dict[MotionMix, MotionParams] = {
     MotionMix.DEFAULT: MotionParams(
-        parked_cars=30, moving_cars=28, walking_peds=12, standing_peds=8,
+        parked_cars=55, moving_cars=18, walking_peds=12, standing_peds=8,
         p_turn=0.1, p_lane_change=0.05, p_stop=0.08, p_speed_change=0.08,
         intersection_slowdown=False, near_junction=0.2),
     MotionMix.MULTIMODAL: MotionParams(

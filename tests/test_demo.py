@@ -1,0 +1,68 @@
+"""`fd demo` on the default simulated world: the paper's Table 1 finding, end to end.
+
+The constant-position forecaster that reports only stationary detections ("cp-static") games
+ADE/FDE at recall — lower ADE@60 and FDE@60 than constant velocity — yet its AP_f on moving
+cars is 0 and its mAP_f is below constant velocity's. Runs the whole demo once (≈ 2 min).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.demo import DemoConfig, run_demo
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    return run_demo(DemoConfig(out=out))
+
+
+def _metric(con, method, metric, subclass="all", k=1, cls="car"):
+    rows = con.execute(
+        "SELECT value FROM metrics WHERE method = ? AND metric = ? AND subclass = ? AND k = ? "
+        "AND \"class\" = ? AND threshold_m IS NULL", [method, metric, subclass, k, cls]).fetchall()
+    assert len(rows) == 1, (method, metric, subclass, rows)
+    return rows[0][0]
+
+
+def test_table1_finding(demo):
+    from reports.query import connect_workspace
+
+    con = connect_workspace(demo.out)
+    cps, cv = "simdet+cp-static", "simdet+cv"
+    for m in ("ADE@60", "FDE@60"):
+        a, b = _metric(con, cps, m), _metric(con, cv, m)
+        assert a is not None and b is not None
+        assert a < b, (m, a, b)
+    assert _metric(con, cps, "AP_f", "linear") == 0.0
+    assert _metric(con, cps, "AP_f", "nonlinear") == 0.0
+    assert _metric(con, cps, "AP_f", "mean") < _metric(con, cv, "AP_f", "mean")
+    # the world has enough moving cars for the finding to mean something
+    n = con.execute("""SELECT count(*) FILTER (subclass IN ('linear','nonlinear')), count(*)
+        FROM gt_tracks JOIN samples USING (sample_token)
+        WHERE split = 'val' AND "class" = 'car' AND complete""").fetchone()
+    assert n[0] >= 100 and n[0] < n[1]
+
+
+def test_outputs_and_rerun_reuses_stages(demo):
+    for name in ("breakdown.md", "breakdown_car.md", "results_car.md", "pr_car_k1.png", "bev.png"):
+        assert (demo.out / "reports" / name).stat().st_size > 0, name
+    assert "simdet+cp-static" in (demo.out / "reports" / "breakdown_car.md").read_text()
+    record = json.loads((demo.out / "demo.json").read_text())
+    assert record["config"]["scenes"] == 20
+    again = run_demo(DemoConfig(out=demo.out))
+    assert set(again.skipped) == {"synth", "prepare", "detect (simulated)", "baselines",
+                                  "evaluate", "report"}
+
+
+def test_cli_bad_output_folder(tmp_path):
+    (tmp_path / "file").write_text("x")
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out",
+                           str(tmp_path / "file" / "ws")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("fd: error: output folder is not writable")
