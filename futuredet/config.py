@@ -1,0 +1,299 @@
+"""Typed, frozen configuration of the learned models (detector, FutureDet, FaF*).
+
+One `Config` per method (`make_config(method, preset)`); command-line overrides
+`section.field=value` (or a bare `field=value` when the name is unique) are parsed into the
+dataclass field's own type by `apply_overrides`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import types
+import typing
+from dataclasses import dataclass, field, fields, replace
+
+from pipeline.errors import FdInputError
+from pipeline.schemas import NUM_STEPS, ObjectClass
+
+
+class Method(str, enum.Enum):
+    DETECTOR = "detector"  # current-frame CenterPoint detector
+    FUTUREDET = "futuredet"  # detection at t … t+6 with backcast velocities
+    FAF = "faf"  # FaF*: per-step velocities regressed at the current detection
+
+
+class Preset(str, enum.Enum):
+    CPU = "cpu"  # 0.4 m pillars over ±51.2 m (256×256), small backbone
+    NUSCENES = "nuscenes"  # paper scale: 0.2 m pillars (512×512), CenterPoint-PP backbone
+
+
+class Precision(str, enum.Enum):
+    AUTO = "auto"  # bf16 autocast where the CPU has bf16 units (or on CUDA), else fp32
+    FP32 = "fp32"
+    BF16 = "bf16"
+
+
+class RankMode(str, enum.Enum):
+    """How a FutureDet trajectory is scored from its per-step detection scores."""
+
+    LAST = "last"
+    FIRST = "first"
+    MEAN = "mean"
+    PRODUCT = "product"
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The BEV grid in the keyframe LiDAR frame (metres)."""
+
+    x_min_m: float = -51.2
+    x_max_m: float = 51.2
+    y_min_m: float = -51.2
+    y_max_m: float = 51.2
+    z_min_m: float = -5.0
+    z_max_m: float = 3.0
+    pillar_m: float = 0.4
+
+    @property
+    def nx(self) -> int:
+        return round((self.x_max_m - self.x_min_m) / self.pillar_m)
+
+    @property
+    def ny(self) -> int:
+        return round((self.y_max_m - self.y_min_m) / self.pillar_m)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """PointPillars encoder, BEV backbone/neck and CenterPoint heads."""
+
+    pfn_channels: tuple[int, ...] = (32,)
+    layer_nums: tuple[int, ...] = (1, 2, 2)  # extra 3×3 convs per backbone block
+    layer_strides: tuple[int, ...] = (2, 2, 2)  # stride of each block w.r.t. the previous one
+    layer_channels: tuple[int, ...] = (32, 64, 128)
+    up_channels: tuple[int, ...] = (64, 64, 64)  # each block resampled to out_stride
+    out_stride: int = 2  # head resolution w.r.t. the pillar grid
+    head_channels: int = 64  # shared head conv
+    head_conv_channels: int = 32  # per (step, class) head conv
+    recurrent: bool = True  # FutureDet: step i's head sees a transform of step i−1's features
+    recurrent_channels: int = 32
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    classes: tuple[ObjectClass, ...] = (ObjectClass.CAR, ObjectClass.PEDESTRIAN)
+    nsweeps: int = 10  # keyframe included
+    allow_missing_sweeps: bool = False  # proceed with the sweeps whose files exist
+    train_split: str = "train"
+    val_split: str = "val"
+    min_lidar_pts: int = 1  # training targets need at least this many points at step 0
+    remove_close_m: float = 1.0  # drop returns off the ego vehicle itself
+    augment: bool = True
+    flip: bool = True
+    rot_range_rad: float = math.pi / 8
+    scale_min: float = 0.95
+    scale_max: float = 1.05
+    step_dt_s: float = 0.5  # time between keyframes (2 Hz)
+    copy_paste: bool = True  # trajectory copy-paste (only when augment is on)
+    paste_static: int = 2  # per-frame caps by motion subclass (the reference's values)
+    paste_linear: int = 4
+    paste_nonlinear: int = 6
+    paste_min_pts: int = 5  # database entries need this many LiDAR points at step 0
+    paste_rotate: bool = True  # rotate pasted trajectories about the sensor (whole future)
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    min_radius: int = 2  # heatmap Gaussian radius floor (output cells)
+    min_overlap: float = 0.1
+    max_objects: int = 128  # per frame, step and class
+    speed_radius: bool = True  # FutureDet: radius × min(max(1, |v|·(i+1)/2), 4)
+    hm_weight: float = 1.0
+    loc_weight: float = 0.25
+    vel_code_weight: float = 0.2
+    traj_code_weight: float = 0.2
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 3  # CPU preset: ≈ 30 min on 2 cores on the default `fd synth` world
+    batch_size: int = 2
+    lr_max: float = 1e-3
+    weight_decay: float = 0.01
+    pct_start: float = 0.4
+    div_factor: float = 10.0
+    grad_clip: float = 35.0
+    seed: int = 0
+    precision: Precision = Precision.AUTO
+    num_workers: int = 1
+    log_every: int = 5
+    validate: bool = True  # evaluate AP_det on the val split after every epoch
+    val_max_samples: int = 0  # 0 = the whole val split
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    score_threshold: float = 0.1
+    max_per_class: int = 100  # per frame, step and class
+    nms_kernel: int = 3  # local-maximum window (output cells)
+    rank: RankMode = RankMode.LAST
+    max_hypotheses: int = 0  # FutureDet hypotheses kept per current detection (0 = all)
+    gate_car_m: float = 2.0  # backcast association gates
+    gate_pedestrian_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class Config:
+    method: Method = Method.DETECTOR
+    preset: Preset = Preset.CPU
+    grid: GridConfig = field(default_factory=GridConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
+
+    @property
+    def num_steps(self) -> int:
+        """Steps with their own detection heads (t only, or t … t+6 for FutureDet)."""
+        return NUM_STEPS if self.method is Method.FUTUREDET else 1
+
+    @property
+    def out_cell_m(self) -> float:
+        return self.grid.pillar_m * self.model.out_stride
+
+    @property
+    def out_shape(self) -> tuple[int, int]:
+        """(H, W) of the head outputs (rows = y, columns = x)."""
+        return self.grid.ny // self.model.out_stride, self.grid.nx // self.model.out_stride
+
+    def validate(self) -> Config:
+        g, m = self.grid, self.model
+        if g.nx <= 0 or g.ny <= 0:
+            raise FdInputError("grid: empty range")
+        total = m.out_stride
+        strides = 1
+        for s in m.layer_strides:
+            strides *= s
+        if g.nx % strides or g.ny % strides or g.nx % total or g.ny % total:
+            raise FdInputError(f"grid {g.nx}×{g.ny} is not divisible by the backbone strides")
+        if not (len(m.layer_nums) == len(m.layer_strides) == len(m.layer_channels)
+                == len(m.up_channels)):
+            raise FdInputError("model: layer_nums, layer_strides, layer_channels and up_channels "
+                               "must have the same length")
+        if self.data.nsweeps < 1:
+            raise FdInputError("data.nsweeps must be ≥ 1")
+        if not self.data.classes:
+            raise FdInputError("data.classes is empty")
+        return self
+
+
+def make_config(method: Method = Method.DETECTOR, preset: Preset = Preset.CPU) -> Config:
+    """The default configuration of `method` at `preset` scale."""
+    method, preset = Method(method), Preset(preset)
+    cfg = Config(method=method, preset=preset)
+    if preset is Preset.NUSCENES:
+        cfg = replace(
+            cfg,
+            grid=replace(cfg.grid, pillar_m=0.2),
+            model=replace(cfg.model, pfn_channels=(64, 64), layer_nums=(3, 5, 5),
+                          layer_channels=(64, 128, 256), up_channels=(128, 128, 128),
+                          out_stride=4, head_channels=64, head_conv_channels=64,
+                          recurrent_channels=64),
+            data=replace(cfg.data, nsweeps=10),
+            train=replace(cfg.train, epochs=20, batch_size=4, num_workers=4),  # reference
+        )
+    return cfg.validate()
+
+
+# --- overrides ------------------------------------------------------------------------------
+
+_SECTIONS = ("grid", "model", "data", "target", "train", "decode")
+
+
+def _parse_value(text: str, tp: typing.Any, key: str) -> typing.Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        parts = [p.strip() for p in text.strip("()[] ").split(",") if p.strip()]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_parse_value(p, args[0], key) for p in parts)
+        if len(parts) != len(args):
+            raise FdInputError(f"--set {key}: expected {len(args)} comma-separated values")
+        return tuple(_parse_value(p, a, key) for p, a in zip(parts, args))
+    if origin in (typing.Union, types.UnionType):
+        raise FdInputError(f"--set {key}: unsupported field type")
+    try:
+        if tp is bool:
+            low = text.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(text)
+        if isinstance(tp, type) and issubclass(tp, enum.Enum):
+            return tp(text)
+        if tp in (int, float, str):
+            return tp(text)
+    except ValueError:
+        choices = ""
+        if isinstance(tp, type) and issubclass(tp, enum.Enum):
+            choices = " (choices: " + ", ".join(e.value for e in tp) + ")"
+        raise FdInputError(f"--set {key}: cannot parse {text!r} as "
+                           f"{getattr(tp, '__name__', tp)}{choices}") from None
+    raise FdInputError(f"--set {key}: unsupported field type {tp}")
+
+
+def _section_hints(section: str) -> dict[str, typing.Any]:
+    cls = typing.get_type_hints(Config)[section]
+    return typing.get_type_hints(cls)
+
+
+def apply_overrides(cfg: Config, overrides: typing.Iterable[str]) -> Config:
+    """Apply `key=value` overrides; key is `section.field` or a field name unique across
+    sections (`lr_max=3e-4`). Raises FdInputError on unknown keys or unparsable values."""
+    for item in overrides:
+        if "=" not in item:
+            raise FdInputError(f"--set expects key=value, got {item!r}")
+        key, value = (s.strip() for s in item.split("=", 1))
+        if "." in key:
+            section, name = key.split(".", 1)
+            if section not in _SECTIONS or name not in _section_hints(section):
+                raise FdInputError(f"--set: unknown config key {key!r}")
+        else:
+            owners = [s for s in _SECTIONS if key in _section_hints(s)]
+            if len(owners) != 1:
+                known = ", ".join(f"{s}.{f.name}" for s in _SECTIONS
+                                  for f in fields(getattr(cfg, s)))
+                raise FdInputError(f"--set: unknown or ambiguous config key {key!r}; known: {known}"
+                                   if not owners else f"--set: key {key!r} is ambiguous "
+                                   f"({', '.join(owners)}); use section.{key}")
+            section, name = owners[0], key
+        parsed = _parse_value(value, _section_hints(section)[name], key)
+        cfg = replace(cfg, **{section: replace(getattr(cfg, section), **{name: parsed})})
+    return cfg.validate()
+
+
+def _from_json_value(value: typing.Any, tp: typing.Any) -> typing.Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_from_json_value(v, args[0]) for v in value)
+        return tuple(_from_json_value(v, a) for v, a in zip(value, args))
+    if dataclasses.is_dataclass(tp):
+        hints = typing.get_type_hints(tp)
+        known = {f.name for f in fields(tp)}
+        return tp(**{k: _from_json_value(v, hints[k]) for k, v in value.items() if k in known})
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return tp(value)
+    if tp is float:
+        return float(value)
+    return value
+
+
+def config_from_json(obj: dict) -> Config:
+    """Inverse of `pipeline.io.to_jsonable(config)` (unknown keys are ignored)."""
+    return _from_json_value(obj, Config).validate()

@@ -1,0 +1,258 @@
+"""Batched inference: a trained run + a workspace → a `detections` table (detector runs) or a
+`predictions` table (FutureDet: backcast association; FaF*: integrated velocities), global
+frame."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+from tqdm import tqdm
+
+from futuredet.association import associate, integrate_faf
+from futuredet.config import Config, Method, Precision, config_from_json
+from futuredet.data import Frame, FrameDataset, collate, load_frames, transform_boxes
+from futuredet.model import Detector, build_model
+from futuredet.targets import TRAJ, decode_step
+from pipeline.errors import FdInputError
+from pipeline.io import check_writable_dir, write_parquet_atomic
+from pipeline.schemas import DETECTIONS, HORIZON_STEPS, PREDICTIONS, conform
+from pipeline.workspace import Workspace
+
+CONFIG_FILE = "config.json"
+CHECKPOINT = "checkpoints/last.pt"
+
+
+def autocast_dtype(cfg: Config, device: torch.device) -> torch.dtype | None:
+    """bf16 for autocast where it pays off (CUDA, or a CPU with bf16/AMX units), else None."""
+    p = cfg.train.precision
+    if p is Precision.FP32:
+        return None
+    if p is Precision.BF16:
+        return torch.bfloat16
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if cpu_has_bf16() else None
+
+
+def cpu_has_bf16() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def prepare_model(model: Detector, device: torch.device) -> Detector:
+    model = model.to(device)
+    return model.to(memory_format=torch.channels_last)
+
+
+def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Detector]:
+    """Config and model weights of a run folder (weights_only checkpoint loading)."""
+    run = Path(run)
+    cfg_path, ckpt = run / CONFIG_FILE, run / CHECKPOINT
+    if not cfg_path.exists() or not ckpt.exists():
+        raise FdInputError(f"{run} is not a training run folder (needs {CONFIG_FILE} and "
+                           f"{CHECKPOINT}); run `fd train --out {run}` first")
+    cfg = config_from_json(json.loads(cfg_path.read_text()))
+    device = device or default_device()
+    state = torch.load(ckpt, map_location=device, weights_only=True)
+    model = build_model(cfg)
+    model.load_state_dict(state["model"])
+    return cfg, prepare_model(model, device).eval()
+
+
+@torch.no_grad()
+def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: int = 2,
+            device: torch.device | None = None, num_workers: int = 0,
+            progress: bool = False) -> tuple[list[list[dict]], dict]:
+    """Decoded peaks for every frame and step: out[frame][step] = dict(boxes (N, 9) in the
+    keyframe LiDAR frame, scores, labels, code) as numpy. Also returns timings (s)."""
+    device = device or next(model.parameters()).device
+    model.eval()
+    ds = FrameDataset(frames, cfg, train=False)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False,
+                                         num_workers=num_workers, collate_fn=collate)
+    dtype = autocast_dtype(cfg, device)
+    out: list[list[dict]] = [None] * len(frames)  # type: ignore[list-item]
+    t_data = t_model = t_decode = 0.0
+    t0 = time.perf_counter()
+    it = iter(loader)
+    bar = tqdm(total=len(frames), desc="infer", unit="frame", disable=not progress)
+    while True:
+        ta = time.perf_counter()
+        try:
+            batch = next(it)
+        except StopIteration:
+            break
+        tb = time.perf_counter()
+        pts = batch["points"].to(device)
+        with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+            hm, code = model(pts, batch["batch_size"])
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        tc = time.perf_counter()
+        per_step = [decode_step(hm[:, s], code[:, s], cfg) for s in range(hm.shape[1])]
+        for bi, idx in enumerate(batch["index"].tolist()):
+            out[idx] = [{k: v.cpu().numpy() for k, v in per_step[s][bi].items()}
+                        for s in range(len(per_step))]
+        td = time.perf_counter()
+        t_data += tb - ta
+        t_model += tc - tb
+        t_decode += td - tc
+        bar.update(batch["batch_size"])
+    bar.close()
+    total = time.perf_counter() - t0
+    return out, {"data_s": t_data, "model_s": t_model, "decode_s": t_decode, "total_s": total}
+
+
+def detections_table(frames: list[Frame], results: list[list[dict]], cfg: Config,
+                     method: str) -> pa.Table:
+    """Step-0 peaks of every frame → `detections` rows in global coordinates."""
+    names = np.array([c.value for c in cfg.data.classes], dtype=object)
+    boxes, scores, labels, tokens = [], [], [], []
+    for frame, res in zip(frames, results):
+        r = res[0]
+        if len(r["scores"]) == 0:
+            continue
+        boxes.append(transform_boxes(r["boxes"].astype(np.float64), frame.lidar_to_global))
+        scores.append(r["scores"].astype(np.float64))
+        labels.append(r["labels"])
+        tokens.append(np.full(len(r["scores"]), frame.sample_token, dtype=object))
+    if not boxes:
+        return DETECTIONS.empty_table()
+    b = np.concatenate(boxes)
+    n = len(b)
+    cols = {"method": pa.array([method] * n), "sample_token": pa.array(np.concatenate(tokens)),
+            "detection_id": pa.array(np.arange(n, dtype=np.int64)),
+            "class": pa.array(names[np.concatenate(labels)])}
+    for j, c in enumerate(["x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad",
+                           "vx_mps", "vy_mps"]):
+        cols[c] = pa.array(b[:, j])
+    cols["score"] = pa.array(np.concatenate(scores))
+    return conform(pa.table(cols), DETECTIONS, "detections")
+
+
+def frame_trajectories(res: list[dict], cfg: Config):
+    """One frame's decoded steps → (detection (T,), hypothesis (T,), boxes (T, 7, 9) in the
+    keyframe LiDAR frame, detection_score (T,), forecast_score (T,), label (T,))."""
+    dt = cfg.data.step_dt_s
+    r0 = res[0]
+    n = len(r0["scores"])
+    if cfg.method is Method.FUTUREDET:
+        gates = np.array([cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
+                          for c in cfg.data.classes])
+        tr = associate([r["boxes"].astype(np.float64) for r in res],
+                       [r["scores"].astype(np.float64) for r in res],
+                       [r["labels"] for r in res], dt_s=dt, gates_m=gates, rank=cfg.decode.rank,
+                       max_hypotheses=cfg.decode.max_hypotheses)
+        return (tr.detection, tr.hypothesis, tr.boxes, tr.detection_score, tr.forecast_score,
+                r0["labels"][tr.detection])
+    b0 = r0["boxes"].astype(np.float64)
+    if cfg.method is Method.FAF:
+        disp = r0["code"][:, TRAJ].astype(np.float64).reshape(n, HORIZON_STEPS, 2)
+    else:  # detector: constant velocity
+        disp = np.repeat(np.nan_to_num(b0[:, None, 7:9]) * dt, HORIZON_STEPS, axis=1)
+    boxes = integrate_faf(b0, disp, dt)
+    score = r0["scores"].astype(np.float64)
+    return (np.arange(n), np.zeros(n, np.int64), boxes, score, score, r0["labels"])
+
+
+def predictions_table(frames: list[Frame], results: list[list[dict]], cfg: Config,
+                      method: str) -> pa.Table:
+    """All steps and hypotheses of every frame → `predictions` rows in global coordinates."""
+    names = np.array([c.value for c in cfg.data.classes], dtype=object)
+    parts = {k: [] for k in ("tok", "det", "hyp", "step", "cls", "box", "ds", "fs")}
+    offset = 0
+    for frame, res in zip(frames, results):
+        det, hyp, boxes, ds, fs, lab = frame_trajectories(res, cfg)
+        t, s_n = boxes.shape[:2]
+        if t == 0:
+            continue
+        g = transform_boxes(boxes.reshape(-1, 9), frame.lidar_to_global)
+        parts["box"].append(g)
+        parts["tok"].append(np.full(t * s_n, frame.sample_token, dtype=object))
+        parts["det"].append(np.repeat(det + offset, s_n))
+        parts["hyp"].append(np.repeat(hyp, s_n))
+        parts["step"].append(np.tile(np.arange(s_n), t))
+        parts["cls"].append(np.repeat(names[lab], s_n))
+        parts["ds"].append(np.repeat(ds, s_n))
+        parts["fs"].append(np.repeat(fs, s_n))
+        offset += len(res[0]["scores"])
+    if not parts["box"]:
+        return PREDICTIONS.empty_table()
+    c = {k: np.concatenate(v) for k, v in parts.items()}
+    n = len(c["box"])
+    cols = {"method": pa.array([method] * n), "sample_token": pa.array(c["tok"]),
+            "detection_id": pa.array(c["det"].astype(np.int64)),
+            "hypothesis": pa.array(c["hyp"].astype(np.int16)),
+            "step": pa.array(c["step"].astype(np.int8)), "class": pa.array(c["cls"])}
+    for j, name in enumerate(["x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad",
+                              "vx_mps", "vy_mps"]):
+        cols[name] = pa.array(c["box"][:, j])
+    cols["detection_score"] = pa.array(c["ds"])
+    cols["forecast_score"] = pa.array(c["fs"])
+    return conform(pa.table(cols), PREDICTIONS, "predictions")
+
+
+@dataclass(frozen=True)
+class InferResult:
+    out: Path
+    kind: str  # detections | predictions
+    method: str
+    frames: int
+    rows: int
+    frames_per_s: float
+    timings: dict
+
+
+def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None = "val",
+          method: str | None = None, batch_size: int = 2, device: str | None = None,
+          num_workers: int = 1, progress: bool = True, overrides: tuple[str, ...] = ()) -> InferResult:
+    """Run a trained model on the samples of `split` (all when None) and write its table
+    (detector: detections; FutureDet / FaF*: predictions) to `out` (a .parquet file, or a
+    folder → out/<method>.parquet; default data/<table>/<method>.parquet). Raises
+    FdInputError on bad input, nothing written."""
+    from futuredet.config import apply_overrides
+
+    dev = torch.device(device) if device else default_device()
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FdInputError("--device cuda requested but CUDA is not available")
+    cfg, model = load_run(Path(run), dev)
+    # inference-time settings (sweeps, decoding) may be overridden; the architecture may not
+    new = apply_overrides(cfg, overrides)
+    if (new.grid, new.model, new.target, new.train) != (cfg.grid, cfg.model, cfg.target, cfg.train) \
+            or new.method is not cfg.method:
+        raise FdInputError("fd infer --set may change data.* and decode.* keys only "
+                           "(the architecture comes from the run)")
+    cfg = new
+    model.cfg = cfg
+    method = method or Path(run).resolve().name
+    kind = "detections" if cfg.method is Method.DETECTOR else "predictions"
+    ws = Workspace(Path(data))
+    frames = load_frames(ws, cfg, split)
+    out = Path(out) if out else ws.root / kind / f"{method}.parquet"
+    if out.suffix != ".parquet":
+        out = out / f"{method}.parquet"
+    check_writable_dir(out.parent)
+    results, timings = predict(model, frames, cfg, batch_size=batch_size, device=dev,
+                               num_workers=num_workers, progress=progress)
+    t0 = time.perf_counter()
+    table = (detections_table if kind == "detections" else predictions_table)(
+        frames, results, cfg, method)
+    timings["assoc_s"] = time.perf_counter() - t0
+    timings["total_s"] += timings["assoc_s"]
+    write_parquet_atomic(table, out)
+    fps = len(frames) / max(timings["total_s"], 1e-9)
+    return InferResult(out=out, kind=kind, method=method, frames=len(frames), rows=table.num_rows,
+                       frames_per_s=fps, timings=timings)

@@ -1,0 +1,121 @@
+"""PointPillars encoder in plain torch: points → pillar ids → PointNet → max-scatter → BEV canvas.
+
+No per-pillar point cap and no compiled ops: a point's pillar is its flat (batch, y, x) canvas
+cell; per-pillar means and maxima are `index_add_` / `scatter_reduce(amax)` straight onto the
+dense canvas (empty cells → 0), so no sort or unique is needed.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from futuredet.config import GridConfig
+
+POINT_FEATURES = 5  # x, y, z, intensity, lag
+DECORATED = POINT_FEATURES + 3 + 2  # + offset to pillar mean (3) + offset to pillar centre (2)
+
+
+def pillar_ids(points: torch.Tensor, grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Assign points to pillars.
+
+    points: (N, 6) float with columns batch index, x, y, z, intensity, lag.
+    Returns (keep (N,) bool: inside the grid; cell (N_kept,) int64 flat canvas index
+    b·ny·nx + iy·nx + ix of each kept point)."""
+    x, y, z = points[:, 1], points[:, 2], points[:, 3]
+    ix = torch.floor((x - grid.x_min_m) / grid.pillar_m).long()
+    iy = torch.floor((y - grid.y_min_m) / grid.pillar_m).long()
+    keep = ((ix >= 0) & (ix < grid.nx) & (iy >= 0) & (iy < grid.ny)
+            & (z >= grid.z_min_m) & (z < grid.z_max_m))
+    b = points[keep, 0].long()
+    return keep, (b * grid.ny + iy[keep]) * grid.nx + ix[keep]
+
+
+class _ScatterMax(torch.autograd.Function):
+    """Per-segment max whose backward is a gather (every point equal to its segment's max gets
+    the segment's gradient), cheaper than scatter_reduce's own backward on CPU."""
+
+    @staticmethod
+    def forward(ctx, values, index, n):
+        out = values.new_full((n, values.shape[1]), float("-inf"))
+        out = out.scatter_reduce(0, index[:, None].expand_as(values), values, "amax",
+                                 include_self=False)
+        ctx.save_for_backward(values, index, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        values, index, out = ctx.saved_tensors
+        return grad[index] * (values == out[index]).to(grad.dtype), None, None
+
+
+def scatter_max(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """(N, C) values, (N,) segment index in [0, n) → (n, C) per-segment max (−inf if empty)."""
+    return _ScatterMax.apply(values, index, n)
+
+
+def scatter_mean(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    out = values.new_zeros((n, values.shape[1])).index_add_(0, index, values)
+    count = torch.bincount(index, minlength=n).clamp(min=1).to(values.dtype)
+    return out / count[:, None]
+
+
+def decorate(points: torch.Tensor, cell: torch.Tensor, n_cells: int,
+             grid: GridConfig) -> torch.Tensor:
+    """(N_kept, 6) points → (N_kept, 10) features: x, y, z, intensity, lag, offsets to the
+    pillar's point mean (3) and to the pillar's geometric centre (2)."""
+    xyz = points[:, 1:4]
+    mean = scatter_mean(xyz, cell, n_cells)[cell]
+    ix = (cell % grid.nx).to(xyz.dtype)
+    iy = ((cell // grid.nx) % grid.ny).to(xyz.dtype)
+    cx = grid.x_min_m + (ix + 0.5) * grid.pillar_m
+    cy = grid.y_min_m + (iy + 0.5) * grid.pillar_m
+    centre = torch.stack([xyz[:, 0] - cx, xyz[:, 1] - cy], 1)
+    return torch.cat([points[:, 1:6], xyz - mean, centre], 1)
+
+
+class PFNLayer(nn.Module):
+    """Linear + BN + ReLU per point, then max over the pillar; all but the last layer
+    concatenate the pillar max back onto each point (PointPillars)."""
+
+    def __init__(self, cin: int, cout: int, last: bool):
+        super().__init__()
+        self.last = last
+        width = cout if last else cout // 2
+        self.linear = nn.Linear(cin, width, bias=False)
+        self.norm = nn.BatchNorm1d(width, eps=1e-3, momentum=0.1)
+
+    def forward(self, feats: torch.Tensor, inverse: torch.Tensor, n: int) -> torch.Tensor:
+        x = torch.relu(self.norm(self.linear(feats)))
+        pooled = scatter_max(x, inverse, n)
+        if self.last:
+            return pooled
+        return torch.cat([x, pooled[inverse]], 1)
+
+
+class PillarEncoder(nn.Module):
+    """(N, 6) points of a batch → (B, C, ny, nx) BEV pseudo-image (rows = y, columns = x)."""
+
+    def __init__(self, grid: GridConfig, channels: tuple[int, ...]):
+        super().__init__()
+        self.grid = grid
+        layers, cin = [], DECORATED
+        for i, c in enumerate(channels):
+            last = i == len(channels) - 1
+            layers.append(PFNLayer(cin, c, last))
+            cin = c
+        self.layers = nn.ModuleList(layers)
+        self.out_channels = channels[-1]
+
+    def forward(self, points: torch.Tensor, batch_size: int) -> torch.Tensor:
+        g = self.grid
+        n = batch_size * g.ny * g.nx
+        keep, cell = pillar_ids(points, g)
+        # the encoder runs in fp32: per-point BN on ~10⁵ points is slower in bf16 on CPU
+        with torch.autocast(points.device.type, enabled=False):
+            x = decorate(points[keep].float(), cell, n, g)
+            for layer in self.layers:
+                x = layer(x, cell, n)
+        occupied = torch.bincount(cell, minlength=n) > 0
+        canvas = torch.where(occupied[:, None], x, torch.zeros((), dtype=x.dtype))
+        return canvas.view(batch_size, g.ny, g.nx, self.out_channels).permute(0, 3, 1, 2)

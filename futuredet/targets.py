@@ -1,0 +1,173 @@
+"""CenterPoint targets: box ↔ regression code at a heatmap cell, Gaussian heatmaps, decoding.
+
+Regression code per object (D = 10, FaF* adds 2 × HORIZON_STEPS):
+    [dx, dy] sub-cell offset of the centre, z (m), log w, log l, log h, sin yaw, cos yaw,
+    v (2): step 0 velocity (m/s); FutureDet step i > 0: backcast velocity
+           (centre at step i−1 minus centre at step i) / step_dt (m/s),
+    FaF* traj (2 × 6): displacement of the centre from step k−1 to step k (m), k = 1 … 6.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from futuredet.config import Config, Method
+from pipeline.schemas import HORIZON_STEPS
+
+BASE_CODE = 10
+VEL = slice(8, 10)
+TRAJ = slice(10, 10 + 2 * HORIZON_STEPS)
+
+
+def code_dim(cfg: Config) -> int:
+    return BASE_CODE + (2 * HORIZON_STEPS if cfg.method is Method.FAF else 0)
+
+
+def encode_boxes(boxes: np.ndarray, cfg: Config):
+    """(M, 9) boxes in the keyframe LiDAR frame → (ix (M,), iy (M,), inside (M,), code (M, 10)).
+
+    ix, iy are the integer output cells of the centres; inside says whether they lie on the
+    grid. The velocity slot holds the boxes' own vx, vy (NaN stays NaN)."""
+    g, cell = cfg.grid, cfg.out_cell_m
+    h, w = cfg.out_shape
+    u = (boxes[:, 0] - g.x_min_m) / cell
+    v = (boxes[:, 1] - g.y_min_m) / cell
+    ix, iy = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    code = np.stack([
+        u - ix, v - iy, boxes[:, 2],
+        np.log(np.maximum(boxes[:, 3], 1e-3)), np.log(np.maximum(boxes[:, 4], 1e-3)),
+        np.log(np.maximum(boxes[:, 5], 1e-3)),
+        np.sin(boxes[:, 6]), np.cos(boxes[:, 6]), boxes[:, 7], boxes[:, 8],
+    ], -1)
+    return ix, iy, inside, code
+
+
+def decode_boxes(ix: torch.Tensor, iy: torch.Tensor, code: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """Inverse of `encode_boxes`: (M,) cells and (M, ≥10) codes → (M, 9) boxes."""
+    g, cell = cfg.grid, cfg.out_cell_m
+    x = (ix.to(code.dtype) + code[:, 0]) * cell + g.x_min_m
+    y = (iy.to(code.dtype) + code[:, 1]) * cell + g.y_min_m
+    size = torch.exp(code[:, 3:6])
+    yaw = torch.atan2(code[:, 6], code[:, 7])
+    return torch.cat([x[:, None], y[:, None], code[:, 2:3], size, yaw[:, None], code[:, 8:10]], 1)
+
+
+def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float) -> np.ndarray:
+    """CenterNet/CenterPoint radius (cells) so that a corner-shifted box keeps IoU ≥ min_overlap."""
+    h, w, mo = np.asarray(length, float), np.asarray(width, float), min_overlap
+    b1, c1 = h + w, w * h * (1 - mo) / (1 + mo)
+    r1 = (b1 + np.sqrt(np.maximum(b1 ** 2 - 4 * c1, 0))) / 2
+    b2, c2 = 2 * (h + w), (1 - mo) * w * h
+    r2 = (b2 + np.sqrt(np.maximum(b2 ** 2 - 16 * c2, 0))) / 2
+    a3, b3, c3 = 4 * mo, -2 * mo * (h + w), (mo - 1) * w * h
+    r3 = (b3 + np.sqrt(np.maximum(b3 ** 2 - 4 * a3 * c3, 0))) / 2
+    return np.minimum(np.minimum(r1, r2), r3)
+
+
+def draw_gaussians(heat: np.ndarray, channel: np.ndarray, ix: np.ndarray, iy: np.ndarray,
+                   radius: np.ndarray) -> None:
+    """Max-splat Gaussians of integer `radius` (σ = (2r+1)/6) at cells (ix, iy) of
+    heat[channel] in place. heat: (C, H, W); the other arrays (M,)."""
+    if len(ix) == 0:
+        return
+    _, hh, ww = heat.shape
+    rmax = int(radius.max())
+    off = np.arange(-rmax, rmax + 1)
+    dy, dx = np.meshgrid(off, off, indexing="ij")  # (P, P)
+    sigma = (2 * radius + 1) / 6.0
+    g = np.exp(-(dx[None] ** 2 + dy[None] ** 2) / (2 * sigma[:, None, None] ** 2))
+    xx, yy = ix[:, None, None] + dx[None], iy[:, None, None] + dy[None]
+    ok = ((np.abs(dx)[None] <= radius[:, None, None]) & (np.abs(dy)[None] <= radius[:, None, None])
+          & (xx >= 0) & (xx < ww) & (yy >= 0) & (yy < hh))
+    ch = np.broadcast_to(channel[:, None, None], ok.shape)
+    np.maximum.at(heat, (ch[ok], yy[ok], xx[ok]), g[ok].astype(heat.dtype))
+
+
+def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[str, np.ndarray]:
+    """Dense training targets of one frame.
+
+    boxes: (M, NUM_STEPS, 9) in the (augmented) keyframe LiDAR frame, NaN where missing;
+    labels: (M,) class indices. Returns, with S = cfg.num_steps, C classes, K = max_objects:
+    hm (S, C, H, W) float32, ind (S, C, K) int64 (flat y·W + x), mask (S, C, K) float32,
+    code (S, C, K, D) float32, weight (S, C, K, D) float32 (0 where a code entry is unknown).
+    """
+    s_n, c_n, k_n, d = cfg.num_steps, len(cfg.data.classes), cfg.target.max_objects, code_dim(cfg)
+    h, w = cfg.out_shape
+    hm = np.zeros((s_n, c_n, h, w), np.float32)
+    ind = np.zeros((s_n, c_n, k_n), np.int64)
+    mask = np.zeros((s_n, c_n, k_n), np.float32)
+    code = np.zeros((s_n, c_n, k_n, d), np.float32)
+    weight = np.zeros((s_n, c_n, k_n, d), np.float32)
+    cell = cfg.out_cell_m
+    dt = cfg.data.step_dt_s
+    speed0 = np.hypot(boxes[:, 0, 7], boxes[:, 0, 8]) if len(boxes) else np.zeros(0)
+    speed0 = np.nan_to_num(speed0)
+    for s in range(s_n):
+        b = boxes[:, s]
+        valid = np.isfinite(b[:, 0])
+        ix, iy, inside, c = encode_boxes(np.nan_to_num(b, nan=0.0), cfg)
+        c[:, VEL] = b[:, 7:9]
+        if cfg.method is Method.FUTUREDET and s > 0:
+            c[:, VEL] = (boxes[:, s - 1, 0:2] - b[:, 0:2]) / dt
+        extra = np.zeros((len(b), d - BASE_CODE))
+        if cfg.method is Method.FAF:
+            extra = (boxes[:, 1:, 0:2] - boxes[:, :-1, 0:2]).reshape(len(b), -1)
+        full = np.concatenate([c, extra], 1)
+        ok = valid & inside
+        radius = gaussian_radius(b[:, 4] / cell, b[:, 3] / cell, cfg.target.min_overlap)
+        radius = np.nan_to_num(radius)
+        if cfg.method is Method.FUTUREDET and cfg.target.speed_radius:
+            radius = radius * np.minimum(np.maximum(1.0, speed0 * (s + 1) / 2.0), 4.0)
+        radius = np.maximum(cfg.target.min_radius, radius.astype(np.int64))
+        draw_gaussians(hm[s], labels[ok], ix[ok], iy[ok], radius[ok])
+        for ci in range(c_n):
+            sel = np.flatnonzero(ok & (labels == ci))[:k_n]
+            m = len(sel)
+            ind[s, ci, :m] = iy[sel] * w + ix[sel]
+            mask[s, ci, :m] = 1.0
+            fin = np.isfinite(full[sel])
+            code[s, ci, :m] = np.where(fin, full[sel], 0.0)
+            weight[s, ci, :m] = fin
+    return {"hm": hm, "ind": ind, "mask": mask, "code": code, "weight": weight}
+
+
+def code_weights(cfg: Config) -> torch.Tensor:
+    """(D,) per-entry L1 weights (CenterPoint: 1 for the box, 0.2 for velocities)."""
+    wts = torch.ones(code_dim(cfg))
+    wts[VEL] = cfg.target.vel_code_weight
+    if cfg.method is Method.FAF:
+        wts[TRAJ] = cfg.target.traj_code_weight
+    return wts
+
+
+def decode_step(hm_logits: torch.Tensor, code: torch.Tensor, cfg: Config) -> list[dict]:
+    """Peaks of one step's heads → boxes per frame.
+
+    hm_logits: (B, C, H, W); code: (B, C, D, H, W). Returns per frame a dict with boxes
+    (N, 9), scores (N,), labels (N,) int64, code (N, D) raw regression (for backcast / traj),
+    all float32, peaks above `decode.score_threshold`, at most `max_per_class` per class."""
+    dc = cfg.decode
+    b_n, c_n, h, w = hm_logits.shape
+    heat = torch.sigmoid(hm_logits.float())
+    k = dc.nms_kernel
+    peak = F.max_pool2d(heat, k, stride=1, padding=k // 2) == heat
+    heat = heat * peak
+    top = min(dc.max_per_class, h * w)
+    scores, idx = heat.reshape(b_n, c_n, -1).topk(top, dim=-1)  # (B, C, top)
+    d = code.shape[2]
+    flat = code.float().reshape(b_n, c_n, d, h * w)
+    picked = torch.gather(flat, 3, idx[:, :, None, :].expand(-1, -1, d, -1))  # (B, C, D, top)
+    picked = picked.permute(0, 1, 3, 2)  # (B, C, top, D)
+    out = []
+    labels_all = torch.arange(c_n)[:, None].expand(c_n, top)
+    for bi in range(b_n):
+        keep = scores[bi] > dc.score_threshold  # (C, top)
+        ii = idx[bi][keep]
+        cd = picked[bi][keep]
+        boxes = decode_boxes(ii % w, ii // w, cd, cfg)
+        out.append({"boxes": boxes, "scores": scores[bi][keep], "labels": labels_all[keep],
+                    "code": cd})
+    return out

@@ -1,0 +1,342 @@
+"""`fd train`: seeded, resumable training with AdamW + one-cycle LR, bf16 autocast, gradient
+clipping, per-epoch checkpoints and validation, and torch.distributed (torchrun) support.
+
+Run folder:
+    config.json            resolved Config (written before the first step)
+    checkpoints/last.pt    model + optimizer + scheduler + position (every epoch, on Ctrl-C,
+                           and at --max-steps); loaded with torch.load(weights_only=True)
+    train_log.parquet      long-form loss curve and validation metrics (TRAIN_LOG schema)
+
+Exact resume: the sample order of epoch e is a permutation seeded by (seed, e), augmentation
+is seeded by (seed, e, sample index), so a resumed run replays the remaining batches of an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from futuredet.config import Config, Method, config_from_json
+from futuredet.data import FrameDataset, collate, load_frames
+from futuredet.infer import (
+    CHECKPOINT,
+    CONFIG_FILE,
+    autocast_dtype,
+    default_device,
+    detections_table,
+    predict,
+    predictions_table,
+    prepare_model,
+)
+from futuredet.model import build_model, detection_loss
+from pipeline.errors import FdInputError
+from pipeline.io import (
+    check_writable_dir,
+    to_jsonable,
+    write_bytes_atomic,
+    write_json_atomic,
+    write_parquet_atomic,
+)
+from pipeline.schemas import HORIZON_STEPS
+from pipeline.workspace import Workspace
+
+TRAIN_LOG_FILE = "train_log.parquet"
+TRAIN_LOG = pa.schema([
+    ("epoch", pa.int32()), ("step", pa.int64()),  # global optimizer step after which it was logged
+    ("split", pa.string()),  # train | val
+    ("metric", pa.string()),  # loss, hm_loss, reg_loss, lr, samples_per_s, data_share, AP_det/<class>, mAP_det
+    ("value", pa.float64()), ("wall_s", pa.float64()),  # seconds since the run started (this process)
+])
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    run: Path
+    epochs_done: int
+    global_step: int
+    interrupted: bool
+    last_loss: float
+    val: dict = field(default_factory=dict)  # metric → value of the last validation
+    samples_per_s: float = 0.0
+    data_share: float = 0.0  # fraction of step time spent waiting for data
+
+
+def epoch_order(n: int, epoch: int, seed: int, rank: int, world: int, batch_size: int) -> list[int]:
+    """This rank's sample indices for one epoch: a (seed, epoch) permutation padded by
+    wrapping to a multiple of batch_size × world, then split round-robin by rank."""
+    perm = np.random.default_rng([seed, epoch, 7]).permutation(n)
+    per = batch_size * world
+    total = math.ceil(n / per) * per
+    perm = np.resize(perm, total)
+    return perm[rank::world].tolist()
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device: torch.device) -> None:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+
+
+def save_checkpoint(path: Path, model, optimizer, scheduler, position: dict, cfg: Config) -> None:
+    buf = io.BytesIO()
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "position": position,
+                "config": json.dumps(to_jsonable(cfg), sort_keys=True)}, buf)
+    write_bytes_atomic(buf.getvalue(), path)
+
+
+def _log_table(rows: list[dict]) -> pa.Table:
+    return pa.Table.from_pylist(rows, schema=TRAIN_LOG)
+
+
+def validate(model, cfg: Config, data: Path, frames, gt=None) -> dict[str, float]:
+    """Metrics on `frames` via the evaluator's API (paper profile, thresholds averaged):
+    AP_det/<class> (all subclasses, K=1) and mAP_det over classes; for FutureDet / FaF*
+    also mAP_f/<class>/K1 and /K5 (mean over motion subclasses)."""
+    from pipeline.evaluate import evaluate_workspace
+
+    results, _ = predict(model, frames, cfg, batch_size=cfg.train.batch_size)
+    forecasting = cfg.method is not Method.DETECTOR
+    table = (predictions_table if forecasting else detections_table)(frames, results, cfg, "val")
+    classes = [c.value for c in cfg.data.classes]
+    out = {f"AP_det/{c}": 0.0 for c in classes}
+    if forecasting:
+        out.update({f"mAP_f/{c}/K{k}": 0.0 for c in classes for k in (1, 5)})
+    if table.num_rows:
+        try:
+            res = evaluate_workspace(data, table, split=None, classes=classes,
+                                     ks=(1, 5) if forecasting else (1,),
+                                     horizon_steps=HORIZON_STEPS if forecasting else 0, gt=gt,
+                                     sample_tokens=[f.sample_token for f in frames])
+            for c in classes:
+                out[f"AP_det/{c}"] = res.value("AP_det", cls=c, k=1)
+                if forecasting:
+                    for k in (1, 5):
+                        out[f"mAP_f/{c}/K{k}"] = res.value("AP_f", cls=c, subclass="mean", k=k)
+        except (FdInputError, KeyError):
+            pass
+    out["mAP_det"] = float(np.mean([out[f"AP_det/{c}"] for c in classes]))
+    return out
+
+
+def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
+          max_steps: int | None = None, device: str | None = None,
+          progress: bool = True) -> TrainResult:
+    """Train `cfg` on the workspace `data` into the run folder `out` (see module doc).
+
+    resume: continue from out/checkpoints/last.pt with the run's saved config (cfg may be
+    None). max_steps: stop (with a checkpoint) after this many optimizer steps in total."""
+    out = Path(out)
+    dev = torch.device(device) if device else default_device()
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FdInputError("--device cuda requested but CUDA is not available")
+    ckpt_path, cfg_path = out / CHECKPOINT, out / CONFIG_FILE
+    if resume:
+        if not ckpt_path.exists():
+            raise FdInputError(f"--resume: no checkpoint at {ckpt_path}")
+        saved = config_from_json(json.loads(cfg_path.read_text()))
+        if cfg is not None and to_jsonable(cfg) != to_jsonable(saved):
+            raise FdInputError(f"--resume: the given config differs from {cfg_path}; resume "
+                               "without --config/--set or start a new run folder")
+        cfg = saved
+    elif ckpt_path.exists():
+        raise FdInputError(f"{out} already holds a run; pass --resume to continue it or choose "
+                           "another --out")
+    if cfg is None:
+        raise FdInputError("no config given")
+    ws = Workspace(Path(data))
+    train_frames = load_frames(ws, cfg, cfg.data.train_split)
+    val_frames = []
+    if cfg.train.validate:
+        try:
+            val_frames = load_frames(ws, cfg, cfg.data.val_split)
+        except FdInputError as exc:
+            if "has no samples" not in str(exc):
+                raise
+        if cfg.train.val_max_samples > 0:
+            val_frames = val_frames[:cfg.train.val_max_samples]
+
+    init_distributed(dev)
+    rank, world = _dist_info()
+    if world > 1 and dev.type == "cuda":
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(dev)
+    main = rank == 0
+    if main:
+        check_writable_dir(out / "checkpoints")
+        if not resume:
+            write_json_atomic(cfg, cfg_path)
+
+    tc = cfg.train
+    torch.manual_seed(tc.seed)
+    model = prepare_model(build_model(cfg), dev)
+    steps_per_epoch = len(epoch_order(len(train_frames), 0, tc.seed, 0, world, tc.batch_size)) \
+        // tc.batch_size
+    total_steps = max(1, tc.epochs * steps_per_epoch)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr_max / tc.div_factor,
+                                  weight_decay=tc.weight_decay)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=tc.lr_max, total_steps=total_steps, pct_start=tc.pct_start,
+        div_factor=tc.div_factor, base_momentum=0.85, max_momentum=0.95)
+    position = {"epoch": 0, "step_in_epoch": 0, "global_step": 0}
+    log_rows: list[dict] = []
+    if resume:
+        state = torch.load(ckpt_path, map_location=dev, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        position = {k: int(v) for k, v in state["position"].items()}
+        if (out / TRAIN_LOG_FILE).exists():
+            import pyarrow.parquet as pq
+            log_rows = pq.read_table(out / TRAIN_LOG_FILE).to_pylist()
+    net = model
+    if world > 1:
+        if dev.type == "cuda":  # batch statistics over all GPUs (same state-dict keys)
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    dtype = autocast_dtype(cfg, dev)
+    database = None
+    if cfg.data.augment and cfg.data.copy_paste:
+        from futuredet.copypaste import build_database, load_database, save_database
+
+        if main and load_database(out) is None:
+            save_database(build_database(train_frames, cfg, progress=progress), out)
+        if world > 1:
+            dist.barrier()
+        database = load_database(out)
+    dataset = FrameDataset(train_frames, cfg, train=True, seed=tc.seed, database=database)
+    gt = None
+    if main and val_frames:
+        from pipeline.evaluate import GroundTruth
+        gt = GroundTruth.from_workspace(Path(data))
+
+    t_start = time.perf_counter()
+    last_loss, val_metrics = math.nan, {}
+    interrupted = False
+    data_time = step_time = 0.0
+    samples_seen = 0
+
+    def checkpoint() -> None:
+        if main:
+            save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
+            write_parquet_atomic(_log_table(log_rows), out / TRAIN_LOG_FILE)
+
+    def log(split: str, metric: str, value: float) -> None:
+        log_rows.append({"epoch": position["epoch"], "step": position["global_step"],
+                         "split": split, "metric": metric, "value": float(value),
+                         "wall_s": time.perf_counter() - t_start})
+
+    stop = False
+    # Ctrl-C: finish the current step, then checkpoint; a second Ctrl-C aborts at once
+    sigint = {"hit": False}
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        def _on_sigint(signum, frame):
+            if sigint["hit"]:
+                raise KeyboardInterrupt
+            sigint["hit"] = True
+        old_handler = signal.signal(signal.SIGINT, _on_sigint)
+    try:
+        while position["epoch"] < tc.epochs and not stop:
+            epoch = position["epoch"]
+            dataset.epoch = epoch
+            order = epoch_order(len(train_frames), epoch, tc.seed, rank, world, tc.batch_size)
+            order = order[position["step_in_epoch"] * tc.batch_size:]
+            loader = torch.utils.data.DataLoader(
+                torch.utils.data.Subset(dataset, order), batch_size=tc.batch_size,
+                shuffle=False, num_workers=tc.num_workers, collate_fn=collate,
+                persistent_workers=False)
+            model.train()
+            bar = tqdm(total=steps_per_epoch, initial=position["step_in_epoch"],
+                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step",
+                       disable=not (progress and main), dynamic_ncols=True)
+            it = iter(loader)
+            while True:
+                if max_steps is not None and position["global_step"] >= max_steps:
+                    stop = True
+                    break
+                if sigint["hit"]:
+                    stop = interrupted = True
+                    break
+                t0 = time.perf_counter()
+                try:
+                    batch = next(it)
+                except StopIteration:
+                    break
+                except RuntimeError:
+                    if not sigint["hit"]:  # a loader worker stopped by the same Ctrl-C
+                        raise
+                    stop = interrupted = True
+                    break
+                t1 = time.perf_counter()
+                batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+                with torch.autocast(dev.type, dtype=dtype or torch.float32,
+                                    enabled=dtype is not None):
+                    hm, code = net(batch["points"], batch["batch_size"])
+                loss, parts = detection_loss(hm, code, batch, cfg)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                t2 = time.perf_counter()
+                position["step_in_epoch"] += 1
+                position["global_step"] += 1
+                data_time += t1 - t0
+                step_time += t2 - t0
+                samples_seen += batch["batch_size"] * world
+                last_loss = parts["loss"]
+                if position["global_step"] % tc.log_every == 0 or position["step_in_epoch"] == 1:
+                    for k, v in parts.items():
+                        log("train", k, v)
+                    log("train", "lr", scheduler.get_last_lr()[0])
+                rate = samples_seen / max(step_time, 1e-9)
+                bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}",
+                                fps=f"{rate:.1f}")
+                bar.update(1)
+            bar.close()
+            if stop:
+                break
+            # end of epoch
+            position["epoch"] += 1
+            position["step_in_epoch"] = 0
+            log("train", "samples_per_s", samples_seen / max(step_time, 1e-9))
+            log("train", "data_share", data_time / max(step_time, 1e-9))
+            if main and val_frames:
+                val_metrics = validate(model, cfg, Path(data), val_frames, gt)
+                for k, v in val_metrics.items():
+                    log("val", k, v)
+            checkpoint()
+            if world > 1:
+                dist.barrier()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+    checkpoint()
+    return TrainResult(run=out, epochs_done=position["epoch"], global_step=position["global_step"],
+                       interrupted=interrupted, last_loss=last_loss, val=val_metrics,
+                       samples_per_s=samples_seen / max(step_time, 1e-9),
+                       data_share=data_time / max(step_time, 1e-9))

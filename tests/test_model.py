@@ -1,0 +1,352 @@
+"""Unit tests of the learned-model building blocks: config, pillars, targets, augmentation,
+losses, heads (fast; tiny grids)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from futuredet.config import (
+    Config,
+    GridConfig,
+    Method,
+    Precision,
+    Preset,
+    apply_overrides,
+    config_from_json,
+    make_config,
+)
+from futuredet.data import GlobalAug, invert_rigid, transform_boxes
+from futuredet.model import Detector, StepHeads, focal_loss, regression_loss
+from futuredet.pillars import PillarEncoder, pillar_ids, scatter_max, scatter_mean
+from futuredet.targets import (
+    BASE_CODE,
+    build_targets,
+    code_dim,
+    decode_boxes,
+    decode_step,
+    encode_boxes,
+    gaussian_radius,
+)
+from pipeline.errors import FdInputError
+from pipeline.io import to_jsonable
+from pipeline.schemas import NUM_STEPS, ObjectClass
+
+TINY = ["x_min_m=-6.4", "x_max_m=6.4", "y_min_m=-6.4", "y_max_m=6.4", "pillar_m=0.2",
+        "pfn_channels=8", "layer_nums=0,1", "layer_strides=2,2", "layer_channels=8,16",
+        "up_channels=8,8", "out_stride=2", "head_channels=8", "head_conv_channels=8",
+        "recurrent_channels=4"]
+
+
+def tiny(method: Method = Method.DETECTOR, *extra: str) -> Config:
+    return apply_overrides(make_config(method), [*TINY, *extra])
+
+
+# --- config ---------------------------------------------------------------------------------
+
+def test_presets_and_grid():
+    cpu, nus = make_config(), make_config(Method.DETECTOR, Preset.NUSCENES)
+    assert (cpu.grid.nx, cpu.grid.ny, cpu.out_shape) == (256, 256, (128, 128))
+    assert (nus.grid.nx, nus.out_shape) == (512, (128, 128))
+    assert make_config(Method.FUTUREDET).num_steps == NUM_STEPS
+    assert make_config(Method.FAF).num_steps == 1
+
+
+def test_overrides_are_typed():
+    cfg = apply_overrides(make_config(), ["train.lr_max=3e-4", "nsweeps=3", "augment=false",
+                                          "precision=bf16", "layer_channels=(16, 32, 64)",
+                                          "classes=car", "rank=product"])
+    assert cfg.train.lr_max == 3e-4 and isinstance(cfg.data.nsweeps, int)
+    assert cfg.data.augment is False and cfg.train.precision is Precision.BF16
+    assert cfg.model.layer_channels == (16, 32, 64)
+    assert cfg.data.classes == (ObjectClass.CAR,)
+    assert cfg.decode.rank.value == "product"
+    for bad in ["nope=1", "lr_max=fast", "precision=fp8", "train.lr_max", "grid.nx=3",
+                "layer_channels=1,2"]:
+        with pytest.raises(FdInputError):
+            apply_overrides(make_config(), [bad])
+
+
+def test_config_json_round_trip():
+    cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
+    assert config_from_json(to_jsonable(cfg)) == cfg
+
+
+# --- geometry / augmentation ----------------------------------------------------------------
+
+def _points_in_boxes(pts: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    d = pts[:, None, :2] - boxes[None, :, :2]
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    lx, ly = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+    return ((np.abs(lx) < boxes[:, 4] / 2) & (np.abs(ly) < boxes[:, 3] / 2)
+            & (np.abs(pts[:, None, 2] - boxes[:, 2]) < boxes[:, 5] / 2))
+
+
+def test_transform_boxes_hand_case_and_inverse():
+    m = np.eye(4)
+    m[:2, :2] = [[0, -1], [1, 0]]  # +90° about z
+    m[:3, 3] = [10, 0, 1]
+    box = np.array([[1.0, 0, 0, 2, 4, 1.5, 0.0, 3.0, 0.0]])
+    out = transform_boxes(box, m)
+    np.testing.assert_allclose(out, [[10, 1, 1, 2, 4, 1.5, math.pi / 2, 0, 3]], atol=1e-12)
+    np.testing.assert_allclose(transform_boxes(out, invert_rigid(m)), box, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(flip_x=st.booleans(), flip_y=st.booleans(), rot=st.floats(-math.pi, math.pi),
+       scale=st.floats(0.9, 1.1), seed=st.integers(0, 1000))
+def test_augmentation_consistent(flip_x, flip_y, rot, scale, seed):
+    rng = np.random.default_rng(seed)
+    boxes = np.column_stack([rng.uniform(-20, 20, (4, 2)), rng.uniform(-1, 1, 4),
+                             rng.uniform(1, 3, 4), rng.uniform(2, 5, 4), rng.uniform(1, 2, 4),
+                             rng.uniform(-math.pi, math.pi, 4), rng.uniform(-5, 5, (4, 2))])
+    pts = np.column_stack([rng.uniform(-25, 25, (3000, 2)), rng.uniform(-2, 2, 3000),
+                           np.zeros((3000, 2))]).astype(np.float32)
+    aug = GlobalAug(flip_y=flip_y, flip_x=flip_x, rot_rad=rot, scale=scale)
+    before = _points_in_boxes(pts.astype(np.float64), boxes)
+    after = _points_in_boxes(aug.points(pts).astype(np.float64), aug.boxes(boxes))
+    # float32 points may cross a face; every other membership is preserved
+    assert (before != after).sum() <= 2
+    assert before.sum() > 0
+    # velocity: moving then augmenting == augmenting then moving with the augmented velocity
+    moved = boxes.copy()
+    moved[:, :2] += boxes[:, 7:9] * 0.5
+    a, b = aug.boxes(moved), aug.boxes(boxes)
+    np.testing.assert_allclose(a[:, :2], b[:, :2] + b[:, 7:9] * 0.5, atol=1e-9)
+    # a box's heading vector maps like a direction
+    h = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6])], -1) @ aug.matrix().T
+    np.testing.assert_allclose(np.arctan2(h[:, 1], h[:, 0]), b[:, 6], atol=1e-9)
+
+
+def test_augmentation_keeps_nan():
+    boxes = np.full((1, NUM_STEPS, 9), np.nan)
+    boxes[0, 0] = [1, 2, 0, 2, 4, 1.5, 0.2, np.nan, np.nan]
+    out = GlobalAug(True, True, 0.3, 1.02).boxes(boxes)
+    assert np.isfinite(out[0, 0, :7]).all() and np.isnan(out[0, 0, 7:]).all()
+    assert np.isnan(out[0, 1:]).all()
+
+
+# --- pillars --------------------------------------------------------------------------------
+
+def test_scatter_ops_hand_case():
+    v = torch.tensor([[1.0, -1], [3, 5], [2, 0]])
+    idx = torch.tensor([1, 0, 1])
+    assert scatter_max(v, idx, 2).tolist() == [[3, 5], [2, 0]]
+    assert scatter_mean(v, idx, 2).tolist() == [[3, 5], [1.5, -0.5]]
+
+
+def test_pillar_encoder_matches_naive_reference():
+    torch.manual_seed(0)
+    grid = GridConfig(-2.0, 2.0, -1.0, 1.0, -3.0, 1.0, 0.5)  # 8 × 4 pillars
+    enc = PillarEncoder(grid, (6, 4)).eval()
+    for p in enc.parameters():
+        torch.nn.init.normal_(p)
+    for layer in enc.layers:
+        layer.norm.running_mean.uniform_(-0.2, 0.2)
+        layer.norm.running_var.uniform_(0.5, 2.0)
+    n = 300
+    pts = torch.cat([torch.randint(0, 2, (n, 1)).float(), torch.rand(n, 1) * 5 - 2.5,
+                     torch.rand(n, 1) * 2.6 - 1.3, torch.rand(n, 1) * 5 - 3.5,
+                     torch.rand(n, 2)], 1)
+    with torch.no_grad():
+        canvas = enc(pts, 2)
+    assert canvas.shape == (2, 4, grid.ny, grid.nx)
+    ref = torch.zeros_like(canvas)
+    with torch.no_grad():
+        for b in range(2):
+            for iy in range(grid.ny):
+                for ix in range(grid.nx):
+                    x0, y0 = grid.x_min_m + ix * 0.5, grid.y_min_m + iy * 0.5
+                    m = ((pts[:, 0] == b) & (pts[:, 1] >= x0) & (pts[:, 1] < x0 + 0.5)
+                         & (pts[:, 2] >= y0) & (pts[:, 2] < y0 + 0.5)
+                         & (pts[:, 3] >= -3) & (pts[:, 3] < 1))
+                    if not m.any():
+                        continue
+                    p = pts[m]
+                    f = torch.cat([p[:, 1:6], p[:, 1:4] - p[:, 1:4].mean(0),
+                                   p[:, 1:3] - torch.tensor([x0 + 0.25, y0 + 0.25])], 1)
+                    l0, l1 = enc.layers
+                    h = torch.relu(l0.norm(l0.linear(f)))
+                    h = torch.cat([h, h.max(0).values.expand_as(h)], 1)
+                    h = torch.relu(l1.norm(l1.linear(h)))
+                    ref[b, :, iy, ix] = h.max(0).values
+    torch.testing.assert_close(canvas, ref, rtol=1e-5, atol=1e-5)
+    keep, cell = pillar_ids(pts, grid)
+    assert int((canvas.abs().sum(1) > 0).sum()) == len(torch.unique(cell)) > 10
+    assert keep.sum() < n  # some points fall outside the grid and are dropped
+
+
+# --- targets --------------------------------------------------------------------------------
+
+@settings(max_examples=50, deadline=None)
+@given(x=st.floats(-6.3, 6.3), y=st.floats(-6.3, 6.3), z=st.floats(-3, 3),
+       w=st.floats(0.3, 3), ln=st.floats(0.3, 6), h=st.floats(0.5, 3),
+       yaw=st.floats(-math.pi + 1e-6, math.pi), vx=st.floats(-10, 10), vy=st.floats(-10, 10))
+def test_encode_decode_round_trip(x, y, z, w, ln, h, yaw, vx, vy):
+    cfg = tiny()
+    box = np.array([[x, y, z, w, ln, h, yaw, vx, vy]])
+    ix, iy, inside, code = encode_boxes(box, cfg)
+    assert inside.all()
+    assert 0 <= code[0, 0] < 1 and 0 <= code[0, 1] < 1
+    back = decode_boxes(torch.from_numpy(ix), torch.from_numpy(iy), torch.from_numpy(code), cfg)
+    np.testing.assert_allclose(back.numpy(), box, atol=1e-9, rtol=1e-9)
+
+
+def test_gaussian_radius_values():
+    # CenterNet formula; the three candidate radii for a 4 × 2 cell box at overlap 0.1
+    r = gaussian_radius(np.array([4.0]), np.array([2.0]), 0.1)
+    b3, c3 = -2 * 0.1 * 6, -0.9 * 8
+    assert r[0] == pytest.approx(min((6 + math.sqrt(36 - 4 * 8 * 0.9 / 1.1)) / 2,
+                                     (12 + math.sqrt(144 - 16 * 0.9 * 8)) / 2,
+                                     (b3 + math.sqrt(b3 ** 2 - 16 * 0.1 * c3)) / 2))
+
+
+def _one_box_frame(method: Method):
+    cfg = tiny(method)
+    boxes = np.full((2, NUM_STEPS, 9), np.nan)
+    for s in range(NUM_STEPS):
+        boxes[0, s] = [1.0 + 0.5 * s, -2.0, 0.1, 1.9, 4.5, 1.6, 0.3, 1.0, 0.0]
+    boxes[1, :3] = [[2.3, 2.1, 0.2, 0.7, 0.7, 1.8, 0.0, np.nan, np.nan]] * 3
+    labels = np.array([0, 1])
+    return cfg, boxes, labels
+
+
+def test_targets_detector_hand_case():
+    cfg, boxes, labels = _one_box_frame(Method.DETECTOR)
+    t = build_targets(boxes, labels, cfg)
+    h, w = cfg.out_shape  # 32 × 32 cells of 0.4 m
+    assert t["hm"].shape == (1, 2, h, w)
+    # car centre (1.0, −2.0): cell x = (1 + 6.4) / 0.4 = 18.5 → 18, y = 4.4 / 0.4 = 11
+    assert t["ind"][0, 0, 0] == 11 * w + 18 and t["mask"][0, 0].sum() == 1
+    assert t["hm"][0, 0, 11, 18] == 1.0 and t["hm"][0, 0].max() == 1.0
+    np.testing.assert_allclose(t["code"][0, 0, 0, :2], [0.5, 0.0], atol=1e-5)
+    np.testing.assert_allclose(t["code"][0, 0, 0, 8:], [1.0, 0.0])
+    # pedestrian without velocity: velocity weights 0, box weights 1
+    assert t["weight"][0, 1, 0].tolist() == [1] * 8 + [0, 0]
+    assert t["hm"][0, 1, int((2.1 + 6.4) / 0.4), int((2.3 + 6.4) / 0.4)] == 1.0
+
+
+def test_targets_futuredet_backcast_and_radius():
+    cfg, boxes, labels = _one_box_frame(Method.FUTUREDET)
+    t = build_targets(boxes, labels, cfg)
+    assert t["hm"].shape[0] == NUM_STEPS
+    # step 2 car: backcast = (x1 − x2) / 0.5 = −1 m/s
+    np.testing.assert_allclose(t["code"][2, 0, 0, 8:], [-1.0, 0.0], atol=1e-6)
+    # pedestrian present at steps 0–2 only
+    assert t["mask"][:, 1, 0].tolist() == [1, 1, 1, 0, 0, 0, 0]
+    # speed 1 m/s: radius factor min(max(1, 1·(i+1)/2), 4) → wider Gaussian at step 6
+    assert (t["hm"][6, 0] > 0).sum() > (t["hm"][0, 0] > 0).sum()
+
+
+def test_targets_faf_trajectory():
+    cfg, boxes, labels = _one_box_frame(Method.FAF)
+    t = build_targets(boxes, labels, cfg)
+    assert t["code"].shape[-1] == code_dim(cfg) == BASE_CODE + 12
+    np.testing.assert_allclose(t["code"][0, 0, 0, BASE_CODE:], [0.5, 0.0] * 6, atol=1e-6)
+    # pedestrian has steps 0–2: displacements 1, 2 known (zero), the rest weight 0
+    assert t["weight"][0, 1, 0, BASE_CODE:].tolist() == [1] * 4 + [0] * 8
+
+
+def test_decode_step_recovers_encoded_boxes():
+    cfg, boxes, labels = _one_box_frame(Method.DETECTOR)
+    t = build_targets(boxes, labels, cfg)
+    h, w = cfg.out_shape
+    hm = torch.full((1, 2, h, w), -10.0)
+    code = torch.zeros((1, 2, code_dim(cfg), h, w))
+    for c in range(2):
+        i = int(t["ind"][0, c, 0])
+        hm[0, c].view(-1)[i] = 3.0
+        code[0, c].view(code.shape[2], -1)[:, i] = torch.from_numpy(t["code"][0, c, 0])
+    out = decode_step(hm, code, cfg)[0]
+    assert out["labels"].tolist() == [0, 1]
+    np.testing.assert_allclose(out["boxes"][0].numpy(), boxes[0, 0], atol=1e-5)
+    np.testing.assert_allclose(out["boxes"][1, :7].numpy(), boxes[1, 0, :7], atol=1e-5)
+    assert out["scores"][0] == pytest.approx(1 / (1 + math.exp(-3)))
+
+
+# --- losses and model -----------------------------------------------------------------------
+
+def test_focal_loss_hand_case():
+    logits = torch.zeros((1, 1, 1, 1, 2))  # p = 0.5 everywhere
+    target = torch.tensor([1.0, 0.5]).view(1, 1, 1, 1, 2)
+    ind = torch.zeros((1, 1, 1, 1), dtype=torch.long)
+    mask = torch.ones((1, 1, 1, 1))
+    # pos: −log(0.5)·0.25; neg at cell 1: −log(0.5)·0.25·0.5⁴; cell 0 has (1 − gt)⁴ = 0
+    expect = math.log(2) * 0.25 * (1 + 0.5 ** 4)
+    assert focal_loss(logits, target, ind, mask).item() == pytest.approx(expect, rel=1e-5)
+
+
+def test_regression_loss_zero_at_target_and_weighted():
+    cfg, boxes, labels = _one_box_frame(Method.DETECTOR)
+    t = {k: torch.from_numpy(v)[None] for k, v in build_targets(boxes, labels, cfg).items()}
+    h, w = cfg.out_shape
+    code = torch.zeros((1, 1, 2, BASE_CODE, h, w))
+    for c in range(2):
+        i = int(t["ind"][0, 0, c, 0])
+        code[0, 0, c].view(BASE_CODE, -1)[:, i] = t["code"][0, 0, c, 0]
+    assert regression_loss(code, t, cfg).abs().max() < 1e-6
+    code[0, 0, 0].view(BASE_CODE, -1)[8, int(t["ind"][0, 0, 0, 0])] += 1.0  # vx off by 1
+    assert regression_loss(code, t, cfg)[0, 0].item() == pytest.approx(0.2, rel=1e-3)
+
+
+@pytest.mark.parametrize("method", list(Method))
+def test_detector_shapes(method):
+    cfg = tiny(method)
+    model = Detector(cfg).eval()
+    pts = torch.cat([torch.zeros(50, 1), torch.rand(50, 2) * 10 - 5, torch.rand(50, 3)], 1)
+    with torch.no_grad():
+        hm, code = model(pts, 1)
+    h, w = cfg.out_shape
+    assert hm.shape == (1, cfg.num_steps, 2, h, w)
+    assert code.shape == (1, cfg.num_steps, 2, code_dim(cfg), h, w)
+
+
+def test_recurrent_features_path():
+    """Step i's output depends on step i−1's features through the recurrent block only."""
+    cfg = tiny(Method.FUTUREDET)
+    heads = StepHeads(16, cfg).eval()
+    x = torch.randn(1, 16, 8, 8)
+    with torch.no_grad():
+        hm_a, _ = heads(x)
+        heads.rec[2][0].weight.add_(0.5)  # the block feeding step 3 from step 2
+        hm_b, _ = heads(x)
+    diff = (hm_a - hm_b).abs().flatten(2).amax(2)[0]  # (S, C)
+    assert diff[:3].max() == 0 and (diff[3:] > 0).all()
+    no_rec = StepHeads(16, replace(cfg, model=replace(cfg.model, recurrent=False)))
+    assert len(no_rec.rec) == 0
+
+
+def test_scatter_max_gradient_matches_autograd_reference():
+    torch.manual_seed(1)
+    v = torch.randn(40, 3, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 6, (40,))
+    idx[:6] = torch.arange(6)
+    w = torch.randn(6, 3, dtype=torch.float64)
+    (scatter_max(v, idx, 6) * w).sum().backward()
+    ref_v = v.detach().clone().requires_grad_(True)
+    ref = torch.stack([ref_v[idx == i].max(0).values for i in range(6)])
+    (ref * w).sum().backward()
+    torch.testing.assert_close(v.grad, ref_v.grad)
+
+
+def test_futuredet_per_step_targets_decode_to_step_boxes():
+    cfg, boxes, labels = _one_box_frame(Method.FUTUREDET)
+    t = build_targets(boxes, labels, cfg)
+    w = cfg.out_shape[1]
+    for s in range(NUM_STEPS):
+        n = int(t["mask"][s].sum())
+        ind = torch.from_numpy(t["ind"][s][t["mask"][s] > 0])
+        code = torch.from_numpy(t["code"][s][t["mask"][s] > 0]).double()
+        got = decode_boxes(ind % w, ind // w, code, cfg).numpy()
+        want = boxes[labels.argsort()][:, s][np.isfinite(boxes[:, s, 0])]
+        assert n == len(want)
+        np.testing.assert_allclose(got[:, :7], want[:, :7], atol=1e-5)
+        if s:  # velocity slot: backcast to the previous step
+            prev = boxes[:, s - 1][np.isfinite(boxes[:, s, 0])]
+            np.testing.assert_allclose(want[:, :2] + got[:, 7:9] * 0.5, prev[:, :2], atol=1e-5)

@@ -1,0 +1,107 @@
+"""Trajectory copy-paste: database, caps, consistency of pasted futures, collisions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from futuredet.config import apply_overrides, make_config
+from futuredet.copypaste import (
+    SUBCLASSES,
+    build_database,
+    load_database,
+    paste,
+    points_in_moving_box,
+    save_database,
+)
+from futuredet.data import FrameDataset, GlobalAug, load_frames, load_points
+from futuredet.toyworld import make_toy_workspace
+from pipeline.geometry import bev_iou
+from pipeline.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = make_toy_workspace(tmp_path_factory.mktemp("cp"), scenes=3, frames=3, nsweeps=3,
+                              cars=5, pedestrians=3, extent_m=30, ground_points=500)
+    cfg = apply_overrides(make_config(), ["nsweeps=3", "paste_min_pts=1"])
+    frames = load_frames(Workspace(root), cfg, "train")
+    return cfg, frames, build_database(frames, cfg)
+
+
+def test_database_entries(world, tmp_path):
+    _cfg, frames, db = world
+    assert len(db) == sum(len(f.labels) for f in frames)  # toy futures are all complete
+    assert set(db.subclass.tolist()) <= {0, 1, 2} and np.isfinite(db.boxes).all()
+    for e in range(0, len(db), 7):
+        p = db.entry_points(e)
+        assert len(p) > 0 and points_in_moving_box(p, db.boxes[e, 0]).all()
+    # sweep points (lag > 0) of a moving object sit behind its keyframe box
+    moving = np.flatnonzero(np.hypot(db.boxes[:, 0, 7], db.boxes[:, 0, 8]) > 3)
+    assert len(moving) and (db.entry_points(moving[0])[:, 4] > 0).any()
+    save_database(db, tmp_path)
+    back = load_database(tmp_path)
+    for a, b in zip((db.boxes, db.labels, db.subclass, db.points, db.offsets),
+                    (back.boxes, back.labels, back.subclass, back.points, back.offsets)):
+        np.testing.assert_array_equal(a, b)
+    assert load_database(tmp_path / "none") is None
+
+
+def _bev(b):
+    return (b[:, 0], b[:, 1], b[:, 3], b[:, 4], b[:, 6])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_paste_consistent_and_collision_free(world, seed):
+    cfg, frames, db = world
+    cfg = apply_overrides(cfg, ["paste_static=2", "paste_linear=3", "paste_nonlinear=6"])
+    frame = frames[seed % len(frames)]
+    pts = load_points(frame, cfg)
+    rng = np.random.default_rng(seed)
+    out_pts, boxes, labels, entries = paste(pts, frame.boxes, frame.labels, db, rng, cfg)
+    m = len(frame.boxes)
+    pasted = boxes[m:]
+    assert len(pasted) == len(entries) == len(labels) - m
+    counts = np.bincount(db.subclass[entries], minlength=3)
+    assert counts[0] <= 2 and counts[1] <= 3 and counts[2] <= 6
+    np.testing.assert_array_equal(labels[m:], db.labels[entries])
+    for b, e in zip(pasted, entries):
+        src = db.boxes[e]
+        # the whole future is moved with the object: one rotation about the sensor maps
+        # every step of the source trajectory onto the pasted one
+        rot = np.arctan2(b[0, 1], b[0, 0]) - np.arctan2(src[0, 1], src[0, 0])
+        np.testing.assert_allclose(GlobalAug(rot_rad=rot).boxes(src), b, atol=1e-6)
+        assert np.linalg.norm(b[6, :2] - b[0, :2]) == pytest.approx(
+            np.linalg.norm(src[6, :2] - src[0, :2]))
+        inside = points_in_moving_box(out_pts, b[0])
+        assert inside.sum() >= len(db.entry_points(e))
+    # no pasted box overlaps any other box at any step
+    for s in range(7):
+        allb = boxes[:, s]
+        for i in range(m, len(boxes)):
+            others = np.delete(np.arange(len(boxes)), i)
+            a = np.repeat(allb[i:i + 1], len(others), 0)
+            assert (bev_iou(_bev(a), _bev(allb[others])) == 0).all()
+
+
+def test_dataset_applies_copy_paste_deterministically(world):
+    cfg, frames, db = world
+    assert cfg.data.copy_paste
+    ds = FrameDataset(frames, cfg, train=True, seed=3, database=db)
+    a, b = ds[1], ds[1]
+    plain = FrameDataset(frames, apply_overrides(cfg, ["copy_paste=false"]), train=True, seed=3)[1]
+    assert a["mask"].sum() == b["mask"].sum() and (a["points"] == b["points"]).all()
+    assert a["mask"].sum() > plain["mask"].sum()
+    assert len(SUBCLASSES) == 3
+
+
+def test_empty_database_round_trip(tmp_path, world):
+    cfg, frames, _ = world
+    empty = build_database(frames[:0], cfg)
+    assert len(empty) == 0
+    save_database(empty, tmp_path)
+    back = load_database(tmp_path)
+    assert len(back) == 0 and back.boxes.shape == (0, 7, 9)
+    pts = np.zeros((4, 5), np.float32)
+    out = paste(pts, frames[0].boxes, frames[0].labels, back, np.random.default_rng(0), cfg)
+    assert len(out[3]) == 0 and out[0] is pts

@@ -1,0 +1,233 @@
+"""Training, resume, Ctrl-C, inference and CLI of the learned detector on tiny toy worlds."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import futuredet.train as train_mod
+from futuredet.config import Method, apply_overrides, make_config
+from futuredet.infer import infer, load_run
+from futuredet.toyworld import make_toy_workspace
+from futuredet.train import TRAIN_LOG, epoch_order, train
+from pipeline.cli import app
+from pipeline.errors import FdInputError
+from pipeline.schemas import DETECTIONS
+
+SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
+         "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
+         "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
+         "num_workers=0", "val_split=train"]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> Path:
+    return make_toy_workspace(tmp_path_factory.mktemp("toy"), frames=4, nsweeps=2, cars=3,
+                              pedestrians=1, extent_m=8, car_speed_max_mps=2.0)
+
+
+def small(*extra: str, method: Method = Method.DETECTOR):
+    return apply_overrides(make_config(method), [*SMALL, *extra])
+
+
+def test_epoch_order_is_a_padded_sharded_permutation():
+    a = epoch_order(5, 3, 0, 0, 2, 2)
+    b = epoch_order(5, 3, 0, 1, 2, 2)
+    assert len(a) == len(b) == 4 and set(a + b) == set(range(5))
+    assert a == epoch_order(5, 3, 0, 0, 2, 2) and a != epoch_order(5, 4, 0, 0, 2, 2)
+
+
+@pytest.mark.slow
+def test_overfit_reaches_ap_det(toy, tmp_path):
+    """A handful of frames, no augmentation: car AP_det (evaluator, paper profile) ≥ 0.9."""
+    cfg = small("classes=car", "nsweeps=2", "epochs=40", "lr_max=5e-3", "augment=false",
+                "pct_start=0.3", "validate=false")
+    r = train(cfg, toy, tmp_path / "run", progress=False)
+    assert r.global_step == 80 and not r.interrupted
+    cfg, model = load_run(tmp_path / "run")
+    frames = train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
+    val = train_mod.validate(model, cfg, toy, frames)
+    assert val["AP_det/car"] >= 0.9
+    log = pq.read_table(tmp_path / "run" / "train_log.parquet")
+    assert log.schema.equals(TRAIN_LOG)
+    loss = [row["value"] for row in log.to_pylist() if row["metric"] == "loss"]
+    assert loss[-1] < 0.5 * loss[0]
+
+
+def _state(run: Path) -> dict:
+    return torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+
+
+def test_resume_is_exact(toy, tmp_path):
+    cfg = small("epochs=2", "batch_size=1", "validate=false", "log_every=1")
+    full = train(cfg, toy, tmp_path / "full", progress=False)
+    assert full.global_step == 8
+    part = train(cfg, toy, tmp_path / "part", max_steps=3, progress=False)
+    assert part.global_step == 3 and part.epochs_done == 0
+    with pytest.raises(FdInputError, match="--resume"):
+        train(cfg, toy, tmp_path / "part", progress=False)
+    with pytest.raises(FdInputError, match="differs"):
+        train(small("epochs=3"), toy, tmp_path / "part", resume=True, progress=False)
+    rest = train(None, toy, tmp_path / "part", resume=True, progress=False)
+    assert rest.global_step == 8 and rest.epochs_done == 2
+    a, b = _state(tmp_path / "full"), _state(tmp_path / "part")
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=1e-6)
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 8
+    steps = [r["step"] for r in pq.read_table(tmp_path / "part" / "train_log.parquet").to_pylist()
+             if r["metric"] == "loss"]
+    assert steps == sorted(steps) and len(steps) == 8
+
+
+def test_ctrl_c_leaves_resumable_checkpoint(toy, tmp_path, monkeypatch):
+    cfg = small("epochs=1", "batch_size=1", "validate=false")
+    real_loss = train_mod.detection_loss
+    calls = {"n": 0}
+
+    def loss_then_interrupt(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            signal.raise_signal(signal.SIGINT)  # handled: the step completes, then it stops
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "detection_loss", loss_then_interrupt)
+    r = train(cfg, toy, tmp_path / "run", progress=False)
+    assert r.interrupted and r.global_step == 2
+    assert _state(tmp_path / "run")["position"] == {"epoch": 0, "step_in_epoch": 2,
+                                                    "global_step": 2}
+    monkeypatch.setattr(train_mod, "detection_loss", real_loss)
+    r = train(None, toy, tmp_path / "run", resume=True, progress=False)
+    assert r.global_step == 4 and r.epochs_done == 1 and not r.interrupted
+
+
+def test_infer_writes_global_detections(toy, tmp_path):
+    cfg = small("epochs=1", "validate=false", "max_objects=8", "score_threshold=0.0")
+    train(cfg, toy, tmp_path / "run", progress=False)
+    r = infer(tmp_path / "run", toy, tmp_path / "det.parquet", split="train", progress=False,
+              num_workers=0)
+    t = pq.read_table(r.out)
+    assert t.schema.equals(DETECTIONS) and t.num_rows == r.rows > 0
+    assert set(t.column("class").to_pylist()) <= {"car", "pedestrian"}
+    assert len(set(t.column("detection_id").to_pylist())) == t.num_rows
+    # boxes are global: the toy ego sits at (5, −3) with the grid ±12.8 m around it
+    x, y = t.column("x_m").to_numpy(), t.column("y_m").to_numpy()
+    assert np.all(np.hypot(x - 5, y + 3) < 12.8 * np.sqrt(2) + 1e-6)
+    with pytest.raises(FdInputError, match="split"):
+        infer(tmp_path / "run", toy, tmp_path / "d2.parquet", split="nope", progress=False)
+    with pytest.raises(FdInputError, match="not a training run"):
+        infer(tmp_path, toy, tmp_path / "d3.parquet", progress=False)
+
+
+def test_cli_train_infer_and_errors(toy, tmp_path):
+    runner = CliRunner()
+    args = ["train", "--data", str(toy), "--out", str(tmp_path / "run"), "--max-steps", "1"]
+    for s in SMALL + ["validate=false"]:
+        args += ["--set", s]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "optimizer steps" in res.output and (tmp_path / "run" / "config.json").exists()
+    res = runner.invoke(app, ["infer", "--run", str(tmp_path / "run"), "--data", str(toy),
+                              "--split", "train", "--out", str(tmp_path / "d.parquet")])
+    assert res.exit_code == 0, res.output
+    assert "frames/s" in res.output and (tmp_path / "d.parquet").exists()
+    from pipeline.cli import main
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--data", str(toy), "--out", str(tmp_path / "r2"), "--set", "nope=1"])
+    assert exc.value.code == 2
+
+
+def test_missing_sweeps_message(toy, tmp_path):
+    cfg = small("nsweeps=5")  # the toy world has 2 per keyframe: fine (fewer rows, no files)
+    frames = train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
+    assert all(len(f.paths) == 2 for f in frames)
+    victim = frames[0].paths[1]
+    moved = victim.with_suffix(".bak")
+    victim.rename(moved)
+    try:
+        with pytest.raises(FdInputError, match="allow_missing_sweeps"):
+            train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
+        ok = train_mod.load_frames(train_mod.Workspace(toy), small("allow_missing_sweeps=true"),
+                                   "train")
+        assert len(ok[0].paths) == 1
+    finally:
+        moved.rename(victim)
+
+
+def test_infer_on_real_scene(real_workspace, toy, tmp_path):
+    """Real LiDAR path: a toy-trained model on the real scene (one sweep) writes detections."""
+    cfg = small("epochs=1", "validate=false", "nsweeps=1", "score_threshold=0.0",
+                "max_per_class=5")
+    train(cfg, toy, tmp_path / "run", max_steps=1, progress=False)
+    r = infer(tmp_path / "run", real_workspace, tmp_path / "real.parquet", split=None,
+              progress=False, num_workers=0)
+    t = pq.read_table(r.out)
+    assert r.frames == 41 and t.num_rows == 41 * 2 * 5
+    # global coordinates: near the ego poses of the scene, far from the LiDAR origin
+    s = train_mod.Workspace(real_workspace).read("samples")
+    ego = np.stack([s.column("ego_x_m").to_numpy(), s.column("ego_y_m").to_numpy()], 1)
+    xy = np.stack([t.column("x_m").to_numpy(), t.column("y_m").to_numpy()], 1)
+    assert np.min(np.linalg.norm(xy[:, None] - ego[None], axis=-1), axis=1).max() < 25
+    assert np.abs(xy).min() > 100
+
+
+def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    cfg = small("epochs=1", "batch_size=1", "validate=false")
+    r = train(cfg, Path(data), Path(out), max_steps=2, progress=False)
+    assert r.global_step == 2
+    import torch.distributed as dist
+    dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes(toy, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, str(toy), str(tmp_path / "run")),
+                                nprocs=2, join=True)
+    st = _state(tmp_path / "run")
+    assert st["position"]["global_step"] == 2
+    # 4 frames / (batch 1 × 2 ranks) = 2 steps per epoch
+    assert st["scheduler"]["total_steps"] == 2
+
+
+@pytest.mark.parametrize("method", [Method.FUTUREDET, Method.FAF])
+def test_forecasting_runs_write_predictions(toy, tmp_path, method):
+    cfg = small("epochs=1", "validate=true", "score_threshold=0.05", "max_per_class=10",
+                method=method)
+    r = train(cfg, toy, tmp_path / "run", max_steps=2, progress=False)
+    assert r.global_step == 2
+    r = infer(tmp_path / "run", toy, None, split="train", progress=False, num_workers=0)
+    assert r.kind == "predictions" and r.out == toy / "predictions" / "run.parquet"
+    t = pq.read_table(r.out)
+    from pipeline.schemas import PREDICTIONS
+    assert t.schema.equals(PREDICTIONS) and t.num_rows > 0
+    step = t.column("step").to_numpy()
+    assert np.bincount(step).tolist() == [t.num_rows // 7] * 7  # every hypothesis has 7 steps
+    key = np.stack([t.column("detection_id").to_numpy(), t.column("hypothesis").to_numpy()], 1)
+    if method is Method.FAF:
+        assert (key[:, 1] == 0).all()
+    # the step-0 box of every hypothesis of a detection is that detection's box
+    s0 = step == 0
+    x0 = t.column("x_m").to_numpy()[s0]
+    det0 = key[s0, 0]
+    for d in np.unique(det0)[:5]:
+        assert np.ptp(x0[det0 == d]) == 0
+    r.out.unlink()
+
+
+def test_infer_rejects_architecture_overrides(toy, tmp_path):
+    train(small("epochs=1", "validate=false"), toy, tmp_path / "run", max_steps=1, progress=False)
+    with pytest.raises(FdInputError, match="data"):
+        infer(tmp_path / "run", toy, tmp_path / "d.parquet", split="train", progress=False,
+              overrides=("head_channels=8",))
