@@ -81,22 +81,13 @@ def _col(table: pa.Table, name: str) -> np.ndarray:
     return table.column(name).to_numpy(zero_copy_only=False)
 
 
-def workspace_dataroot(ws: Workspace) -> Path:
-    """The dataroot of a prepared workspace (prepare.json `dataroot`, or `config.dataroot`)."""
-    conf = ws.prepare_config()
-    root = conf.get("dataroot") or conf.get("config", {}).get("dataroot")
-    if not root:
-        raise FdInputError(f"{ws.root}/prepare.json names no dataroot")
-    return Path(root)
-
-
 def load_frames(ws: Workspace, cfg: Config, split: str | None) -> list[Frame]:
     """Frames of `split` (all samples when None), ordered by scene and frame index.
 
     Raises FdInputError for an empty split or missing point files (sweeps: unless
     `cfg.data.allow_missing_sweeps`)."""
     ws.require_dataset()
-    dataroot = workspace_dataroot(ws)
+    dataroot = ws.dataroot
     samples = ws.read("samples")
     if split is not None:
         splits = sorted(set(_col(samples, "split").tolist()))

@@ -51,16 +51,10 @@ from pipeline.io import (
     write_json_atomic,
     write_parquet_atomic,
 )
-from pipeline.schemas import HORIZON_STEPS
+from pipeline.schemas import HORIZON_STEPS, TRAIN_LOG
 from pipeline.workspace import Workspace
 
 TRAIN_LOG_FILE = "train_log.parquet"
-TRAIN_LOG = pa.schema([
-    ("epoch", pa.int32()), ("step", pa.int64()),  # global optimizer step after which it was logged
-    ("split", pa.string()),  # train | val
-    ("metric", pa.string()),  # loss, hm_loss, reg_loss, lr, samples_per_s, data_share, AP_det/<class>, mAP_det
-    ("value", pa.float64()), ("wall_s", pa.float64()),  # seconds since the run started (this process)
-])
 
 
 @dataclass(frozen=True)

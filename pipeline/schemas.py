@@ -118,10 +118,18 @@ MATCHES = pa.schema([
     ("ade_m", _f64), ("fde_m", _f64), ("pred_subclass", _str), ("gt_subclass", _str),
 ])
 
+# written by `fd train` as RUN/train_log.parquet (`fd query -w RUN "SELECT … FROM train_log"`)
+TRAIN_LOG = pa.schema([
+    ("epoch", pa.int32()), ("step", pa.int64()),  # global optimizer step after which it was logged
+    ("split", _str),  # train | val
+    ("metric", _str),  # loss, hm_loss, reg_loss, lr, samples_per_s, data_share, AP_det/<class>, …
+    ("value", _f64), ("wall_s", _f64),  # seconds since the run started (this process)
+])
+
 TABLES: dict[str, pa.Schema] = {
     "samples": SAMPLES, "sweeps": SWEEPS, "gt_tracks": GT_TRACKS, "gt_boxes": GT_BOXES,
     "detections": DETECTIONS, "predictions": PREDICTIONS,
-    "metrics": METRICS, "matches": MATCHES,
+    "metrics": METRICS, "matches": MATCHES, "train_log": TRAIN_LOG,
 }
 
 

@@ -17,10 +17,10 @@ import futuredet.train as train_mod
 from futuredet.config import Method, apply_overrides, make_config
 from futuredet.infer import infer, load_run
 from futuredet.toyworld import make_toy_workspace
-from futuredet.train import TRAIN_LOG, epoch_order, train
+from futuredet.train import epoch_order, train
 from pipeline.cli import app
 from pipeline.errors import FdInputError
-from pipeline.schemas import DETECTIONS
+from pipeline.schemas import DETECTIONS, TRAIN_LOG
 
 SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
          "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
