@@ -37,6 +37,7 @@ def main() -> None:
     args = ap.parse_args()
     out = args.keep or Path(tempfile.mkdtemp(prefix="fd-synth-bench-"))
     config = SynthConfig(scenes=args.scenes, duration_s=args.duration_s)
+    load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     cpu0 = _cpu()
     s = synthesize(config, out, workers=args.workers, overwrite=True, progress=False)
@@ -49,8 +50,8 @@ def main() -> None:
     print(f"wall {wall:.1f} s → {s.sweeps / wall:.1f} sweeps/s end to end")
     # on a shared machine wall time includes other users' load; CPU time does not
     print(f"cpu {cpu:.1f} s (all processes) → {s.sweeps / cpu:.1f} sweeps per CPU-second, "
-          f"{2 * s.sweeps / cpu:.1f} sweeps/s on 2 dedicated cores; load avg now "
-          f"{os.getloadavg()[0]:.1f}")
+          f"{2 * s.sweeps / cpu:.1f} sweeps/s on 2 dedicated cores; 1-min load avg "
+          f"{load0:.1f} before, {os.getloadavg()[0]:.1f} after")
     print(f"disk {size / 2**30:.2f} GiB ({size / s.sweeps / 2**10:.0f} KiB/sweep; "
           f"tables {_du(out / config.version) / 2**20:.1f} MiB)")
     if args.keep is None:

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.errors import FdInputError
 from pipeline.synth import (
@@ -20,7 +22,15 @@ from pipeline.synth import (
 )
 from pipeline.synth.agents import CAR, EGO, PED, annotated_keyframes, keyframe_subclasses
 from pipeline.synth.config import KEYFRAME_EVERY, SWEEP_HZ
+from pipeline.synth.lidar import Lidar, SceneCaster
 from pipeline.synth.world import _rect_corners
+from pipeline.synth.writer import (
+    LIDAR_TRANSLATION,
+    _yaw_matrix,
+    dump_table,
+    join_chunks,
+    table_chunk,
+)
 
 TINY = SynthConfig(scenes=2, duration_s=4.0, seed=3, lidar=LidarParams(azimuth_steps=500))
 
@@ -87,7 +97,10 @@ def test_point_files(nusc, tiny):
         assert raw[:, 3].min() >= 0 and raw[:, 3].max() <= 255
         r = np.linalg.norm(raw[:, :3], axis=1)
         assert r.min() >= 0.9 and r.max() <= 80.5
-        assert np.median(raw[:, 2]) == pytest.approx(-1.84, abs=0.3)  # ground, sensor frame
+        # ground at z = −1.84 m in the sensor frame: the lower quartile, and ≥ 30 % of the points
+        # (the median is not: near parked cars and buildings about half the points are above)
+        assert np.quantile(raw[:, 2], 0.25) == pytest.approx(-1.84, abs=0.05)
+        assert np.mean(np.abs(raw[:, 2] + 1.84) < 0.1) > 0.3
         pc = LidarPointCloud.from_file(str(tiny / sd["filename"]))
         assert pc.points.shape == (4, len(raw))
     # 32 beams × 500 steps: half of nuScenes-like 20–35k points
@@ -287,3 +300,78 @@ def test_ego_not_annotated_and_attributes(nusc):
         assert ann["visibility_token"] in {"1", "2", "3", "4"}
     _, a = simulate_scene(TINY, 0)
     assert not annotated_keyframes(a, TINY)[EGO].any()
+
+
+# ------------------------------------------------------------------ speed-ups that must not change bytes
+
+
+def test_cylinder_cells_hand_case():
+    """A cylinder (radius 1 m, 1.5 m tall) 10 m ahead of a sensor 1.84 m up: elevations from
+    atan2(−1.89, 9) = −11.86° to atan2(−0.34, 11) = −1.77° → beams 15…21 of 32 (−10.65° … −2.90°;
+    beams 14 and 22 are −11.94° and −1.61°); azimuth ±asin(0.1) = ±5.74° → steps −16…16 of
+    1000 (0.36° each, one step of slack either side)."""
+    lidar = Lidar(LidarParams())
+    origin = np.array([0.0, 0.0, 1.84])
+    cover = lidar.cells(np.array([10.0]), np.array([0.0]), np.array([1.0]), np.array([1.5]),
+                        origin, 0.0)
+    assert cover.shape == (32, 1000) and cover.sum() == 7 * 33
+    assert cover[15:22][:, list(range(-16, 17))].all()
+    # turned by +90°, the same cylinder is at sensor azimuth −90° = step 750
+    turned = lidar.cells(np.array([10.0]), np.array([0.0]), np.array([1.0]), np.array([1.5]),
+                         origin, np.pi / 2)
+    assert turned.sum() == 7 * 33 and turned[15:22, 734:767].all()
+    # a cylinder around the sensor: every ray
+    around = lidar.cells(np.array([0.5]), np.array([0.0]), np.array([1.0]), np.array([1.5]),
+                         origin, 0.0)
+    assert around.all()
+
+
+def test_agent_ray_prefilter_keeps_every_agent_hit():
+    """Rays outside `SceneCaster.agent_rays` cannot hit an agent (casting every ray against the
+    agents' scene hits only selected rays), so casting the selection alone gives the same
+    points; and the selection is a real filter."""
+    config = SynthConfig(scenes=1, duration_s=4.0, seed=3)
+    world, agents = simulate_scene(config, 0)
+    lidar = Lidar(config.lidar)
+    caster = SceneCaster(world, agents, lidar, nthreads=1)
+    import open3d as o3d
+
+    n_hit = n_sel = n_rays = 0
+    for t in range(0, config.n_sweeps, 8):
+        r_e = _yaw_matrix(float(agents.yaw[EGO, t]))
+        origin = np.array([agents.x[EGO, t], agents.y[EGO, t], 0.0]) + r_e @ np.asarray(LIDAR_TRANSLATION)
+        rot = r_e @ _yaw_matrix(-np.pi / 2)
+        d = np.hypot(agents.x[:, t] - origin[0], agents.y[:, t] - origin[1])
+        near = np.flatnonzero((d < 90.0) & (agents.kind != EGO))
+        caster._build(t, near)
+        rays = np.empty((len(lidar.dirs), 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = lidar.dirs32 @ rot.T.astype(np.float32)
+        t_dyn = caster._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+        sel = caster.agent_rays(t, near, origin, float(np.arctan2(rot[1, 0], rot[0, 0])))
+        hit = np.flatnonzero(np.isfinite(t_dyn))
+        assert np.isin(hit, sel).all(), t
+        n_hit, n_sel, n_rays = n_hit + len(hit), n_sel + len(sel), n_rays + len(rays)
+    assert n_hit > 10_000 and n_sel < 0.5 * n_rays
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=6),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=8)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.lists(st.dictionaries(st.text(max_size=5), _json, max_size=4), max_size=4),
+                max_size=4))
+def test_table_chunks_join_to_the_same_json(scenes):
+    """Tables encoded per scene in the workers and joined are byte-identical to one dump."""
+    joined = join_chunks([table_chunk(records) for records in scenes])
+    assert joined == dump_table([r for records in scenes for r in records])
+
+
+def test_table_chunks_hand_case():
+    assert table_chunk([]) == "" and join_chunks(["", ""]) == dump_table([]) == b"[]\n"
+    a, b = [{"t": "x", "v": [1.5, 2]}], [{}, {"e": []}]
+    assert join_chunks([table_chunk(a), "", table_chunk(b)]) == (
+        b'[\n{\n"t": "x",\n"v": [\n1.5,\n2\n]\n},\n{},\n{\n"e": []\n}\n]\n')

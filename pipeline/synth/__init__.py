@@ -15,8 +15,10 @@
   (sensor x = ego right, sensor y = ego forward), without nuScenes' ~1° tilt.
 - Each sweep is ray-cast at its timestamp: motion during the 50 ms revolution is ignored.
 - `num_lidar_pts` = nuscenes-devkit `points_in_box` count of the keyframe's points in the
-  global frame (computed through the devkit itself); `num_radar_pts` = 0; `visibility` from
-  occlusion of 15 sample points per box (see `lidar.SceneCaster.visibility`).
+  global frame (the devkit's LidarPointCloud / Box / points_in_box arithmetic repeated
+  operation for operation, without importing the devkit; tests compare with the devkit itself);
+  `num_radar_pts` = 0; `visibility` from occlusion of 15 sample points per box (see
+  `lidar.SceneCaster.visibility`).
 - Categories `vehicle.car`, `human.pedestrian.adult`; the 8 nuScenes attributes (cars:
   parked / moving / stopped, pedestrians: moving / standing); visibility tokens "1".."4".
 - Motion mix (`MotionMix`, presets in `config.PRESETS`): `default` resembles nuScenes cars —
@@ -30,7 +32,12 @@
   history continues straight, left or right.
 
 Size and speed (benchmarks/synth.py): the default world (20 scenes × 20 s, 8020 sweeps,
-~26k points per sweep) is 3.9 GiB (511 KiB per sweep, tables 20 MiB).
+~26k points per sweep) is 3.9 GiB (512 KiB per sweep, tables 24 MiB). With `--workers 2` on 2
+cores it takes ≈ 12 ms of CPU per sweep (≈ 165 sweeps/s on 2 dedicated cores; 58 s wall at load
+≈ 4, more when others share the cores). Each worker casts with one open3d thread and one BLAS
+thread (the matrices are tiny: more threads only oversubscribe the cores), the agents' scene
+only with the rays that can reach an agent (`lidar.SceneCaster.agent_rays`), and encodes its
+scene's table records itself (`writer.table_chunk`), so the tables are only joined at the end.
 
 Deterministic: scene i draws from `SeedSequence([seed, i, ·])` only, so files are byte-identical
 for a seed whatever `workers`. Output is built in out/.tmp-<version>/ (resumable: finished
@@ -48,6 +55,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from queue import Empty
 
 from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable, write_bytes_atomic, write_json_atomic
@@ -55,12 +63,13 @@ from pipeline.synth.config import PRESETS, LidarParams, MotionMix, MotionParams,
 from pipeline.synth.writer import (
     SCENE_TABLES,
     TABLE_NAMES,
-    SceneStats,
     dump_table,
     generate_scene,
     global_tables,
+    join_chunks,
     scene_name,
     simulate_scene,
+    table_chunk,
 )
 
 __all__ = [
@@ -77,6 +86,7 @@ __all__ = [
 
 SPLITS_FILE = "splits.json"
 CONFIG_FILE = "synth.json"
+PART = "{:05d}.chunks.json"  # a finished scene in .tmp-<version>/.parts: its encoded tables
 
 
 @dataclass(frozen=True)
@@ -128,6 +138,15 @@ def _init_worker(queue) -> None:
     _QUEUE = queue
 
 
+def _scene_part(config: SynthConfig, index: int, root: Path, nthreads: int, tick) -> bytes:
+    """Generate scene `index` → its part file: the JSON-encoded share of each scene table
+    (`table_chunk`), record counts and stats. Encoding here keeps it parallel over workers."""
+    tables, stats = generate_scene(config, index, root, nthreads=nthreads, tick=tick)
+    part = {"chunks": {n: table_chunk(tables[n]) for n in SCENE_TABLES},
+            "counts": {n: len(tables[n]) for n in SCENE_TABLES}, "stats": to_jsonable(stats)}
+    return json.dumps(part).encode()
+
+
 def _run_scene(config: SynthConfig, index: int, root: str, nthreads: int):
     pending = [0]
 
@@ -137,10 +156,10 @@ def _run_scene(config: SynthConfig, index: int, root: str, nthreads: int):
             _QUEUE.put(pending[0])
             pending[0] = 0
 
-    tables, stats = generate_scene(config, index, Path(root), nthreads=nthreads, tick=tick)
+    part = _scene_part(config, index, Path(root), nthreads, tick)
     if pending[0] and _QUEUE is not None:
         _QUEUE.put(pending[0])
-    return index, tables, stats
+    return index, part
 
 
 def synthesize(config: SynthConfig, out: Path, workers: int = 1, *, overwrite: bool = False,
@@ -168,12 +187,11 @@ def synthesize(config: SynthConfig, out: Path, workers: int = 1, *, overwrite: b
     (tmp / CONFIG_FILE).write_text(cfg_json)
 
     start = time.perf_counter()
-    todo = [i for i in range(config.scenes) if not (parts / f"{i:05d}.json").exists()]
+    todo = [i for i in range(config.scenes) if not (parts / PART.format(i)).exists()]
     sweeps_total = config.scenes * config.n_sweeps
 
-    def save(index, tables, stats: SceneStats):
-        payload = {"tables": tables, "stats": to_jsonable(stats)}
-        write_bytes_atomic(json.dumps(payload).encode(), parts / f"{index:05d}.json")
+    def save(index: int, part: bytes):
+        write_bytes_atomic(part, parts / PART.format(index))
 
     from rich.progress import (
         BarColumn,
@@ -190,53 +208,51 @@ def synthesize(config: SynthConfig, out: Path, workers: int = 1, *, overwrite: b
                             completed=(config.scenes - len(todo)) * config.n_sweeps)
         if workers == 1 or len(todo) <= 1:
             for i in todo:
-                _, tables, stats = _run_scene_inline(config, i, tmp, lambda n: bar.advance(task, n))
-                save(i, tables, stats)
+                save(i, _scene_part(config, i, tmp, 0, lambda n: bar.advance(task, n)))
         else:
             ctx = get_context("spawn")
-            queue = ctx.Manager().Queue()
+            queue = ctx.Queue()  # progress ticks; inherited by the workers at spawn
             with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx,
                                      initializer=_init_worker, initargs=(queue,)) as pool:
                 futures = {pool.submit(_run_scene, config, i, str(tmp), 1) for i in todo}
                 while futures:
                     done, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
-                    while not queue.empty():
-                        bar.advance(task, queue.get())
+                    try:
+                        while True:
+                            bar.advance(task, queue.get_nowait())
+                    except Empty:
+                        pass
                     for f in done:
-                        i, tables, stats = f.result()
-                        save(i, tables, stats)
+                        save(*f.result())
                 bar.update(task, completed=sweeps_total)
     summary = _finalize(config, out, tmp, overwrite, time.perf_counter() - start, workers)
     return summary
 
 
-def _run_scene_inline(config, index, tmp, tick):
-    tables, stats = generate_scene(config, index, tmp, nthreads=0, tick=tick)
-    return index, tables, stats
-
-
 def _finalize(config: SynthConfig, out: Path, tmp: Path, overwrite: bool, seconds: float,
               workers: int) -> SynthSummary:
-    tables = global_tables(config)
-    for name in SCENE_TABLES:
-        tables[name] = []
+    files = {name: dump_table(records) for name, records in global_tables(config).items()}
+    chunks = {name: [] for name in SCENE_TABLES}
+    counts = dict.fromkeys(SCENE_TABLES, 0)
     n_points = n_bytes = 0
     for i in range(config.scenes):
-        payload = json.loads((tmp / ".parts" / f"{i:05d}.json").read_text())
+        part = json.loads((tmp / ".parts" / PART.format(i)).read_text())
         for name in SCENE_TABLES:
-            tables[name] += payload["tables"][name]
-        n_points += payload["stats"]["points"]
-        n_bytes += payload["stats"]["bytes"]
-    assert set(tables) == set(TABLE_NAMES)
+            chunks[name].append(part["chunks"][name])
+            counts[name] += part["counts"][name]
+        n_points += part["stats"]["points"]
+        n_bytes += part["stats"]["bytes"]
+    files.update({name: join_chunks(chunks[name]) for name in SCENE_TABLES})
+    assert set(files) == set(TABLE_NAMES)
     summary = SynthSummary(
         dataroot=out, version=config.version, scenes=config.scenes,
-        sweeps=len(tables["sample_data"]), keyframes=len(tables["sample"]),
-        annotations=len(tables["sample_annotation"]), instances=len(tables["instance"]),
+        sweeps=counts["sample_data"], keyframes=counts["sample"],
+        annotations=counts["sample_annotation"], instances=counts["instance"],
         points=n_points, bytes=n_bytes, seconds=seconds, workers=workers)
     staged = tmp / config.version
     staged.mkdir(exist_ok=True)
     for name in TABLE_NAMES:
-        write_bytes_atomic(dump_table(tables[name]), staged / f"{name}.json")
+        write_bytes_atomic(files[name], staged / f"{name}.json")
     write_json_atomic(splits_for(config), staged / SPLITS_FILE)
     record = {"config": config, "summary": {k: v for k, v in to_jsonable(summary).items()
                                             if k not in ("dataroot", "seconds", "workers")}}

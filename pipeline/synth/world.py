@@ -253,7 +253,8 @@ def static_mesh(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return verts, faces, kind
 
 
-_UNIT_V = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (0.0, 1.0)])
+UNIT_BOX = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (0.0, 1.0)])
+_UNIT_V = UNIT_BOX  # box_mesh's unit box: x, y ∈ ±0.5, z ∈ {0, 1}
 _UNIT_F = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
                     [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
 BOX_TRIS = len(_UNIT_F)

@@ -96,27 +96,68 @@ def _yaw_matrix(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _lidar_counts(path: Path, pose: dict, anns: list[dict]) -> list[int]:
-    """num_lidar_pts exactly as the devkit counts: the file read by LidarPointCloud, moved to
-    the global frame via calibrated_sensor then ego_pose, `points_in_box` per annotation."""
-    from nuscenes.utils.data_classes import Box, LidarPointCloud
-    from nuscenes.utils.geometry_utils import points_in_box
+# Box.corners' unit corners (devkit order: the first four face forward)
+_CORNER_X = np.array([1, 1, 1, 1, -1, -1, -1, -1])
+_CORNER_Y = np.array([1, -1, -1, 1, 1, -1, -1, 1])
+_CORNER_Z = np.array([1, 1, -1, -1, 1, 1, -1, -1])
+
+
+def _points_in_box(ann: dict, points: np.ndarray) -> np.ndarray:
+    """nuscenes-devkit `points_in_box(Box(translation, size, Quaternion(rotation)), points)`
+    (points (3, n) → (n,) bool), repeated operation for operation so that it gives the same
+    floats: `Box.corners`, then the projections on three edges from corner 0."""
     from pyquaternion import Quaternion
 
-    pc = LidarPointCloud.from_file(str(path))
-    pc.rotate(Quaternion(LIDAR_ROTATION).rotation_matrix)
-    pc.translate(np.array(LIDAR_TRANSLATION))
-    pc.rotate(Quaternion(pose["rotation"]).rotation_matrix)
-    pc.translate(np.array(pose["translation"]))
-    xyz = pc.points[:3]
+    w, l, h = np.array(ann["size"]) * 1.0
+    corners = np.vstack((l / 2 * _CORNER_X, w / 2 * _CORNER_Y, h / 2 * _CORNER_Z))
+    corners = np.dot(Quaternion(ann["rotation"]).rotation_matrix, corners)
+    x, y, z = np.array(ann["translation"])
+    corners[0, :] = corners[0, :] + x
+    corners[1, :] = corners[1, :] + y
+    corners[2, :] = corners[2, :] + z
+    p1 = corners[:, 0]
+    i, j, k = corners[:, 4] - p1, corners[:, 1] - p1, corners[:, 3] - p1
+    v = points - p1.reshape((-1, 1))
+    iv, jv, kv = np.dot(i, v), np.dot(j, v), np.dot(k, v)
+    mask_x = np.logical_and(0 <= iv, iv <= np.dot(i, i))
+    mask_y = np.logical_and(0 <= jv, jv <= np.dot(j, j))
+    mask_z = np.logical_and(0 <= kv, kv <= np.dot(k, k))
+    return np.logical_and(np.logical_and(mask_x, mask_y), mask_z)
+
+
+def _lidar_counts(points: np.ndarray, pose: dict, anns: list[dict]) -> list[int]:
+    """num_lidar_pts exactly as the devkit counts them, for the keyframe's points (M, 5) float32
+    as written: held as LidarPointCloud holds a file ((4, M) float32 view of the (M, 5) rows),
+    moved to the global frame with its rotate / translate (calibrated_sensor, then ego_pose),
+    then `points_in_box` per annotation. The devkit's arithmetic is repeated rather than
+    imported (importing nuscenes costs seconds per worker); tests compare with the devkit."""
+    from pyquaternion import Quaternion
+
+    pc = points.copy()[:, :4].T
+
+    def rotate(rot):  # LidarPointCloud.rotate
+        pc[:3, :] = np.dot(rot, pc[:3, :])
+
+    def translate(x):  # LidarPointCloud.translate
+        for d in range(3):
+            pc[d, :] = pc[d, :] + x[d]
+
+    rotate(Quaternion(LIDAR_ROTATION).rotation_matrix)
+    translate(np.array(LIDAR_TRANSLATION))
+    rotate(Quaternion(pose["rotation"]).rotation_matrix)
+    translate(np.array(pose["translation"]))
+    xyz = pc[:3]
+    order = np.argsort(xyz[0])
+    xs = xyz[0][order]
     out = []
     for ann in anns:
-        c = np.asarray(ann["translation"])
+        c = ann["translation"]
         reach = 0.5 * float(np.linalg.norm(ann["size"])) + 0.5
-        # a superset of the box's points; points_in_box is element-wise, so the count is exact
-        near = np.flatnonzero((np.abs(xyz[0] - c[0]) < reach) & (np.abs(xyz[1] - c[1]) < reach))
-        box = Box(ann["translation"], ann["size"], Quaternion(ann["rotation"]))
-        out.append(int(points_in_box(box, xyz[:, near]).sum()) if len(near) else 0)
+        # a superset of the box's points, in file order; points_in_box is element-wise, so the
+        # count is exact
+        cand = order[np.searchsorted(xs, c[0] - reach):np.searchsorted(xs, c[0] + reach)]
+        near = np.sort(cand[np.abs(xyz[1, cand] - c[1]) < reach])
+        out.append(int(_points_in_box(ann, xyz[:, near]).sum()) if len(near) else 0)
     return out
 
 
@@ -131,7 +172,18 @@ def generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int = 
                    tick=None) -> tuple[dict[str, list[dict]], SceneStats]:
     """Simulate and cast scene `index`, writing point files and its map under `root`
     (samples/LIDAR_TOP, sweeps/LIDAR_TOP, maps). Returns its table records and stats.
-    `tick(n)` is called as sweeps complete."""
+    `tick(n)` is called as sweeps complete; `nthreads` are open3d's ray-casting threads (0: all
+    cores)."""
+    from threadpoolctl import threadpool_limits
+
+    # the per-sweep matrix products are tiny ((32000, 3) @ (3, 3)): BLAS threads cost ~6× the
+    # CPU time they save, and with 2 workers they oversubscribe the cores (same results)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _generate_scene(config, index, root, nthreads, tick)
+
+
+def _generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int,
+                    tick) -> tuple[dict[str, list[dict]], SceneStats]:
     from pipeline.synth.lidar import Lidar, SceneCaster, visibility_token
 
     world, agents = simulate_scene(config, index)
@@ -174,10 +226,9 @@ def generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int = 
         k = t // KEYFRAME_EVERY if key else t // KEYFRAME_EVERY + 1
         folder = "samples" if key else "sweeps"
         filename = f"{folder}/{LIDAR}/{log_name}__{LIDAR}__{ts}.pcd.bin"
-        data = pts.tobytes()
-        (root / filename).write_bytes(data)
+        pts.tofile(root / filename)  # one write of the contiguous (M, 5) float32 rows
         n_points += len(pts)
-        n_bytes += len(data)
+        n_bytes += pts.nbytes
         sample_data.append({
             "token": sd_tok[t], "sample_token": sample_tok[k], "ego_pose_token": sd_tok[t],
             "calibrated_sensor_token": cs_tok, "timestamp": ts, "fileformat": "pcd",
@@ -208,7 +259,7 @@ def generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int = 
                     "prev": ann_tok(n, k - 1) if k > 0 and annotated[n, k - 1] else "",
                     "next": ann_tok(n, k + 1) if k + 1 < K and annotated[n, k + 1] else "",
                     "num_lidar_pts": 0, "num_radar_pts": 0})
-            for ann, c in zip(anns, _lidar_counts(root / filename, pose, anns)):
+            for ann, c in zip(anns, _lidar_counts(pts, pose, anns)):
                 ann["num_lidar_pts"] = c
             annotations += anns
         if tick is not None:
@@ -244,3 +295,16 @@ def generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int = 
 
 def dump_table(records: list[dict]) -> bytes:
     return (json.dumps(records, indent=0) + "\n").encode()
+
+
+def table_chunk(records: list[dict]) -> str:
+    """One scene's share of a `dump_table` file. With indent=0 no nesting level is indented, so
+    a table file is "[", newline, the scenes' chunks joined by comma-newline, newline, "]": the
+    workers encode their scenes in parallel and `join_chunks` only concatenates."""
+    return json.dumps(records, indent=0)[2:-2] if records else ""
+
+
+def join_chunks(chunks: list[str]) -> bytes:
+    """`dump_table` of the concatenated records of `chunks` (from `table_chunk`)."""
+    body = ",\n".join(c for c in chunks if c)
+    return ("[\n" + body + "\n]\n" if body else "[]\n").encode()
