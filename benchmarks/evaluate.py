@@ -8,14 +8,20 @@ K = 1 and 5, all subclasses, writes metrics/matches) is timed end to end, then t
 
     python benchmarks/evaluate.py [--samples 6019] [--skip-devkit]
 
-Last line: {"fd_s": …, "devkit_s": …, "ratio": …, "fd_peak_rss_mb": …}
+Also prints the CPU seconds of the `fd evaluate` process, its in-process stage timings
+(load = read + validate, match, metrics, write incl. building the matches rows; from its
+evaluate.json) and the 1-minute load average: wall times on a shared machine are only
+comparable at similar load.
+
+Last line: {"fd_s": …, "devkit_s": …, "ratio": …, "fd_peak_rss_mb": …, "fd_cpu_s": …,
+"fd_stages_s": {…}, "load_avg_1m": …}
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import subprocess
 import sys
 import tempfile
@@ -165,6 +171,43 @@ def devkit_seconds(case: dict) -> float:
     return dt
 
 
+def _vm_hwm_mb(pid: int) -> float:
+    """Peak resident memory of process `pid` since its exec (VmHWM), 0 if unknown."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def run_measured(cmd: list[str], log: Path) -> tuple[int, str, float, float, float]:
+    """Run `cmd`; return (exit code, output, wall s, peak RSS MB, CPU s of the child).
+
+    The peak is the child's own VmHWM, polled every 20 ms (it only grows, and the run ends
+    with output writing well after the peak). `ru_maxrss` of a child spawned from this
+    process would report this process's RSS when larger: the kernel records the spawning
+    address space's high-water mark at exec.
+    """
+    t0 = time.perf_counter()
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+        peak = 0.0
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            peak = max(peak, _vm_hwm_mb(proc.pid))
+            time.sleep(0.02)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if peak == 0.0:  # no /proc: fall back to the (possibly inflated) rusage peak
+        peak = usage.ru_maxrss / 1024
+    return proc.returncode, log.read_text(), wall, peak, usage.ru_utime + usage.ru_stime
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=6019)
@@ -182,20 +225,23 @@ def main() -> None:
         cmd = [sys.executable, "-m", "pipeline.cli", "evaluate", "--data", str(ws),
                "--predictions", str(ws / "predictions"), "--classes", "car", "--k", "1,5",
                "--out", str(Path(tmp) / "eval")]
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        fd_s = time.perf_counter() - t0
-        if proc.returncode != 0:
-            print(proc.stdout, proc.stderr)
-            raise SystemExit(proc.returncode)
-        print(proc.stdout)
-        rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        print(f"fd evaluate (subprocess, end to end): {fd_s:.2f} s, peak RSS {rss_mb:.0f} MB")
+        rc, output, fd_s, rss_mb, cpu_s = run_measured(cmd, Path(tmp) / "fd.log")
+        print(output)
+        if rc != 0:
+            raise SystemExit(rc)
+        stages = json.loads((Path(tmp) / "eval" / "evaluate.json").read_text())["summary"][
+            "timings_s"]
+        load_avg = os.getloadavg()[0]
+        print(f"fd evaluate (subprocess, end to end): {fd_s:.2f} s wall, {cpu_s:.2f} s CPU, "
+              f"peak RSS {rss_mb:.0f} MB, load average {load_avg:.2f} on {os.cpu_count()} CPUs")
+        print("in-process: " + ", ".join(f"{k} {v:.2f} s" for k, v in stages.items())
+              + f"; process start + imports + summary ≈ {fd_s - sum(stages.values()):.2f} s")
     devkit_s = None if args.skip_devkit else devkit_seconds(case)
     print(json.dumps({"fd_s": round(fd_s, 3), "devkit_s": None if devkit_s is None
                       else round(devkit_s, 3),
                       "ratio": None if devkit_s is None else round(devkit_s / fd_s, 2),
-                      "fd_peak_rss_mb": round(rss_mb, 1)}))
+                      "fd_peak_rss_mb": round(rss_mb, 1), "fd_cpu_s": round(cpu_s, 2),
+                      "fd_stages_s": stages, "load_avg_1m": round(load_avg, 2)}))
 
 
 if __name__ == "__main__":

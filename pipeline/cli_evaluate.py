@@ -55,7 +55,10 @@ def evaluate_command(
         console.print(f"[yellow]--allow-subset: {result.summary['subset']}[/yellow]")
     print_summary(result, console)
     console.print(f"wrote {out}/metrics.parquet ({result.metrics.num_rows} rows), "
-                  f"matches.parquet ({result.matches_encoded.num_rows} rows), evaluate.json")
+                  f"matches.parquet ({result.num_matches} rows), evaluate.json")
+    times = result.summary.get("timings_s", {})
+    console.print("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items())
+                  + f" (total {sum(times.values()):.2f} s)")
 
 
 def print_summary(result, console: Console) -> None:

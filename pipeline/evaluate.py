@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -161,16 +163,27 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     normals (shapely would take minutes for millions of predicted trajectories); touching
     boxes do not overlap, as IoU = 0 for them.
     """
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    return _overlaps(a, b, (a[:, :2],))[0]
+
+
+def _overlaps(a: np.ndarray, b: np.ndarray, a_centres: Sequence[np.ndarray]) -> list:
+    """`boxes_overlap` of b with box a moved to each (N, 2) centre in `a_centres` (the
+    rotation terms and extents are computed once)."""
     ca, sa, cb, sb = np.cos(a[:, 4]), np.sin(a[:, 4]), np.cos(b[:, 4]), np.sin(b[:, 4])
     c = np.abs(ca * cb + sa * sb)  # |cos(yaw_b − yaw_a)|
     s = np.abs(sa * cb - ca * sb)  # |sin(yaw_b − yaw_a)|
     wa, la, wb, lb = a[:, 2] / 2, a[:, 3] / 2, b[:, 2] / 2, b[:, 3] / 2
-    ok = np.abs(dx * ca + dy * sa) < la + lb * c + wb * s  # a's length axis
-    ok &= np.abs(-dx * sa + dy * ca) < wa + lb * s + wb * c  # a's width axis
-    ok &= np.abs(dx * cb + dy * sb) < lb + la * c + wa * s  # b's length axis
-    ok &= np.abs(-dx * sb + dy * cb) < wb + la * s + wa * c  # b's width axis
-    return ok
+    reach = (la + lb * c + wb * s, wa + lb * s + wb * c,  # along a's length / width axis
+             lb + la * c + wa * s, wb + la * s + wa * c)  # along b's length / width axis
+    out = []
+    for xy in a_centres:
+        dx, dy = b[:, 0] - xy[:, 0], b[:, 1] - xy[:, 1]
+        ok = np.abs(dx * ca + dy * sa) < reach[0]
+        ok &= np.abs(-dx * sa + dy * ca) < reach[1]
+        ok &= np.abs(dx * cb + dy * sb) < reach[2]
+        ok &= np.abs(-dx * sb + dy * cb) < reach[3]
+        out.append(ok)
+    return out
 
 
 def subclass_codes(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.ndarray
@@ -182,11 +195,11 @@ def subclass_codes(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.
     by v·dt, last) > 0 → linear; else non-linear.
     """
     v = np.nan_to_num(v, nan=0.0)
-    shifted = first.copy()
-    shifted[:, :2] += v * dt_s[:, None]
+    shifted = first[:, :2] + v * dt_s[:, None]
+    static, linear = _overlaps(first, last, (first[:, :2], shifted))
     out = np.full(first.shape[0], 2, np.int8)
-    out[boxes_overlap(shifted, last)] = 1
-    out[boxes_overlap(first, last)] = 0
+    out[linear] = 1
+    out[static] = 0
     return out
 
 
@@ -319,7 +332,8 @@ class GroundTruth:
         for name in ("samples", "gt_tracks", "gt_boxes"):
             if not ws.table_path(name).exists():
                 raise FdInputError(f"workspace {data} lacks table {name}; run `fd prepare` first")
-        return cls.from_tables(ws.read("samples"), ws.read("gt_tracks"), ws.read("gt_boxes"))
+        return cls.from_tables(*(read_parquet(ws.table_path(name), name)
+                                 for name in ("samples", "gt_tracks", "gt_boxes")))
 
     def subclass(self, horizon: int) -> np.ndarray:
         """(N,) subclass of each trajectory at `horizon` steps (None where it ends earlier)."""
@@ -338,10 +352,17 @@ class GroundTruth:
         return out
 
 
+def _np(col: pa.ChunkedArray) -> np.ndarray:
+    """A NULL-free numeric column as numpy (a zero-copy view when it is one chunk)."""
+    return col.chunk(0).to_numpy() if col.num_chunks == 1 else col.to_numpy()
+
+
 def _f64(table: pa.Table, name: str) -> np.ndarray:
+    """A numeric column as float64 with NULL → NaN (a read-only zero-copy view when it can)."""
     col = table.column(name)
     if col.null_count == 0 and col.type == pa.float64():
-        return np.asarray(col.combine_chunks().to_numpy(zero_copy_only=False), np.float64)
+        arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+        return np.asarray(arr.to_numpy(zero_copy_only=False), np.float64)
     return np.asarray(col.cast(pa.float64()).fill_null(np.nan).to_numpy(), dtype=np.float64)
 
 
@@ -349,7 +370,9 @@ def _f64(table: pa.Table, name: str) -> np.ndarray:
 class Hypotheses:
     """Predicted trajectories, grouped by detection.
 
-    D detections, H hypotheses (sorted by detection, then rank). Boxes are x, y, w, l, yaw.
+    D detections, H hypotheses (sorted by detection, then rank). Box parameters are separate
+    (H, horizon + 1) arrays: for input rows already in order they are views of the input
+    columns, not copies (hundreds of MB for nuScenes val).
     """
 
     methods: tuple[str, ...]
@@ -362,8 +385,25 @@ class Hypotheses:
     count: np.ndarray  # (D,) hypotheses of the detection
     hyp_id: np.ndarray  # (H,) int: the `hypothesis` column
     hyp_forecast_score: np.ndarray  # (H,)
-    boxes: np.ndarray  # (H, horizon + 1, 5)
+    x: np.ndarray  # (H, horizon + 1) centre x per step, m
+    y: np.ndarray  # (H, horizon + 1) centre y per step, m
+    w: np.ndarray  # (H, horizon + 1) width, m
+    l: np.ndarray  # (H, horizon + 1) length, m
+    yaw: np.ndarray  # (H, horizon + 1) rad
     velocity0: np.ndarray  # (H, 2), NaN where NULL
+
+    def box(self, step: int, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """(n, 5) x, y, w, l, yaw boxes of hypotheses `idx` at `step`."""
+        return np.stack([a[idx, step] for a in (self.x, self.y, self.w, self.l, self.yaw)], -1)
+
+    def xy(self, step: int, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """(n, 2) centres of hypotheses `idx` at `step`."""
+        return np.stack([self.x[idx, step], self.y[idx, step]], -1)
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(H, horizon + 1, 5) x, y, w, l, yaw (a copy)."""
+        return np.stack([self.x, self.y, self.w, self.l, self.yaw], -1)
 
 
 def _validation_error(msg: str) -> FdInputError:
@@ -407,47 +447,67 @@ def as_predictions(table: pa.Table) -> pa.Table:
     return table
 
 
+def _narrow_int(n: int) -> type:
+    """The narrowest signed integer type that holds 0 … n."""
+    return next(t for t in (np.int8, np.int16, np.int32, np.int64) if n <= np.iinfo(t).max)
+
+
 def _encode(col: pa.ChunkedArray) -> tuple[np.ndarray, list]:
-    """A string (or dictionary<string>) column → (int64 codes, list of the values used)."""
+    """A string (or dictionary<string>) column → (int codes, list of the values used); codes
+    of the narrowest integer type (millions of rows: int8 codes are a quarter of int32)."""
     if pa.types.is_dictionary(col.type):
         col = col.unify_dictionaries()
         if col.num_chunks == 0:
             return np.zeros(0, np.int64), []
-        codes = np.concatenate([c.indices.to_numpy(zero_copy_only=False) for c in col.chunks])
         values = col.chunk(0).dictionary.to_pylist()
+        itype = _narrow_int(len(values))
+        codes = np.concatenate([c.indices.to_numpy(zero_copy_only=False).astype(itype)
+                                for c in col.chunks])
     else:
         enc = pc.dictionary_encode(col.combine_chunks())
         codes, values = enc.indices.to_numpy(zero_copy_only=False), enc.dictionary.to_pylist()
-    codes = codes.astype(np.int64)
-    used = np.bincount(codes, minlength=len(values)) > 0
+    used = np.zeros(len(values), bool)
+    used[codes] = True  # (np.bincount would first widen millions of codes to int64)
     if used.all():
         return codes, values
     remap = np.cumsum(used) - 1
     return remap[codes], [v for v, u in zip(values, used) if u]
 
 
-def read_predictions(path: Path) -> pa.Table:
-    """Read a predictions/detections Parquet file or folder, string keys dictionary-encoded
-    (skips hashing millions of sample tokens)."""
+def read_parquet(path: Path, name: str, read_dictionary: Sequence[str] = ()) -> pa.Table:
+    """Read a Parquet file or a folder of them (skipping dot-files) as one single-chunk-per-file
+    table; `read_dictionary` columns (where present) come back dictionary-encoded.
+
+    Uses `pq.ParquetFile` rather than `pq.read_table`: the latter imports pyarrow.dataset
+    (≈ 0.5 s) and splits columns into many chunks. Memory-mapped: compressed pages are read
+    from the page cache instead of being copied into fresh buffers first (several times less
+    system time on this project's VMs, where first-touch memory is slow).
+    """
     import pyarrow.parquet as pq
 
     path = Path(path)
     if not path.exists():
-        raise FdInputError(f"predictions not found: {path}")
+        raise FdInputError(f"{name} not found: {path}")
     files = sorted(p for p in path.glob("*.parquet") if not p.name.startswith(".")) \
         if path.is_dir() else [path]
     if not files:
-        raise FdInputError(f"predictions folder holds no .parquet files: {path}")
+        raise FdInputError(f"{name} folder holds no .parquet files: {path}")
     try:
         parts = []
         for f in files:
             names = pq.read_schema(f).names
-            parts.append(pq.read_table(f, read_dictionary=[n for n in _STRING_KEYS
-                                                           if n in names]))
+            parts.append(pq.ParquetFile(f, memory_map=True, read_dictionary=[
+                n for n in read_dictionary if n in names]).read())
         return pa.concat_tables(parts, promote_options="default") if len(parts) > 1 \
             else parts[0]
     except (pa.ArrowInvalid, OSError) as exc:
-        raise FdInputError(f"cannot read predictions {path}: {exc}") from exc
+        raise FdInputError(f"cannot read {name} {path}: {exc}") from exc
+
+
+def read_predictions(path: Path) -> pa.Table:
+    """Read a predictions/detections Parquet file or folder, string keys dictionary-encoded
+    (skips hashing millions of sample tokens)."""
+    return read_parquet(path, "predictions", _STRING_KEYS)
 
 
 def load_hypotheses(table: pa.Table, samples: Samples, horizon: int,
@@ -467,7 +527,10 @@ def load_hypotheses(table: pa.Table, samples: Samples, horizon: int,
         if c not in ("vx_mps", "vy_mps") and col.null_count:
             raise _validation_error(f"column {c} has NULL values")
         vals = cols_f64[c] = _f64(t, c)
-        bad = ~np.isfinite(vals)
+        finite = np.isfinite(vals)
+        if finite.all():
+            continue
+        bad = ~finite
         if c in ("vx_mps", "vy_mps") and col.null_count:
             bad &= ~np.asarray(col.is_null().to_numpy(zero_copy_only=False), bool)
         if bad.any():
@@ -481,21 +544,23 @@ def load_hypotheses(table: pa.Table, samples: Samples, horizon: int,
     # sample tokens
     s_code, s_vals = _encode(t.column("sample_token"))
     pos = {tok: i for i, tok in enumerate(samples.tokens)}
-    s_map = np.array([pos.get(v, -1) for v in s_vals], np.int64)
+    s_map = np.array([pos.get(v, -1) for v in s_vals], np.int32)
     if (s_map < 0).any():
         missing = [v for v, m in zip(s_vals, s_map) if m < 0]
         raise _validation_error(f"{len(missing)} unknown sample token(s), e.g. "
                                 f"{', '.join(missing[:3])}")
+    # per-row arrays are kept narrow (int32 / int16 / int8): each int64 array of this length
+    # is ~30 MB of fresh memory for nuScenes val, slow to touch on shared VMs
     sample_idx = s_map[s_code]
     m_code, m_names = _encode(t.column("method"))
-    m_order = np.argsort(np.array(m_names, dtype=object)).astype(np.int64)
-    m_rank = np.empty_like(m_order)
+    m_order = np.argsort(np.array(m_names, dtype=object))
+    m_rank = np.empty(len(m_order), _narrow_int(len(m_order)))
     m_rank[m_order] = np.arange(len(m_order))
     method = m_rank[m_code]
     methods = tuple(sorted(m_names))
-    det = t.column("detection_id").to_numpy().astype(np.int64)
-    hyp = t.column("hypothesis").to_numpy().astype(np.int64)
-    step = t.column("step").to_numpy().astype(np.int64)
+    det = np.asarray(_np(t.column("detection_id")), np.int64)
+    hyp = _np(t.column("hypothesis"))  # int16
+    step = _np(t.column("step"))  # int8
     if step.size and step.min() < 0:
         raise _validation_error("negative step")
     if hyp.size and hyp.min() < 0:
@@ -509,28 +574,45 @@ def load_hypotheses(table: pa.Table, samples: Samples, horizon: int,
     dims = [len(methods), len(samples.tokens), int(det_rank.max()) + 1 if det.size else 1,
             int(hyp.max()) + 1 if hyp.size else 1, int(step.max()) + 1 if step.size else 1]
     if math.prod(dims) < 2 ** 62:
-        # one int64 key per row: (((method, sample), detection), hypothesis), step
-        hkey = ((method * dims[1] + sample_idx) * dims[2] + det_rank) * dims[3] + hyp
-        key = hkey * dims[4] + step
+        # one int64 key per row: (((method, sample), detection), hypothesis), then step;
+        # built in place
+        hkey = np.multiply(method, dims[1], dtype=np.int64)
+        hkey += sample_idx
+        hkey *= dims[2]
+        hkey += det_rank
+        hkey *= dims[3]
+        hkey += hyp
     else:  # pragma: no cover - astronomically many ids: densify the row keys first
         hkey = np.unique(np.stack([method, sample_idx, det_rank, hyp], 1), axis=0,
                          return_inverse=True)[1].reshape(-1)
-        key = hkey * dims[4] + step
-    identity = bool(key.size == 0 or np.all(key[1:] > key[:-1]))  # the usual case: in order
-    order = np.arange(key.size) if identity else np.argsort(key, kind="stable")
-    key, hkey = (key, hkey) if identity else (key[order], hkey[order])
-    dup = key[1:] == key[:-1]
-    if dup.any():
-        i = order[int(np.flatnonzero(dup)[0])]
-        raise _validation_error(
-            f"{int(dup.sum())} duplicate (method, sample_token, detection_id, hypothesis, step) "
-            f"row(s), e.g. ({m_names[m_code[i]]}, "
-            f"{samples.tokens[sample_idx[i]]}, {det[i]}, {hyp[i]}, {step[i]})")
+    # the usual case: rows already in (hkey, step) order without duplicates
+    same_h = hkey[1:] == hkey[:-1]
+    identity = bool(np.all((hkey[1:] > hkey[:-1]) | (same_h & (step[1:] > step[:-1]))))
+    order = None
+    if not identity:
+        key = hkey * dims[4]
+        key += step
+        order = np.argsort(key, kind="stable")
+        key, hkey = key[order], hkey[order]
+        dup = key[1:] == key[:-1]
+        if dup.any():
+            i = order[int(np.flatnonzero(dup)[0])]
+            raise _validation_error(
+                f"{int(dup.sum())} duplicate (method, sample_token, detection_id, hypothesis, "
+                f"step) row(s), e.g. ({m_names[m_code[i]]}, "
+                f"{samples.tokens[sample_idx[i]]}, {det[i]}, {hyp[i]}, {step[i]})")
+        del key
+        same_h = hkey[1:] == hkey[:-1]
+
+    def row(pos):
+        """Position(s) in key order → input row(s)."""
+        return pos if order is None else order[pos]
+
     # hypothesis boundaries (rows of one hypothesis are consecutive, steps ascending)
-    new_h = np.ones(order.size, bool)
-    new_h[1:] = hkey[1:] != hkey[:-1]
+    new_h = np.ones(hkey.size, bool)
+    new_h[1:] = ~same_h
     h_start = np.flatnonzero(new_h)
-    h_len = np.diff(np.r_[h_start, order.size])
+    h_len = np.diff(np.r_[h_start, hkey.size])
     n_steps_needed = horizon + 1
     o_st = step if identity else step[order]
     # steps 0..horizon must all be there: the first n rows of a hypothesis are 0, 1, …, n−1
@@ -539,29 +621,33 @@ def load_hypotheses(table: pa.Table, samples: Samples, horizon: int,
         steps_ok = o_st[h_start + n_steps_needed - 1] == horizon
     if not np.all(steps_ok):
         b = int(np.flatnonzero(~steps_ok)[0])
-        i = order[h_start[b]]
+        i = row(h_start[b])
         raise _validation_error(
             f"{int((~steps_ok).sum())} hypothesis(es) without all steps 0..{horizon}, e.g. "
             f"sample {samples.tokens[sample_idx[i]]}, detection_id {det[i]}, hypothesis "
             f"{hyp[i]} (use --horizon-steps to evaluate shorter forecasts)")
-    src = order[h_start[:, None] + np.arange(n_steps_needed)[None, :]]  # (H, horizon+1) rows
-    r0 = src[:, 0]
+    r0 = row(h_start)  # (H,) input row of each hypothesis' step 0
     fscore = cols_f64["forecast_score"][r0]
     # detection boundaries, then ranks by forecast score within a detection
     dkey = hkey[h_start] // dims[3] if math.prod(dims) < 2 ** 62 else \
-        (method * dims[1] + sample_idx)[r0] * dims[2] + det_rank[r0]
+        (method[r0].astype(np.int64) * dims[1] + sample_idx[r0]) * dims[2] + det_rank[r0]
+    del hkey
     new_d = np.ones(h_start.size, bool)
     new_d[1:] = dkey[1:] != dkey[:-1]
     d_of_h = np.cumsum(new_d) - 1
-    hyp_ids = hyp[r0]
+    hyp_ids = hyp[r0].astype(np.int64)
     ranked = bool(np.all(new_d[1:] | (fscore[1:] <= fscore[:-1])))  # already ranked
+    pos = h_start
     if not ranked:
         rank_order = np.lexsort((hyp_ids, -fscore, d_of_h))
-        src, r0, fscore, hyp_ids = src[rank_order], r0[rank_order], fscore[rank_order], \
+        pos, r0, fscore, hyp_ids = pos[rank_order], r0[rank_order], fscore[rank_order], \
             hyp_ids[rank_order]
-    boxes = np.empty(src.shape + (5,))
-    for j, c in enumerate(("x_m", "y_m", "w_m", "l_m", "yaw_rad")):
-        boxes[..., j] = cols_f64[c][src]
+    # (H, horizon+1) box parameters; the usual input (in order, exactly the steps needed)
+    # is a reshape of the columns
+    contiguous = order is None and ranked and bool(np.all(h_len == n_steps_needed))
+    src = None if contiguous else row(pos[:, None] + np.arange(n_steps_needed)[None, :])
+    box = {c: cols_f64[c].reshape(-1, n_steps_needed) if contiguous else cols_f64[c][src]
+           for c in ("x_m", "y_m", "w_m", "l_m", "yaw_rad")}
     vel0 = np.stack([cols_f64["vx_mps"][r0], cols_f64["vy_mps"][r0]], -1)
     d_start = np.flatnonzero(new_d)
     d_count = np.diff(np.r_[d_start, h_start.size])
@@ -574,10 +660,12 @@ def load_hypotheses(table: pa.Table, samples: Samples, horizon: int,
     keep_cls = np.isin(d_cls, np.array(list(classes), dtype=object))
     dscore = cols_f64["detection_score"][r0]
     hm, hs = method[r0], sample_idx[r0]
-    hyps = Hypotheses(methods=methods, method=hm[d_start], sample_idx=hs[d_start],
+    hyps = Hypotheses(methods=methods, method=hm[d_start].astype(np.int64),
+                      sample_idx=hs[d_start].astype(np.int64),
                       detection_id=det[r0[first]], cls=d_cls, score=dscore[first], first=first,
-                      count=d_count, hyp_id=hyp_ids, hyp_forecast_score=fscore, boxes=boxes,
-                      velocity0=vel0)
+                      count=d_count, hyp_id=hyp_ids, hyp_forecast_score=fscore,
+                      x=box["x_m"], y=box["y_m"], w=box["w_m"], l=box["l_m"],
+                      yaw=box["yaw_rad"], velocity0=vel0)
     return _select_detections(hyps, keep_cls)
 
 
@@ -593,7 +681,8 @@ def _select_detections(h: Hypotheses, keep: np.ndarray) -> Hypotheses:
                       detection_id=h.detection_id[d], cls=h.cls[d], score=h.score[d],
                       first=first, count=counts, hyp_id=h.hyp_id[hyp_idx],
                       hyp_forecast_score=h.hyp_forecast_score[hyp_idx],
-                      boxes=h.boxes[hyp_idx], velocity0=h.velocity0[hyp_idx])
+                      x=h.x[hyp_idx], y=h.y[hyp_idx], w=h.w[hyp_idx], l=h.l[hyp_idx],
+                      yaw=h.yaw[hyp_idx], velocity0=h.velocity0[hyp_idx])
 
 
 def _ranks(counts: np.ndarray) -> np.ndarray:
@@ -636,26 +725,55 @@ def greedy_match(det_group: np.ndarray, det_rank: np.ndarray, det_xy: np.ndarray
     out = np.full((n_t, n_d), -1, np.int64)
     if n_d == 0 or gt_xy.shape[0] == 0:
         return out
-    taken = np.zeros((n_t,) + gt_pad.shape, bool)
     pad_valid = gt_pad >= 0
     gxy = gt_xy[np.maximum(gt_pad, 0)]  # (R, W, 2)
-    by_rank = np.argsort(det_rank, kind="stable")
-    bounds = np.searchsorted(det_rank[by_rank], np.arange(int(det_rank.max()) + 2))
-    for r in range(int(det_rank.max()) + 1):
-        idx = by_rank[bounds[r]:bounds[r + 1]]
+
+    def dists(idx):  # (m, W) distance of detections idx to their group's GTs, inf if none
         rows = det_group[idx]
         diff = gxy[rows] - det_xy[idx, None, :]
-        dist = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)  # (m, W)
+        dist = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
         dist[~pad_valid[rows]] = np.inf
         if gate is not None:
             dist[~gate[idx]] = np.inf
-        for t in range(n_t):
-            dt = np.where(taken[t, rows], np.inf, dist)
-            j = np.argmin(dt, axis=1)
-            dmin = dt[np.arange(idx.size), j]
-            ok = dmin < thr[t]
-            out[t, idx[ok]] = gt_pad[rows[ok], j[ok]]
-            taken[t, rows[ok], j[ok]] = True
+        return dist
+
+    # A detection with no GT closer than the largest threshold takes nothing and changes
+    # nothing for the others: leave it out of the rounds (most false positives). Squared
+    # distances with a margin: this may keep a few too many, never too few.
+    gx, gy = gxy[..., 0].copy(), gxy[..., 1].copy()
+    gx[~pad_valid] = np.inf
+    reach2 = (thr.max() * (1 + 1e-6)) ** 2
+    chunk = max(1, 2 ** 20 // gt_pad.shape[1])
+    near = np.zeros(n_d, bool)
+    for lo in range(0, n_d, chunk):
+        sl = slice(lo, lo + chunk)
+        rows = det_group[sl]
+        d2 = (gx[rows] - det_xy[sl, 0, None]) ** 2 + (gy[rows] - det_xy[sl, 1, None]) ** 2
+        if gate is not None:
+            d2[~gate[sl]] = np.inf
+        near[sl] = (d2 < reach2).any(axis=1)
+    cand = np.flatnonzero(near)
+    if cand.size == 0:
+        return out
+    # rounds: the r-th remaining detection of every group, in matching order
+    cand = cand[np.lexsort((det_rank[cand], det_group[cand]))]
+    grp = det_group[cand]
+    round_of = _ranks(np.diff(np.flatnonzero(np.r_[True, grp[1:] != grp[:-1], True])))
+    by_round = np.argsort(round_of, kind="stable")
+    bounds = np.searchsorted(round_of[by_round], np.arange(int(round_of.max()) + 2))
+    taken = np.zeros((gt_pad.shape[0], n_t, gt_pad.shape[1]), bool)  # (R, T, W)
+    for r in range(int(round_of.max()) + 1):
+        idx = cand[by_round[bounds[r]:bounds[r + 1]]]
+        rows = det_group[idx]
+        dist = dists(idx)  # (m, W)
+        # all thresholds at once; a group has one detection per rank, so rows are distinct
+        dt = np.where(taken[rows], np.inf, dist[:, None, :])  # (m, T, W)
+        j = np.argmin(dt, axis=2)  # (m, T)
+        ok = np.take_along_axis(dt, j[..., None], axis=2)[..., 0] < thr
+        i_ok, t_ok = np.nonzero(ok)
+        j_ok = j[i_ok, t_ok]
+        out[t_ok, idx[i_ok]] = gt_pad[rows[i_ok], j_ok]
+        taken[rows[i_ok], t_ok, j_ok] = True
     return out
 
 
@@ -709,13 +827,26 @@ def displacement_avg_recall(err: np.ndarray, npos: int, min_recall: float = 0.1,
 
 @dataclass
 class EvalResult:
-    """metrics (schemas.METRICS), matches (schemas.MATCHES), the config and an input summary."""
+    """metrics (schemas.METRICS), matches (schemas.MATCHES), the config and an input summary.
+
+    The matches rows (millions for nuScenes val) are built only when asked for, or streamed
+    part by part to a file by `write_matches`.
+    """
 
     metrics: pa.Table
-    matches_encoded: pa.Table  # MATCHES with dictionary-encoded string columns (cheap to build)
     config: EvalConfig
     summary: dict = field(default_factory=dict)
+    match_parts: MatchParts | None = field(default=None, repr=False)
+    _encoded: pa.Table | None = field(default=None, repr=False)
     _matches: pa.Table | None = field(default=None, repr=False)
+
+    @property
+    def matches_encoded(self) -> pa.Table:
+        """MATCHES with dictionary-encoded string columns (cheaper to build and filter)."""
+        if self._encoded is None:
+            self._encoded = _MATCHES_ENCODED.empty_table() if self.match_parts is None \
+                else self.match_parts.table()
+        return self._encoded
 
     @property
     def matches(self) -> pa.Table:
@@ -723,6 +854,17 @@ class EvalResult:
         if self._matches is None:
             self._matches = self.matches_encoded.cast(MATCHES)
         return self._matches
+
+    @property
+    def num_matches(self) -> int:
+        """Rows of the matches table (without building it)."""
+        return 0 if self.match_parts is None else self.match_parts.num_rows
+
+    def write_matches(self, path: Path) -> Path:
+        """Write the matches table to `path` atomically, one row group per part."""
+        if self._encoded is not None or self.match_parts is None:
+            return write_matches([self.matches_encoded], path)
+        return write_matches(self.match_parts.tables(), path)
 
     def value(self, metric: str, *, method: str | None = None, cls: str = "car",
               subclass: str = ALL, k: int = 1, threshold_m: float | None = None) -> float:
@@ -774,8 +916,10 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
     s = gt.samples
     h = config.horizon_steps
     cls_names = [c.name.value for c in config.classes]
-    hyps = predictions if isinstance(predictions, Hypotheses) else \
-        load_hypotheses(predictions, s, h, cls_names)
+    timings = Timings(load=0.0, match=0.0, metrics=0.0)
+    with timings("load"):
+        hyps = predictions if isinstance(predictions, Hypotheses) else \
+            load_hypotheses(predictions, s, h, cls_names)
     # --- the evaluated sample set
     if sample_tokens is not None:
         pos = {t: i for i, t in enumerate(s.tokens)}
@@ -824,19 +968,36 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
     metric_rows: list[dict] = []
     match_parts: list[dict] = []
     summary["ground_truth"] = {}
-    hyp_sub = _hypothesis_subclass(hyps, s, h)
-    for cc in config.classes:
-        _evaluate_class(gt, hyps, hyp_sub, config, cc, in_eval, metric_rows, match_parts,
-                        summary)
-    metrics = pa.Table.from_pylist(metric_rows, schema=METRICS)
-    matches = _matches_table(match_parts, hyps, s, gt, cls_names)
-    return EvalResult(metrics=metrics, matches_encoded=matches, config=config, summary=summary)
+    with timings("match"):  # less the metrics time spent inside, subtracted below
+        hyp_sub = _hypothesis_subclass(hyps, s, h)
+        for cc in config.classes:
+            _evaluate_class(gt, hyps, hyp_sub, config, cc, in_eval, metric_rows, match_parts,
+                            summary, timings)
+    timings["match"] -= timings.get("metrics", 0.0)
+    with timings("metrics"):
+        metrics = pa.Table.from_pylist(metric_rows, schema=METRICS)
+    summary["timings_s"] = timings
+    return EvalResult(metrics=metrics, config=config, summary=summary,
+                      match_parts=MatchParts(match_parts, hyps, s, gt, tuple(cls_names)))
+
+
+class Timings(dict):
+    """Wall seconds per stage (`load`, `match`, `metrics`, `write`), summed over uses of
+    `with timings(stage): …`."""
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self[stage] = self.get(stage, 0.0) + time.perf_counter() - t0
 
 
 def _evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, config: EvalConfig,
                     cc: ClassConfig,
                     in_eval: np.ndarray, metric_rows: list, match_parts: list,
-                    summary: dict) -> None:
+                    summary: dict, timings: Timings) -> None:
     s = gt.samples
     h = config.horizon_steps
     name = cc.name.value
@@ -858,7 +1019,7 @@ def _evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, conf
 
     # detections of this class, in range, ≤ max_boxes_per_sample per (method, sample)
     d_all = np.flatnonzero(hyps.cls == name)
-    xy0 = hyps.boxes[hyps.first[d_all], 0, :2]
+    xy0 = hyps.xy(0, hyps.first[d_all])
     ego = s.ego_xy[hyps.sample_idx[d_all]]
     in_range = np.hypot(xy0[:, 0] - ego[:, 0], xy0[:, 1] - ego[:, 1]) < cc.range_m
     d_idx = d_all[in_range]
@@ -889,6 +1050,7 @@ def _evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, conf
     d_method = hyps.method[d_idx]
     by_score = np.argsort(-d_score, kind="stable")
     cls_code = [c.name.value for c in config.classes].index(name)
+    rank0_matched = None  # matching of the rank-0 step-0 boxes: the same for every K
     for k in config.ks:
         kk = np.minimum(hyps.count[d_idx], k)  # (n,) candidates per detection
         cand = first[:, None] + np.arange(k)[None, :]  # (n, k) hypothesis indices
@@ -898,8 +1060,13 @@ def _evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, conf
             chosen = _reference_topk(hyps, cand, cand_ok, grp, rank, gt_pad, g_xy, h, cc)
             cand = chosen[:, None]
             cand_ok = np.ones((n_d, 1), bool)
-        det_xy = hyps.boxes[cand[:, 0], 0, :2]
-        matched = greedy_match(grp, rank, det_xy, gt_pad, g_xy[:, 0, :], cur_thr)  # (T, n)
+            matched = greedy_match(grp, rank, hyps.xy(0, chosen), gt_pad,
+                                   g_xy[:, 0, :], cur_thr)  # (T, n)
+        else:
+            if rank0_matched is None:
+                rank0_matched = greedy_match(grp, rank, hyps.xy(0, first), gt_pad,
+                                             g_xy[:, 0, :], cur_thr)
+            matched = rank0_matched
         # by score for AP: all methods together here, separated below
         for t, (dthr, fthr) in enumerate(zip(cur_thr, fin_thr)):
             m = matched[t]
@@ -913,9 +1080,9 @@ def _evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, conf
             if h > 0:
                 # errors of the top-K candidates vs the matched GT; keep the min-FDE one
                 i = np.flatnonzero(tp_det)
-                pxy = hyps.boxes[cand[i], :, :2]  # (m, k, h+1, 2)
                 gxy = g_xy_l[m[i]][:, None, : h + 1, :]
-                err = np.hypot(pxy[..., 0] - gxy[..., 0], pxy[..., 1] - gxy[..., 1])
+                err = np.hypot(hyps.x[cand[i]] - gxy[..., 0],
+                               hyps.y[cand[i]] - gxy[..., 1])  # (m, k, h+1)
                 best = np.argmin(np.where(cand_ok[i], err[:, :, h], np.inf), axis=1)
                 ev[i] = cand[i, best]
                 e_best = err[np.arange(i.size), best]
@@ -936,10 +1103,12 @@ def _evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, conf
             o = by_score[~ignored[by_score]]
             for mi, method in enumerate(hyps.methods):
                 sel = o[d_method[o] == mi] if n_methods > 1 else o
-                _accumulate(metric_rows, method, name, k, dthr, fthr, config, npos,
-                            d_score[sel], tp_det[sel], tp_f[sel], label[sel], ade[sel],
-                            fde[sel])
-    _averages(metric_rows, name, config)
+                with timings("metrics"):
+                    _accumulate(metric_rows, method, name, k, dthr, fthr, config, npos,
+                                d_score[sel], tp_det[sel], tp_f[sel], label[sel], ade[sel],
+                                fde[sel])
+    with timings("metrics"):
+        _averages(metric_rows, name, config)
 
 
 def _hypothesis_subclass(hyps: Hypotheses, s: Samples, h: int) -> np.ndarray:
@@ -949,7 +1118,7 @@ def _hypothesis_subclass(hyps: Hypotheses, s: Samples, h: int) -> np.ndarray:
         return np.full(n, -1, np.int8)
     det_of_hyp = np.repeat(np.arange(hyps.count.size), hyps.count)
     dt = s.horizon_dt_s(hyps.sample_idx[det_of_hyp], h)
-    return subclass_codes(hyps.boxes[:, 0], hyps.boxes[:, h], hyps.velocity0, dt)
+    return subclass_codes(hyps.box(0), hyps.box(h), hyps.velocity0, dt)
 
 
 def _reference_topk(hyps: Hypotheses, cand: np.ndarray, cand_ok: np.ndarray, grp: np.ndarray,
@@ -972,7 +1141,7 @@ def _reference_topk(hyps: Hypotheses, cand: np.ndarray, cand_ok: np.ndarray, grp
     for r in range(int(rank.max()) + 1):
         idx = by_rank[bounds[r]:bounds[r + 1]]
         rows = grp[idx]
-        p0 = hyps.boxes[cand[idx, 0], 0, :2]
+        p0 = hyps.xy(0, cand[idx, 0])
         d = np.hypot(gxy0[rows][..., 0] - p0[:, None, 0], gxy0[rows][..., 1] - p0[:, None, 1])
         d[~valid[rows] | taken[rows]] = np.inf
         j = np.argmin(d, axis=1)
@@ -980,9 +1149,9 @@ def _reference_topk(hyps: Hypotheses, cand: np.ndarray, cand_ok: np.ndarray, grp
         has = np.isfinite(dmin)
         g = gt_pad[rows, j]
         gmin = np.maximum(g, 0)
-        pc_ = hyps.boxes[cand[idx]][:, :, :, :2]  # (m, k, h+1, 2)
-        cur = np.hypot(pc_[:, :, 0, 0] - g_xy[gmin, None, 0, 0], pc_[:, :, 0, 1] - g_xy[gmin, None, 0, 1])
-        fin = np.hypot(pc_[:, :, h, 0] - g_xy[gmin, None, h, 0], pc_[:, :, h, 1] - g_xy[gmin, None, h, 1])
+        px, py = hyps.x[cand[idx]], hyps.y[cand[idx]]  # (m, k, h+1)
+        cur = np.hypot(px[:, :, 0] - g_xy[gmin, None, 0, 0], py[:, :, 0] - g_xy[gmin, None, 0, 1])
+        fin = np.hypot(px[:, :, h] - g_xy[gmin, None, h, 0], py[:, :, h] - g_xy[gmin, None, h, 1])
         fin = np.where(np.isnan(fin), np.inf, fin)
         gate = cand_ok[idx] & (cur < cc.topk_gate_current_m) & (fin < cc.topk_gate_final_m) \
             & has[:, None]
@@ -1060,10 +1229,19 @@ def _averages(rows: list, cls: str, config: EvalConfig) -> None:
 
 
 def _dict_strings(codes: np.ndarray, names: Sequence[str]) -> pa.Array:
-    """int codes (−1 = NULL) → string array, through a dictionary (fast for many rows)."""
+    """int codes (−1 = NULL) → string array, through a dictionary (fast for many rows) with
+    the narrowest index type that holds len(names)."""
     codes = np.asarray(codes)
-    idx = pa.array(codes.astype(np.int32), mask=codes < 0)
+    null = codes < 0
+    idx = pa.array(codes.astype(_narrow_int(len(names)), copy=False),
+                   mask=null if null.any() else None)
     return pa.DictionaryArray.from_arrays(idx, pa.array(list(names), pa.string()))
+
+
+def _masked(values: np.ndarray) -> pa.Array:
+    """float array with NaN → NULL."""
+    nan = np.isnan(values)
+    return pa.array(values, mask=nan if nan.any() else None)
 
 
 _MATCHES_ENCODED = pa.schema([
@@ -1071,39 +1249,119 @@ _MATCHES_ENCODED = pa.schema([
     else f for f in MATCHES])
 
 
+@dataclass(frozen=True, eq=False)
+class MatchParts:
+    """The per-match arrays of each evaluated (class, K, threshold), and what turns them into
+    MATCHES rows."""
+
+    parts: list[dict]
+    hyps: Hypotheses
+    samples: Samples
+    gt: GroundTruth
+    classes: tuple[str, ...]
+
+    @property
+    def num_rows(self) -> int:
+        return sum(p["det"].size for p in self.parts)
+
+    def table(self) -> pa.Table:
+        """All rows, string columns dictionary-encoded."""
+        return _matches_table(self.parts, self.hyps, self.samples, self.gt, self.classes)
+
+    def tables(self) -> Iterator[pa.Table]:
+        """The rows part by part (one full-size table never exists at once)."""
+        for p in self.parts:
+            yield _matches_table([p], self.hyps, self.samples, self.gt, self.classes)
+
+
 def _matches_table(parts: list[dict], hyps: Hypotheses, s: Samples, gt: GroundTruth,
                    classes: Sequence[str]) -> pa.Table:
+    """The MATCHES rows of every (class, K, threshold) part, string columns dictionary-encoded.
+
+    Columns are gathered straight into their final dtype (≈ 3.5 M rows for nuScenes val):
+    each full-length temporary costs tens of MB of fresh memory."""
     if not parts:
         return _MATCHES_ENCODED.empty_table()
+    sizes = [p["det"].size for p in parts]
 
-    def cat(key):
-        return np.concatenate([p[key] for p in parts])
+    def cat(key, dtype):
+        return np.concatenate([np.asarray(p[key], dtype) for p in parts])
+
+    def gather(values, key):  # values[p[key]] of every part, concatenated
+        return np.concatenate([values[p[key]] for p in parts])
 
     def rep(key, dtype):
-        return np.concatenate([np.full(p["det"].size, p[key], dtype) for p in parts])
+        return np.repeat(np.array([p[key] for p in parts], dtype), sizes)
 
-    det, hyp, g = cat("det"), cat("hyp"), cat("gt")
-    ade, fde, fth = cat("ade"), cat("fde"), rep("final_threshold_m", np.float64)
-    return pa.Table.from_pydict({
-        "method": _dict_strings(hyps.method[det], hyps.methods),
-        "sample_token": _dict_strings(hyps.sample_idx[det], s.tokens.tolist()),
-        "detection_id": pa.array(hyps.detection_id[det], pa.int64()),
-        "class": _dict_strings(rep("cls", np.int32), classes),
+    hyp_id = hyps.hyp_id.astype(np.int16)
+    cols = {
+        "method": _dict_strings(gather(hyps.method, "det"), hyps.methods),
+        "sample_token": _dict_strings(gather(hyps.sample_idx, "det"), s.tokens.tolist()),
+        "detection_id": pa.array(gather(hyps.detection_id, "det")),
+        "class": _dict_strings(rep("cls", np.int8), classes),
         "k": pa.array(rep("k", np.int16)),
         "threshold_m": pa.array(rep("threshold_m", np.float64)),
-        "final_threshold_m": pa.array(fth, mask=np.isnan(fth)),
-        "hypothesis": pa.array(hyps.hyp_id[hyp].astype(np.int16)),
-        "detection_score": pa.array(hyps.score[det]),
-        "forecast_score": pa.array(hyps.hyp_forecast_score[hyp]),
-        "instance_token": _dict_strings(g, gt.instance_token.tolist()),
-        "tp_det": pa.array(cat("tp_det")),
-        "tp_f": pa.array(cat("tp_f")),
-        "ignored": pa.array(cat("ignored")),
-        "ade_m": pa.array(ade, mask=np.isnan(ade)),
-        "fde_m": pa.array(fde, mask=np.isnan(fde)),
-        "pred_subclass": _dict_strings(cat("pred_subclass"), SUBCLASSES),
-        "gt_subclass": _dict_strings(cat("gt_subclass"), SUBCLASSES),
-    }, schema=_MATCHES_ENCODED)
+        "final_threshold_m": _masked(rep("final_threshold_m", np.float64)),
+        "hypothesis": pa.array(gather(hyp_id, "hyp")),
+        "detection_score": pa.array(gather(hyps.score, "det")),
+        "forecast_score": pa.array(gather(hyps.hyp_forecast_score, "hyp")),
+        "instance_token": _dict_strings(cat("gt", np.int32), gt.instance_token.tolist()),
+        "tp_det": pa.array(cat("tp_det", bool)),
+        "tp_f": pa.array(cat("tp_f", bool)),
+        "ignored": pa.array(cat("ignored", bool)),
+        "ade_m": _masked(cat("ade", np.float64)),
+        "fde_m": _masked(cat("fde", np.float64)),
+        "pred_subclass": _dict_strings(cat("pred_subclass", np.int8), SUBCLASSES),
+        "gt_subclass": _dict_strings(cat("gt_subclass", np.int8), SUBCLASSES),
+    }
+    assert list(cols) == MATCHES.names
+    return pa.table(cols)
+
+
+def write_matches(tables: Iterable[pa.Table], path: Path) -> Path:
+    """Write matches tables (MATCHES, string columns plain or dictionary-encoded), one row
+    group or more each, atomically as one file.
+
+    Written without the Arrow schema, so readers get exactly the MATCHES types (strings, not
+    dictionaries) while the file keeps the dictionary encoding; lz4, dictionaries only where
+    values repeat and statistics only on the key columns: ~3× faster than zstd with every
+    default for millions of rows.
+    """
+    import os
+    import tempfile
+
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    writer = None
+    try:
+        for table in tables:
+            if writer is None:
+                writer = pq.ParquetWriter(
+                    tmp, table.schema, compression="lz4", store_schema=False,
+                    use_dictionary=_MATCHES_DICTIONARY, write_statistics=_MATCHES_STATISTICS)
+            writer.write_table(table)
+        if writer is None:
+            pq.write_table(_MATCHES_ENCODED.empty_table(), tmp, store_schema=False)
+        else:
+            writer.close()
+        os.replace(tmp, path)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+_MATCHES_DICTIONARY = ["method", "sample_token", "class", "k", "threshold_m",
+                       "final_threshold_m", "hypothesis", "instance_token", "pred_subclass",
+                       "gt_subclass"]
+_MATCHES_STATISTICS = ["method", "class", "k", "threshold_m", "final_threshold_m", "tp_det",
+                       "tp_f", "ignored"]
 
 
 # ----------------------------------------------------------------------------- workspace
@@ -1126,22 +1384,28 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
     config = make_config(profile, classes, ks, horizon_steps)
     if out is not None:
         check_writable_dir(Path(out))
+    t0 = time.perf_counter()
     if gt is None:
         gt = GroundTruth.from_workspace(Path(data))
     table = predictions if isinstance(predictions, pa.Table) else \
         read_predictions(Path(predictions))
+    t_read = time.perf_counter() - t0
     result = evaluate(gt, table, config, split=split, allow_subset=allow_subset,
                       sample_tokens=sample_tokens)
+    timings = result.summary["timings_s"]
+    timings["load"] += t_read
     result.summary["data"] = str(data)
     result.summary["predictions"] = result.summary.get("predictions", {})
     result.summary["predictions_source"] = "<table>" if isinstance(predictions, pa.Table) \
         else str(predictions)
     if out is not None:
         out = Path(out)
-        write_parquet_atomic(result.metrics, out / "metrics.parquet")
-        write_parquet_atomic(result.matches, out / "matches.parquet")
-        write_json_atomic({"config": config, "summary": result.summary},
-                          out / "evaluate.json")
+        with timings("write"):
+            write_parquet_atomic(result.metrics, out / "metrics.parquet")
+            result.write_matches(out / "matches.parquet")
+        write_json_atomic({"config": config, "summary": dict(
+            result.summary, timings_s={k: round(v, 3) for k, v in timings.items()})},
+            out / "evaluate.json")
     return result
 
 
@@ -1152,8 +1416,10 @@ __all__ = [
     "GroundTruth",
     "Hypotheses",
     "IncompleteFuture",
+    "MatchParts",
     "Profile",
     "Samples",
+    "Timings",
     "TopKRule",
     "as_predictions",
     "average_precision",
@@ -1166,5 +1432,8 @@ __all__ = [
     "greedy_match",
     "load_hypotheses",
     "make_config",
+    "read_parquet",
+    "read_predictions",
     "subclass_of",
+    "write_matches",
 ]

@@ -494,3 +494,90 @@ def test_boxes_overlap_equals_shapely_iou_positive(c, size):
     if 1e-9 < iou or iou == 0.0:  # skip boundary grazes where float rounding decides
         ov = boxes_overlap(a, b)[0]
         assert ov == (iou > 0) or math.isclose(iou, 0.0, abs_tol=1e-9)
+
+
+# ----------------------------------------------------------------------------- speed paths
+# The fast paths (candidate pre-filter in greedy_match, views instead of copies, streamed
+# matches file) must give exactly what the plain computation gives.
+
+
+def _naive_greedy(group, rank, xy, gt_pad, gt_xy, thresholds, gate=None):
+    """The greedy matching written as plain loops (reference for `greedy_match`)."""
+    out = np.full((len(thresholds), group.size), -1, np.int64)
+    for t, thr in enumerate(thresholds):
+        taken = set()
+        for d in sorted(range(group.size), key=lambda i: (group[i], rank[i])):
+            best, best_d = None, np.inf
+            for slot, g in enumerate(gt_pad[group[d]]):
+                if g < 0 or (group[d], slot) in taken or (gate is not None and not gate[d, slot]):
+                    continue
+                dist = math.hypot(*(gt_xy[g] - xy[d]))
+                if dist < best_d:
+                    best, best_d = slot, dist
+            if best is not None and best_d < thr:
+                out[t, d] = gt_pad[group[d], best]
+                taken.add((group[d], best))
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), use_gate=st.booleans())
+def test_greedy_match_equals_plain_loops(seed, use_gate):
+    from pipeline.evaluate import _padded, greedy_match
+
+    rng = np.random.default_rng(seed)
+    n_groups = int(rng.integers(1, 6))
+    gt_group = rng.integers(0, n_groups, int(rng.integers(0, 15)))
+    gt_xy = rng.uniform(-6, 6, (gt_group.size, 2)).round(1)  # rounding makes distance ties
+    gt_pad, _ = _padded(gt_group, n_groups)
+    n_d = int(rng.integers(1, 30))
+    group = rng.integers(0, n_groups, n_d)
+    # many detections far from every GT (skipped by the pre-filter), some close to one
+    near = (rng.random(n_d) < 0.5) & (gt_group.size > 0)
+    xy = rng.uniform(-30, 30, (n_d, 2))
+    if gt_group.size:
+        g = rng.integers(0, gt_group.size, n_d)
+        group = np.where(near, gt_group[g], group)
+        xy = np.where(near[:, None], gt_xy[g] + rng.normal(0, 1.0, (n_d, 2)).round(1), xy)
+    rank = np.zeros(n_d, np.int64)
+    for gr in range(n_groups):
+        i = np.flatnonzero(group == gr)
+        rank[i] = rng.permutation(i.size)
+    gate = rng.random((n_d, gt_pad.shape[1])) < 0.7 if use_gate else None
+    thr = (0.5, 1.0, 2.0, 4.0)
+    got = greedy_match(group, rank, xy, gt_pad, gt_xy, thr, gate)
+    assert np.array_equal(got, _naive_greedy(group, rank, xy, gt_pad, gt_xy, thr, gate))
+
+
+def test_hypotheses_are_views_of_ordered_input_and_equal_for_shuffled_input():
+    from pipeline.evaluate import load_hypotheses
+
+    objs, preds = _random_case(3, n_samples=4)
+    gt = world(objs, 4)
+    table = predictions_table(preds)  # in (sample, detection, hypothesis, step) order
+    a = load_hypotheses(table, gt.samples, 6, ("car",))
+    assert table.column("x_m").num_chunks == 1
+    assert np.shares_memory(a.x, table.column("x_m").chunk(0).to_numpy())  # no copy
+    perm = np.random.default_rng(0).permutation(table.num_rows)
+    b = load_hypotheses(table.take(pa.array(perm)), gt.samples, 6, ("car",))
+    for name in ("x", "y", "w", "l", "yaw", "velocity0", "hyp_forecast_score", "score",
+                 "detection_id", "sample_idx", "first", "count"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.boxes.shape == (a.x.shape[0], 7, 5)
+    assert np.array_equal(a.boxes[..., 0], a.x) and np.array_equal(a.box(6)[:, 4], a.yaw[:, 6])
+
+
+def test_matches_file_equals_the_in_memory_table_and_timings_are_reported(tmp_path):
+    from pipeline.io import read_table
+
+    objs, preds = _random_case(7, n_samples=3)
+    ws = _workspace(tmp_path, objs, preds, 3)
+    out = tmp_path / "eval"
+    res = evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=(1, 5), out=out)
+    back = read_table(out / "matches.parquet")  # streamed one part per row group
+    assert back.schema.equals(MATCHES)
+    assert res.num_matches == back.num_rows == res.matches.num_rows > 0
+    assert back.equals(res.matches)
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert list(doc["summary"]["timings_s"]) == ["load", "match", "metrics", "write"]
+    assert all(v >= 0 for v in doc["summary"]["timings_s"].values())
