@@ -198,7 +198,7 @@ def test_cli_exit_code_and_stderr(real_root, tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        f"fd: error: unknown version 'v9.9' in {real_root} (found: {REAL_VERSION})"]
+        f"fd: error: unknown version 'v9.9' in {real_root.resolve()} (found: {REAL_VERSION})"]
     assert not (tmp_path / "w").exists()
 
 
