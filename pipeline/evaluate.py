@@ -33,6 +33,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.errors import FdInputError
+from pipeline.geometry import boxes_overlap, subclass_codes
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
@@ -44,7 +45,6 @@ from pipeline.schemas import (
     conform,
 )
 
-SUBCLASSES = (Subclass.STATIC.value, Subclass.LINEAR.value, Subclass.NONLINEAR.value)
 ALL, MEAN = "all", "mean"
 NOMINAL_STEP_S = 0.5  # keyframes at 2 Hz; used where the sample chain has no later keyframe
 
@@ -154,53 +154,6 @@ def make_config(profile: Profile | str = Profile.PAPER,
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Whether rotated BEV boxes a[i], b[i] overlap with positive area (⇔ IoU > 0).
-
-    a, b: (N, 5) arrays of x, y, w, l, yaw. Closed-form separating-axis test on the 4 edge
-    normals (shapely would take minutes for millions of predicted trajectories); touching
-    boxes do not overlap, as IoU = 0 for them.
-    """
-    return _overlaps(a, b, (a[:, :2],))[0]
-
-
-def _overlaps(a: np.ndarray, b: np.ndarray, a_centres: Sequence[np.ndarray]) -> list:
-    """`boxes_overlap` of b with box a moved to each (N, 2) centre in `a_centres` (the
-    rotation terms and extents are computed once)."""
-    ca, sa, cb, sb = np.cos(a[:, 4]), np.sin(a[:, 4]), np.cos(b[:, 4]), np.sin(b[:, 4])
-    c = np.abs(ca * cb + sa * sb)  # |cos(yaw_b − yaw_a)|
-    s = np.abs(sa * cb - ca * sb)  # |sin(yaw_b − yaw_a)|
-    wa, la, wb, lb = a[:, 2] / 2, a[:, 3] / 2, b[:, 2] / 2, b[:, 3] / 2
-    reach = (la + lb * c + wb * s, wa + lb * s + wb * c,  # along a's length / width axis
-             lb + la * c + wa * s, wb + la * s + wa * c)  # along b's length / width axis
-    out = []
-    for xy in a_centres:
-        dx, dy = b[:, 0] - xy[:, 0], b[:, 1] - xy[:, 1]
-        ok = np.abs(dx * ca + dy * sa) < reach[0]
-        ok &= np.abs(-dx * sa + dy * ca) < reach[1]
-        ok &= np.abs(dx * cb + dy * sb) < reach[2]
-        ok &= np.abs(-dx * sb + dy * cb) < reach[3]
-        out.append(ok)
-    return out
-
-
-def subclass_codes(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.ndarray
-                   ) -> np.ndarray:
-    """Motion subclass (BRIEF §2) of N trajectories as int8 codes (index into SUBCLASSES).
-
-    first/last: (N, 5) x, y, w, l, yaw boxes; v: (N, 2) first-box velocity in m/s (NaN → 0);
-    dt_s: (N,) seconds between them. IoU(first, last) > 0 → static; else IoU(first shifted
-    by v·dt, last) > 0 → linear; else non-linear.
-    """
-    v = np.nan_to_num(v, nan=0.0)
-    shifted = first[:, :2] + v * dt_s[:, None]
-    static, linear = _overlaps(first, last, (first[:, :2], shifted))
-    out = np.full(first.shape[0], 2, np.int8)
-    out[linear] = 1
-    out[static] = 0
-    return out
 
 
 def subclass_of(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.ndarray) -> np.ndarray:

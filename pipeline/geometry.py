@@ -5,10 +5,14 @@ Boxes follow nuScenes: centre (x, y), size w (across), l (along the heading), ya
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import shapely
 
 from pipeline.schemas import Subclass
+
+SUBCLASSES = (Subclass.STATIC.value, Subclass.LINEAR.value, Subclass.NONLINEAR.value)  # code order
 
 
 def bev_corners(x, y, w, l, yaw) -> np.ndarray:
@@ -41,44 +45,66 @@ def bev_iou(a: tuple, b: tuple) -> np.ndarray:
     return iou
 
 
-def bev_overlaps(a: tuple, b: tuple) -> np.ndarray:
-    """Element-wise: do rotated BEV boxes a[i] and b[i] overlap with positive area?
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether rotated BEV boxes a[i], b[i] overlap with positive area (⇔ IoU > 0).
 
-    Equivalent to `bev_iou(a, b) > 0` (touching boxes do not overlap), computed exactly with the
-    separating-axis test on the 4 edge normals; (N,) bool. Fully vectorised, no shapely.
+    a, b: (N, 5) arrays of x, y, w, l, yaw. Closed-form separating-axis test on the 4 edge
+    normals (shapely would take minutes for millions of trajectories); touching
+    boxes do not overlap, as IoU = 0 for them.
     """
-    ca, cb = bev_corners(*a), bev_corners(*b)  # (N, 4, 2)
-    ya, yb = (np.asarray(t[4], dtype=np.float64).reshape(-1) for t in (a, b))
-    axes = np.stack([np.stack([np.cos(y), np.sin(y)], -1) for y in (ya, ya + np.pi / 2, yb, yb + np.pi / 2)],
-                    axis=1)  # (N, 4 axes, 2)
-    pa_ = np.einsum("nkd,ncd->nkc", axes, ca)  # (N, 4 axes, 4 corners)
-    pb_ = np.einsum("nkd,ncd->nkc", axes, cb)
-    overlap = np.minimum(pa_.max(-1), pb_.max(-1)) - np.maximum(pa_.min(-1), pb_.min(-1))
-    # rounding in the projections must not turn touching boxes into overlapping ones
-    scale = np.maximum(np.abs(ca).max(axis=(1, 2)), np.abs(cb).max(axis=(1, 2)))[:, None]
-    return (overlap > 1e-12 * np.maximum(scale, 1.0)).all(axis=1)
+    return _overlaps(a, b, (a[:, :2],))[0]
+
+
+def _overlaps(a: np.ndarray, b: np.ndarray, a_centres: Sequence[np.ndarray]) -> list:
+    """`boxes_overlap` of b with box a moved to each (N, 2) centre in `a_centres` (the
+    rotation terms and extents are computed once)."""
+    ca, sa, cb, sb = np.cos(a[:, 4]), np.sin(a[:, 4]), np.cos(b[:, 4]), np.sin(b[:, 4])
+    c = np.abs(ca * cb + sa * sb)  # |cos(yaw_b − yaw_a)|
+    s = np.abs(sa * cb - ca * sb)  # |sin(yaw_b − yaw_a)|
+    wa, la, wb, lb = a[:, 2] / 2, a[:, 3] / 2, b[:, 2] / 2, b[:, 3] / 2
+    reach = (la + lb * c + wb * s, wa + lb * s + wb * c,  # along a's length / width axis
+             lb + la * c + wa * s, wb + la * s + wa * c)  # along b's length / width axis
+    out = []
+    for xy in a_centres:
+        dx, dy = b[:, 0] - xy[:, 0], b[:, 1] - xy[:, 1]
+        ok = np.abs(dx * ca + dy * sa) < reach[0]
+        ok &= np.abs(-dx * sa + dy * ca) < reach[1]
+        ok &= np.abs(dx * cb + dy * sb) < reach[2]
+        ok &= np.abs(-dx * sb + dy * cb) < reach[3]
+        out.append(ok)
+    return out
+
+
+def subclass_codes(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.ndarray
+                   ) -> np.ndarray:
+    """Motion subclass (BRIEF §2) of N trajectories as int8 codes (index into SUBCLASSES).
+
+    first/last: (N, 5) x, y, w, l, yaw boxes; v: (N, 2) first-box velocity in m/s (NaN → 0);
+    dt_s: (N,) seconds between them. IoU(first, last) > 0 → static; else IoU(first shifted
+    by v·dt, last) > 0 → linear; else non-linear.
+    """
+    v = np.nan_to_num(v, nan=0.0)
+    shifted = first[:, :2] + v * dt_s[:, None]
+    static, linear = _overlaps(first, last, (first[:, :2], shifted))
+    out = np.full(first.shape[0], 2, np.int8)
+    out[linear] = 1
+    out[static] = 0
+    return out
 
 
 def motion_subclass(first: tuple, last: tuple, vx, vy, dt_s) -> np.ndarray:
-    """Motion subclass of N trajectories (paper appendix; BRIEF §2).
+    """Motion subclass of N trajectories (paper appendix; BRIEF §2) as Subclass names.
 
-    first, last: (x, y, w, l, yaw) tuples of (N,) arrays, the step-0 and final-step boxes.
-    vx, vy: (N,) first-box velocity in m/s; NaN counts as zero. dt_s: (N,) or scalar seconds
-    between the first and last box. Returns (N,) object array of Subclass values:
-    IoU(first, last) > 0 → static; else IoU(first shifted by v·dt, last) > 0 → linear;
-    else non-linear. The shifted box keeps the first box's size and yaw.
+    first, last: (x, y, w, l, yaw) tuples of (N,) arrays, the step-0 and final-step boxes;
+    vx, vy: (N,) first-box velocity in m/s (NaN counts as zero); dt_s: (N,) or scalar seconds
+    between them. See `subclass_codes`; returns an (N,) object array.
     """
-    fx, fy, fw, fl, fyaw = (np.asarray(a, dtype=np.float64).reshape(-1) for a in first)
-    vx = np.nan_to_num(np.asarray(vx, dtype=np.float64).reshape(-1), nan=0.0)
-    vy = np.nan_to_num(np.asarray(vy, dtype=np.float64).reshape(-1), nan=0.0)
-    dt = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), fx.shape)
-    static = bev_overlaps((fx, fy, fw, fl, fyaw), last)
-    shifted = (fx + vx * dt, fy + vy * dt, fw, fl, fyaw)
-    linear = bev_overlaps(shifted, last)
-    out = np.full(fx.shape, Subclass.NONLINEAR.value, dtype=object)
-    out[linear] = Subclass.LINEAR.value
-    out[static] = Subclass.STATIC.value
-    return out
+    fb = np.stack([np.asarray(c, dtype=np.float64).reshape(-1) for c in first], axis=1)
+    lb = np.stack([np.asarray(c, dtype=np.float64).reshape(-1) for c in last], axis=1)
+    v = np.stack([np.asarray(vx, dtype=np.float64).reshape(-1),
+                  np.asarray(vy, dtype=np.float64).reshape(-1)], axis=1)
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), fb.shape[:1])
+    return np.asarray(SUBCLASSES, dtype=object)[subclass_codes(fb, lb, v, dt)]
 
 
 def yaw_from_quaternion(qw, qx, qy, qz) -> np.ndarray:

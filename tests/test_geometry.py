@@ -14,6 +14,10 @@ def _box(x, y, w=2.0, l=4.0, yaw=0.0):
     return tuple(np.array([v], dtype=float) for v in (x, y, w, l, yaw))
 
 
+def _arr(box):
+    return np.stack(box, axis=1)
+
+
 def test_iou_hand_values():
     assert bev_iou(_box(0, 0), _box(0, 0))[0] == pytest.approx(1.0)
     # half overlap along the length: inter 2×2=4, union 8+8-4=12
@@ -63,17 +67,20 @@ def test_yaw_from_quaternion_roundtrip(yaw):
 @given(st.floats(-10, 10), st.floats(-10, 10), st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi),
        st.floats(0.3, 5), st.floats(0.3, 8))
 def test_separating_axis_overlap_equals_positive_iou(dx, dy, yaw_a, yaw_b, w, l):
-    from pipeline.geometry import bev_overlaps
+    from pipeline.geometry import boxes_overlap
 
     a, b = _box(0, 0, 1.9, 4.5, yaw_a), _box(dx, dy, w, l, yaw_b)
     iou = bev_iou(a, b)[0]
     if 0 < iou < 1e-9:  # knife-edge contact: either answer is within rounding
         return
-    assert bev_overlaps(a, b)[0] == (iou > 0)
+    assert boxes_overlap(_arr(a), _arr(b))[0] == (iou > 0)
 
 
 def test_overlap_touching_is_false():
-    from pipeline.geometry import bev_overlaps
+    from pipeline.geometry import boxes_overlap
+
+    def bev_overlaps(a, b):
+        return boxes_overlap(_arr(a), _arr(b))
 
     assert not bev_overlaps(_box(0, 0), _box(4.0, 0))[0]
     assert not bev_overlaps(_box(0, 0), _box(0, 2.0))[0]
