@@ -33,7 +33,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.errors import FdInputError
-from pipeline.geometry import boxes_overlap, subclass_codes
+from pipeline.geometry import SUBCLASSES, boxes_overlap, subclass_codes
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
@@ -41,7 +41,6 @@ from pipeline.schemas import (
     METRICS,
     PREDICTIONS,
     ObjectClass,
-    Subclass,
     conform,
 )
 
