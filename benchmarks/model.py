@@ -2,6 +2,12 @@
 
     python benchmarks/model.py [--presets cpu nuscenes] [--methods detector futuredet]
                                [--steps 3] [--nsweeps 10] [--device cpu]
+    python benchmarks/model.py --run RUN --data W [--frames 20]   # a trained FutureDet run
+
+With --run, a trained FutureDet run is timed per frame on the first val frames of W: the
+network, the decoding (per-step peaks), and the backcast association, which is also run by a
+per-detection Python loop (the reference implementation's style) on the same peaks, with the
+ratio; both must give the same trajectories.
 
 Frames come from a toy workspace with ~34k points per sweep (nuScenes-like density), so the
 numbers include reading `nsweeps` point files and building targets. "table/assoc" is the
@@ -80,8 +86,85 @@ def bench(method: Method, preset: Preset, ws: Path, steps: int, nsweeps: int,
             "infer_assoc_share": tm["assoc_s"] / tm["total_s"]}
 
 
+def naive_associate(res: list[dict], cfg) -> list[tuple[int, ...]]:
+    """Reference-style backcast association: a Python loop over every detection of every step
+    and every candidate of the previous step. Returns each surviving chain as step indices."""
+    dt = cfg.data.step_dt_s
+    gates = [cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
+             for c in cfg.data.classes]
+    s_n = len(res)
+    chains = []
+    for j in range(len(res[-1]["scores"])):
+        chain, cur, ok = [j], j, True
+        for s in range(s_n - 1, 0, -1):
+            box, lab = res[s]["boxes"][cur], int(res[s]["labels"][cur])
+            bx, by = box[0] + box[7] * dt, box[1] + box[8] * dt
+            best, best_d = -1, float("inf")
+            for k in range(len(res[s - 1]["scores"])):
+                if int(res[s - 1]["labels"][k]) != lab:
+                    continue
+                p = res[s - 1]["boxes"][k]
+                d = ((p[0] - bx) ** 2 + (p[1] - by) ** 2) ** 0.5
+                if d < best_d:
+                    best, best_d = k, d
+            if best < 0 or not best_d < gates[lab]:
+                ok = False
+                break
+            chain.append(best)
+            cur = best
+        if ok:
+            chains.append(tuple(reversed(chain)))
+    return chains
+
+
+def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dict:
+    """Per-frame latency of a trained FutureDet run: network, decoding, association (ours and
+    the naive loop)."""
+    from futuredet.association import associate
+    from futuredet.infer import load_run
+
+    cfg, model = load_run(run, device)
+    if cfg.method is not Method.FUTUREDET:
+        raise SystemExit(f"{run} is a {cfg.method.value} run; --run needs a FutureDet run")
+    frames = load_frames(Workspace(data), cfg, cfg.data.val_split)[:frames_n]
+    predict(model, frames[:1], cfg, batch_size=1, device=device)  # warm-up
+    res, tm = predict(model, frames, cfg, batch_size=1, device=device)
+    gates = [cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
+             for c in cfg.data.classes]
+    import numpy as np
+
+    t_ours = t_naive = 0.0
+    peaks = chains = 0
+    for r in res:
+        t0 = time.perf_counter()
+        tr = associate([x["boxes"].astype(np.float64) for x in r],
+                       [x["scores"].astype(np.float64) for x in r], [x["labels"] for x in r],
+                       dt_s=cfg.data.step_dt_s, gates_m=np.asarray(gates),
+                       rank=cfg.decode.rank, max_hypotheses=cfg.decode.max_hypotheses)
+        t1 = time.perf_counter()
+        ref = naive_associate(r, cfg)
+        t2 = time.perf_counter()
+        t_ours += t1 - t0
+        t_naive += t2 - t1
+        if int(tr.from_chain.sum()) != len(ref):
+            raise SystemExit(f"association mismatch: {int(tr.from_chain.sum())} vs {len(ref)}")
+        peaks += sum(len(x["scores"]) for x in r)
+        chains += len(ref)
+    n = len(frames)
+    total = tm["model_s"] + tm["decode_s"] + tm["data_s"] + t_ours
+    return {"frames": n, "peaks_per_frame": peaks / n, "chains_per_frame": chains / n,
+            "data_ms": 1e3 * tm["data_s"] / n, "network_ms": 1e3 * tm["model_s"] / n,
+            "decode_ms": 1e3 * tm["decode_s"] / n, "assoc_ms": 1e3 * t_ours / n,
+            "assoc_naive_ms": 1e3 * t_naive / n, "assoc_ratio": t_naive / max(t_ours, 1e-12),
+            "total_ms": 1e3 * total / n, "decode_share": tm["decode_s"] / total,
+            "assoc_share": t_ours / total}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, help="a trained FutureDet run folder")
+    ap.add_argument("--data", type=Path, help="the workspace of --run's frames")
+    ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--presets", nargs="+", default=["cpu", "nuscenes"])
     ap.add_argument("--methods", nargs="+", default=["detector"])
     ap.add_argument("--steps", type=int, default=3)
@@ -90,6 +173,15 @@ def main() -> None:
     args = ap.parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
+    if args.run:
+        if not args.data:
+            raise SystemExit("--run needs --data")
+        import json
+
+        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v
+                          for k, v in bench_run(args.run, args.data, args.frames,
+                                                device).items()}))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         ws = make_toy_workspace(Path(tmp), frames=max(args.steps + 1, 2), nsweeps=args.nsweeps,
                                 cars=10, pedestrians=5, extent_m=40, ground_points=33000)

@@ -70,6 +70,14 @@ class ModelConfig:
     """PointPillars encoder, BEV backbone/neck and CenterPoint heads."""
 
     pfn_channels: tuple[int, ...] = (32,)
+    time_bins: int = 5  # per-pillar point counts per lag bin as extra BEV channels (0: none)
+    time_bin_s: float = 0.1  # width of a lag bin (s)
+    time_min_z_m: float = -1.4  # lag-bin counts use points above this height (LiDAR frame;
+    # the sensor is ≈ 1.8 m above the road on nuScenes and the simulated car)
+    # correlation of the newest and oldest lag bins over shifts −r … r pillars in steps of
+    # corr_step (0: off): motion as an input channel, for schedules too short to learn it
+    corr_step: int = 0
+    corr_radius: int = 16
     layer_nums: tuple[int, ...] = (1, 2, 2)  # extra 3×3 convs per backbone block
     layer_strides: tuple[int, ...] = (2, 2, 2)  # stride of each block w.r.t. the previous one
     layer_channels: tuple[int, ...] = (32, 64, 128)
@@ -112,15 +120,19 @@ class TargetConfig:
     speed_radius: bool = True  # FutureDet: radius × min(max(1, |v|·(i+1)/2), 4)
     hm_weight: float = 1.0
     loc_weight: float = 0.25
-    vel_code_weight: float = 0.2
-    traj_code_weight: float = 0.2
+    vel_code_weight: float = 2.0  # per vel_scale_mps unit (1.0 = CenterPoint's 0.2 per m/s)
+    vel_scale_mps: float = 5.0  # velocities (and FaF* steps) are regressed in these units
+    vel_huber_beta: float = 1.0  # Huber loss on velocity codes below this error (0: plain L1)
+    dense_vel_radius: int = 2  # > 0: supervise velocity on every cell within this many output
+    # cells of a centre (nearest centre wins), not at the centre cell only
+    traj_code_weight: float = 0.5  # per vel_scale_mps unit: 0.2 per metre of a 0.5 s step
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 3  # CPU preset: ≈ 30 min on 2 cores on the default `fd synth` world
+    epochs: int = 5  # CPU preset: FutureDet ≈ 35 min on 2 cores on the default `fd synth` world
     batch_size: int = 2
-    lr_max: float = 1e-3
+    lr_max: float = 2e-3  # CPU preset; the nuscenes preset uses the reference's 1e-3
     weight_decay: float = 0.01
     pct_start: float = 0.4
     div_factor: float = 10.0
@@ -183,6 +195,13 @@ class Config:
                 == len(m.up_channels)):
             raise FdInputError("model: layer_nums, layer_strides, layer_channels and up_channels "
                                "must have the same length")
+        if m.time_bins < 0 or m.corr_step < 0 or m.corr_radius < 0:
+            raise FdInputError("model.time_bins, corr_step and corr_radius must be ≥ 0")
+        if m.corr_step > 0 and m.time_bins < 2:
+            raise FdInputError("model.corr_step > 0 needs model.time_bins ≥ 2 (it correlates "
+                               "the newest and the oldest lag bin)")
+        if self.target.vel_scale_mps <= 0:
+            raise FdInputError("target.vel_scale_mps must be > 0")
         if self.data.nsweeps < 1:
             raise FdInputError("data.nsweeps must be ≥ 1")
         if not self.data.classes:
@@ -201,9 +220,11 @@ def make_config(method: Method = Method.DETECTOR, preset: Preset = Preset.CPU) -
             model=replace(cfg.model, pfn_channels=(64, 64), layer_nums=(3, 5, 5),
                           layer_channels=(64, 128, 256), up_channels=(128, 128, 128),
                           out_stride=4, head_channels=64, head_conv_channels=64,
-                          recurrent_channels=64),
+                          recurrent_channels=64, time_bins=0),  # the paper's inputs
             data=replace(cfg.data, nsweeps=10),
-            train=replace(cfg.train, epochs=20, batch_size=4, num_workers=4),  # reference
+            target=replace(cfg.target, vel_code_weight=1.0, vel_huber_beta=0.0,
+                           dense_vel_radius=0),
+            train=replace(cfg.train, epochs=20, batch_size=4, num_workers=4, lr_max=1e-3),
         )
     return cfg.validate()
 

@@ -18,7 +18,7 @@ from futuredet.association import associate, integrate_faf
 from futuredet.config import Config, Method, Precision, config_from_json
 from futuredet.data import Frame, FrameDataset, collate, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
-from futuredet.targets import TRAJ, decode_step
+from futuredet.targets import decode_displacements, decode_step
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir, write_parquet_atomic
 from pipeline.schemas import DETECTIONS, HORIZON_STEPS, PREDICTIONS, conform
@@ -160,7 +160,7 @@ def frame_trajectories(res: list[dict], cfg: Config):
                 r0["labels"][tr.detection])
     b0 = r0["boxes"].astype(np.float64)
     if cfg.method is Method.FAF:
-        disp = r0["code"][:, TRAJ].astype(np.float64).reshape(n, HORIZON_STEPS, 2)
+        disp = decode_displacements(r0["code"].astype(np.float64), cfg)
     else:  # detector: constant velocity
         disp = np.repeat(np.nan_to_num(b0[:, None, 7:9]) * dt, HORIZON_STEPS, axis=1)
     boxes = integrate_faf(b0, disp, dt)

@@ -14,7 +14,7 @@ from torch import nn
 
 from futuredet.config import Config, Method
 from futuredet.pillars import PillarEncoder
-from futuredet.targets import code_dim, code_weights
+from futuredet.targets import code_dim, code_weights, velocity_mask
 
 # CenterPoint uses 0.01 for ~100k-step schedules; short CPU schedules need faster statistics
 BN_MOMENTUM = 0.1
@@ -117,7 +117,9 @@ class Detector(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         self.cfg = cfg
-        self.encoder = PillarEncoder(cfg.grid, cfg.model.pfn_channels)
+        m = cfg.model
+        self.encoder = PillarEncoder(cfg.grid, m.pfn_channels, m.time_bins, m.time_bin_s,
+                                     m.corr_step, m.corr_radius, m.time_min_z_m)
         self.backbone = Backbone(self.encoder.out_channels, cfg)
         self.heads = StepHeads(self.backbone.out_channels, cfg)
 
@@ -140,15 +142,46 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, ind: torch.Tensor,
     return -(pos.sum(0) + neg.sum(0)) / n.clamp(min=1)
 
 
+def _velocity_penalty(diff: torch.Tensor, beta: float) -> torch.Tensor:
+    """|error| → L1 (beta = 0) or Huber with a quadratic core below beta."""
+    if beta <= 0:
+        return diff
+    return torch.where(diff < beta, 0.5 * diff ** 2 / beta, diff - 0.5 * beta)
+
+
+def dense_velocity_loss(code: torch.Tensor, batch: dict, cfg: Config) -> torch.Tensor:
+    """Velocity loss on every cell of `vel_w` (see targets.build_targets), normalised by the
+    number of objects like the centre losses. code: (B, S, C, D, H, W) → (S, C)."""
+    pred = code[:, :, :, velocity_mask(cfg).to(code.device)].float()  # (B, S, C, V, H, W)
+    diff = (pred - batch["vel_map"]).abs()
+    wts = code_weights(cfg).to(code.device)[velocity_mask(cfg).to(code.device)]  # (V,)
+    pen = _velocity_penalty(diff, cfg.target.vel_huber_beta) * wts[:, None, None]
+    pen = pen.sum(3) * batch["vel_w"]
+    n = batch["mask"].sum(dim=(0, 3))
+    return pen.sum(dim=(0, 3, 4)) / (n + 1e-4)
+
+
 def regression_loss(code: torch.Tensor, batch: dict, cfg: Config) -> torch.Tensor:
-    """Weighted L1 on the codes at object cells. code: (B, S, C, D, H, W) → (S, C) losses."""
+    """Weighted L1 on the codes at object cells. code: (B, S, C, D, H, W) → (S, C) losses.
+    With dense velocity targets in `batch`, the velocity entries are left to
+    `dense_velocity_loss`."""
     b, s, c, d, h, w = code.shape
     ind = batch["ind"]  # (B, S, C, K)
     flat = code.float().reshape(b, s, c, d, h * w)
     pred = torch.gather(flat, 4, ind[:, :, :, None, :].expand(-1, -1, -1, d, -1))
     pred = pred.permute(0, 1, 2, 4, 3)  # (B, S, C, K, D)
     wt = batch["weight"] * batch["mask"][..., None]
-    err = (pred - batch["code"]).abs() * wt * code_weights(cfg).to(code.device)
+    diff = (pred - batch["code"]).abs()
+    vel = velocity_mask(cfg).to(code.device)
+    if cfg.target.vel_huber_beta > 0:
+        # velocities: Huber instead of L1. Most objects are static, their velocity error sits
+        # near 0, and under L1 each still pushes with a full-size random-sign gradient that
+        # drowns the few moving objects; a quadratic core lets the movers dominate.
+        diff = torch.where(vel, _velocity_penalty(diff, cfg.target.vel_huber_beta), diff)
+    cw = code_weights(cfg).to(code.device)
+    if "vel_map" in batch:
+        cw = torch.where(vel, torch.zeros((), device=cw.device), cw)
+    err = diff * wt * cw
     n = batch["mask"].sum(dim=(0, 3))
     return err.sum(dim=(0, 3, 4)) / (n + 1e-4)
 
@@ -157,6 +190,8 @@ def detection_loss(hm: torch.Tensor, code: torch.Tensor, batch: dict, cfg: Confi
     """Total loss (summed over classes, averaged over steps) and its parts (floats)."""
     hm_l = focal_loss(hm, batch["hm"], batch["ind"], batch["mask"])
     reg_l = regression_loss(code, batch, cfg)
+    if "vel_map" in batch:
+        reg_l = reg_l + dense_velocity_loss(code, batch, cfg)
     t = cfg.target
     total = (t.hm_weight * hm_l + t.loc_weight * reg_l).sum(1).mean()
     return total, {"loss": float(total.detach()), "hm_loss": float(hm_l.sum(1).mean().detach()),

@@ -8,6 +8,7 @@ dense canvas (empty cells → 0), so no sort or unique is needed.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from futuredet.config import GridConfig
@@ -93,19 +94,56 @@ class PFNLayer(nn.Module):
         return torch.cat([x, pooled[inverse]], 1)
 
 
-class PillarEncoder(nn.Module):
-    """(N, 6) points of a batch → (B, C, ny, nx) BEV pseudo-image (rows = y, columns = x)."""
+def time_bin(lag_s: torch.Tensor, bin_s: float, bins: int) -> torch.Tensor:
+    """(N,) point lags (s) → (N,) int64 time bins in [0, bins): bin k holds lags near
+    [k·bin_s − bin_s/4, (k+1)·bin_s − bin_s/4) (at 20 Hz and bin_s = 0.1: the keyframe with
+    the next sweep, then pairs of sweeps); lags beyond the last bin go to the last."""
+    return torch.floor(lag_s / bin_s + 0.25).long().clamp(0, bins - 1)
 
-    def __init__(self, grid: GridConfig, channels: tuple[int, ...]):
+
+def motion_correlation(counts: torch.Tensor, step: int, radius: int) -> torch.Tensor:
+    """Correlation of the newest and the oldest time bin over a grid of BEV shifts.
+
+    counts: (B, T, H, W) log point counts per time bin (bin 0 newest). Both bins are dilated
+    by a 3 × 3 max-pool; channel (i, j) is new(p) · old(p − d) with d = (j·step − radius,
+    i·step − radius) pillars, so an object that moved by d between the two bins lights up
+    channel d at its current cells (FlowNet's correlation, fixed, no weights). Returns
+    (B, (2·radius/step + 1)², H, W)."""
+    new = F.max_pool2d(counts[:, :1], 3, stride=1, padding=1)
+    old = F.max_pool2d(counts[:, -1:], 3, stride=1, padding=1)
+    old = F.pad(old, (radius, radius, radius, radius))
+    h, w = counts.shape[-2:]
+    shifts = range(-radius, radius + 1, step)
+    out = [new * old[:, :, radius - dy:radius - dy + h, radius - dx:radius - dx + w]
+           for dy in shifts for dx in shifts]
+    return torch.cat(out, 1)
+
+
+class PillarEncoder(nn.Module):
+    """(N, 6) points of a batch → (B, C, ny, nx) BEV pseudo-image (rows = y, columns = x).
+
+    With `time_bins` > 0 the canvas gets `time_bins` more channels: log(1 + number of points)
+    of each pillar per time bin of the point lag. The PointNet max-pools the lag away inside
+    a pillar; these channels keep where the object was at each sweep time side by side, so the
+    convolutions can read motion as a spatial offset between channels (FaF's early fusion)."""
+
+    def __init__(self, grid: GridConfig, channels: tuple[int, ...], time_bins: int = 0,
+                 time_bin_s: float = 0.1, corr_step: int = 0, corr_radius: int = 0,
+                 time_min_z_m: float = float("-inf")):
         super().__init__()
         self.grid = grid
+        self.time_bins, self.time_bin_s = time_bins, time_bin_s
+        self.corr_step, self.corr_radius = corr_step, corr_radius
+        self.time_min_z_m = time_min_z_m
+        n_corr = (2 * corr_radius // corr_step + 1) ** 2 if corr_step > 0 and time_bins > 1 else 0
         layers, cin = [], DECORATED
         for i, c in enumerate(channels):
             last = i == len(channels) - 1
             layers.append(PFNLayer(cin, c, last))
             cin = c
         self.layers = nn.ModuleList(layers)
-        self.out_channels = channels[-1]
+        self.out_channels = channels[-1] + time_bins + n_corr
+        self.n_corr = n_corr
 
     def forward(self, points: torch.Tensor, batch_size: int) -> torch.Tensor:
         g = self.grid
@@ -118,4 +156,16 @@ class PillarEncoder(nn.Module):
                 x = layer(x, cell, n)
         occupied = torch.bincount(cell, minlength=n) > 0
         canvas = torch.where(occupied[:, None], x, torch.zeros((), dtype=x.dtype))
-        return canvas.view(batch_size, g.ny, g.nx, self.out_channels).permute(0, 3, 1, 2)
+        if self.time_bins > 0:
+            kp = points[keep]
+            above = kp[:, 3] >= self.time_min_z_m  # ground returns look alike at every lag
+            tb = time_bin(kp[above, 5].float(), self.time_bin_s, self.time_bins)
+            counts = torch.bincount(cell[above] * self.time_bins + tb,
+                                    minlength=n * self.time_bins)
+            canvas = torch.cat([canvas, torch.log1p(counts.view(n, self.time_bins).to(x.dtype))], 1)
+        canvas = canvas.view(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+        if self.n_corr:
+            bins = canvas[:, canvas.shape[1] - self.time_bins:]
+            canvas = torch.cat([canvas, motion_correlation(bins, self.corr_step,
+                                                           self.corr_radius)], 1)
+        return canvas

@@ -2,9 +2,12 @@
 
 Regression code per object (D = 10, FaF* adds 2 × HORIZON_STEPS):
     [dx, dy] sub-cell offset of the centre, z (m), log w, log l, log h, sin yaw, cos yaw,
-    v (2): step 0 velocity (m/s); FutureDet step i > 0: backcast velocity
-           (centre at step i−1 minus centre at step i) / step_dt (m/s),
-    FaF* traj (2 × 6): displacement of the centre from step k−1 to step k (m), k = 1 … 6.
+    v (2): step 0 velocity; FutureDet step i > 0: backcast velocity
+           (centre at step i−1 minus centre at step i) / step_dt,
+    FaF* traj (2 × 6): velocity from step k−1 to step k (displacement / step_dt), k = 1 … 6.
+Velocities are coded in units of `target.vel_scale_mps`, so that, like the other entries,
+they are O(1): Adam moves each weight by about the learning rate per step, and a head that
+must output 10 (m/s) from unit features needs far more steps than a CPU schedule has.
 """
 
 from __future__ import annotations
@@ -40,19 +43,28 @@ def encode_boxes(boxes: np.ndarray, cfg: Config):
         u - ix, v - iy, boxes[:, 2],
         np.log(np.maximum(boxes[:, 3], 1e-3)), np.log(np.maximum(boxes[:, 4], 1e-3)),
         np.log(np.maximum(boxes[:, 5], 1e-3)),
-        np.sin(boxes[:, 6]), np.cos(boxes[:, 6]), boxes[:, 7], boxes[:, 8],
+        np.sin(boxes[:, 6]), np.cos(boxes[:, 6]),
+        boxes[:, 7] / cfg.target.vel_scale_mps, boxes[:, 8] / cfg.target.vel_scale_mps,
     ], -1)
     return ix, iy, inside, code
 
 
 def decode_boxes(ix: torch.Tensor, iy: torch.Tensor, code: torch.Tensor, cfg: Config) -> torch.Tensor:
-    """Inverse of `encode_boxes`: (M,) cells and (M, ≥10) codes → (M, 9) boxes."""
+    """Inverse of `encode_boxes`: (M,) cells and (M, ≥10) codes → (M, 9) boxes (velocity in
+    m/s)."""
     g, cell = cfg.grid, cfg.out_cell_m
     x = (ix.to(code.dtype) + code[:, 0]) * cell + g.x_min_m
     y = (iy.to(code.dtype) + code[:, 1]) * cell + g.y_min_m
     size = torch.exp(code[:, 3:6])
     yaw = torch.atan2(code[:, 6], code[:, 7])
-    return torch.cat([x[:, None], y[:, None], code[:, 2:3], size, yaw[:, None], code[:, 8:10]], 1)
+    vel = code[:, VEL] * cfg.target.vel_scale_mps
+    return torch.cat([x[:, None], y[:, None], code[:, 2:3], size, yaw[:, None], vel], 1)
+
+
+def decode_displacements(code: np.ndarray, cfg: Config) -> np.ndarray:
+    """FaF* codes (M, D) → (M, HORIZON_STEPS, 2) centre displacements step k−1 → k (m)."""
+    scale = cfg.target.vel_scale_mps * cfg.data.step_dt_s
+    return code[:, TRAJ].reshape(len(code), HORIZON_STEPS, 2) * scale
 
 
 def gaussian_radius(length: np.ndarray, width: np.ndarray, min_overlap: float) -> np.ndarray:
@@ -93,6 +105,10 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
     labels: (M,) class indices. Returns, with S = cfg.num_steps, C classes, K = max_objects:
     hm (S, C, H, W) float32, ind (S, C, K) int64 (flat y·W + x), mask (S, C, K) float32,
     code (S, C, K, D) float32, weight (S, C, K, D) float32 (0 where a code entry is unknown).
+    With `target.dense_vel_radius` r > 0 also vel_map (S, C, V, H, W) and vel_w (S, C, H, W):
+    the V velocity-like code entries (`velocity_mask`) of the nearest object on every cell
+    within r cells of its centre (weight 1 where they are all known), supervised densely
+    instead of at the centre only.
     """
     s_n, c_n, k_n, d = cfg.num_steps, len(cfg.data.classes), cfg.target.max_objects, code_dim(cfg)
     h, w = cfg.out_shape
@@ -105,16 +121,22 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
     dt = cfg.data.step_dt_s
     speed0 = np.hypot(boxes[:, 0, 7], boxes[:, 0, 8]) if len(boxes) else np.zeros(0)
     speed0 = np.nan_to_num(speed0)
+    r_d = cfg.target.dense_vel_radius
+    vmask = velocity_mask(cfg).numpy()
+    if r_d > 0:
+        vel_map = np.zeros((s_n, c_n, int(vmask.sum()), h, w), np.float32)
+        vel_w = np.zeros((s_n, c_n, h, w), np.float32)
     for s in range(s_n):
         b = boxes[:, s]
         valid = np.isfinite(b[:, 0])
         ix, iy, inside, c = encode_boxes(np.nan_to_num(b, nan=0.0), cfg)
-        c[:, VEL] = b[:, 7:9]
+        vs = cfg.target.vel_scale_mps
+        c[:, VEL] = b[:, 7:9] / vs
         if cfg.method is Method.FUTUREDET and s > 0:
-            c[:, VEL] = (boxes[:, s - 1, 0:2] - b[:, 0:2]) / dt
+            c[:, VEL] = (boxes[:, s - 1, 0:2] - b[:, 0:2]) / (dt * vs)
         extra = np.zeros((len(b), d - BASE_CODE))
         if cfg.method is Method.FAF:
-            extra = (boxes[:, 1:, 0:2] - boxes[:, :-1, 0:2]).reshape(len(b), -1)
+            extra = ((boxes[:, 1:, 0:2] - boxes[:, :-1, 0:2]) / (dt * vs)).reshape(len(b), -1)
         full = np.concatenate([c, extra], 1)
         ok = valid & inside
         radius = gaussian_radius(b[:, 4] / cell, b[:, 3] / cell, cfg.target.min_overlap)
@@ -123,6 +145,8 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
             radius = radius * np.minimum(np.maximum(1.0, speed0 * (s + 1) / 2.0), 4.0)
         radius = np.maximum(cfg.target.min_radius, radius.astype(np.int64))
         draw_gaussians(hm[s], labels[ok], ix[ok], iy[ok], radius[ok])
+        if r_d > 0:
+            _draw_dense_velocity(vel_map[s], vel_w[s], b, full[:, vmask], labels, ok, cfg)
         for ci in range(c_n):
             sel = np.flatnonzero(ok & (labels == ci))[:k_n]
             m = len(sel)
@@ -131,7 +155,54 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
             fin = np.isfinite(full[sel])
             code[s, ci, :m] = np.where(fin, full[sel], 0.0)
             weight[s, ci, :m] = fin
-    return {"hm": hm, "ind": ind, "mask": mask, "code": code, "weight": weight}
+    out = {"hm": hm, "ind": ind, "mask": mask, "code": code, "weight": weight}
+    if r_d > 0:
+        out.update(vel_map=vel_map, vel_w=vel_w)
+    return out
+
+
+def _draw_dense_velocity(vel_map: np.ndarray, vel_w: np.ndarray, boxes: np.ndarray,
+                         vel_code: np.ndarray, labels: np.ndarray, ok: np.ndarray,
+                         cfg: Config) -> None:
+    """Write each object's velocity codes on the cells within `dense_vel_radius` of its centre
+    (nearest centre wins). vel_map (C, V, H, W), vel_w (C, H, W) in place; boxes (M, 9),
+    vel_code (M, V), labels (M,), ok (M,) bool (present and on the grid)."""
+    g, cell, r = cfg.grid, cfg.out_cell_m, cfg.target.dense_vel_radius
+    _, _, h, w = vel_map.shape
+    sel = np.flatnonzero(ok)
+    if len(sel) == 0:
+        return
+    u = (boxes[sel, 0] - g.x_min_m) / cell  # centre in cell units
+    v = (boxes[sel, 1] - g.y_min_m) / cell
+    off = np.arange(-r, r + 1)
+    dy, dx = np.meshgrid(off, off, indexing="ij")
+    xx = np.floor(u).astype(np.int64)[:, None, None] + dx[None]
+    yy = np.floor(v).astype(np.int64)[:, None, None] + dy[None]
+    dist = np.hypot(xx + 0.5 - u[:, None, None], yy + 0.5 - v[:, None, None])
+    lab = np.broadcast_to(labels[sel][:, None, None], xx.shape)
+    obj = np.broadcast_to(np.arange(len(sel))[:, None, None], xx.shape)
+    on = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+    flat = (lab[on] * h + yy[on]) * w + xx[on]
+    d, o = dist[on], obj[on]
+    best = np.full(vel_w.size, np.inf)
+    np.minimum.at(best, flat, d)
+    win = d == best[flat]  # nearest centre per cell (ties: any of them)
+    flat, o = flat[win], o[win]
+    vc = vel_code[sel][o]
+    known = np.isfinite(vc).all(1)
+    c_i, rest = np.divmod(flat, h * w)
+    y_i, x_i = np.divmod(rest, w)
+    vel_map[c_i, :, y_i, x_i] = np.where(known[:, None], vc, 0.0)
+    vel_w[c_i, y_i, x_i] = known
+
+
+def velocity_mask(cfg: Config) -> torch.Tensor:
+    """(D,) bool: the velocity-like code entries (velocity / backcast, FaF* steps)."""
+    m = torch.zeros(code_dim(cfg), dtype=torch.bool)
+    m[VEL] = True
+    if cfg.method is Method.FAF:
+        m[TRAJ] = True
+    return m
 
 
 def code_weights(cfg: Config) -> torch.Tensor:

@@ -23,13 +23,27 @@ from futuredet.config import (
     make_config,
 )
 from futuredet.data import GlobalAug, invert_rigid, transform_boxes
-from futuredet.model import Detector, StepHeads, focal_loss, regression_loss
-from futuredet.pillars import PillarEncoder, pillar_ids, scatter_max, scatter_mean
+from futuredet.model import (
+    Detector,
+    StepHeads,
+    dense_velocity_loss,
+    focal_loss,
+    regression_loss,
+)
+from futuredet.pillars import (
+    PillarEncoder,
+    motion_correlation,
+    pillar_ids,
+    scatter_max,
+    scatter_mean,
+    time_bin,
+)
 from futuredet.targets import (
     BASE_CODE,
     build_targets,
     code_dim,
     decode_boxes,
+    decode_displacements,
     decode_step,
     encode_boxes,
     gaussian_radius,
@@ -67,8 +81,10 @@ def test_overrides_are_typed():
     assert cfg.model.layer_channels == (16, 32, 64)
     assert cfg.data.classes == (ObjectClass.CAR,)
     assert cfg.decode.rank.value == "product"
+    with pytest.raises(FdInputError, match="time_bins ≥ 2"):
+        apply_overrides(make_config(), ["time_bins=0", "corr_step=4"])
     for bad in ["nope=1", "lr_max=fast", "precision=fp8", "train.lr_max", "grid.nx=3",
-                "layer_channels=1,2"]:
+                "layer_channels=1,2", "corr_radius=-1", "time_bins=-1", "vel_scale_mps=0"]:
         with pytest.raises(FdInputError):
             apply_overrides(make_config(), [bad])
 
@@ -182,6 +198,43 @@ def test_pillar_encoder_matches_naive_reference():
     assert keep.sum() < n  # some points fall outside the grid and are dropped
 
 
+def test_time_bins_hand_case():
+    lags = torch.tensor([0.0, 0.049, 0.051, 0.1, 0.15, 0.2, 0.45, 0.9])
+    assert time_bin(lags, 0.1, 5).tolist() == [0, 0, 0, 1, 1, 2, 4, 4]
+    grid = GridConfig(-1.0, 1.0, -1.0, 1.0, -3.0, 1.0, 1.0)  # 2 × 2 pillars
+    enc = PillarEncoder(grid, (4,), time_bins=3, time_bin_s=0.1).eval()
+    # batch 0: pillar (ix 1, iy 0) holds 3 keyframe points and 1 point of lag 0.1;
+    # batch 1: pillar (ix 0, iy 1) holds 1 point of lag 0.3 (→ last bin)
+    pts = torch.tensor([[0, 0.5, -0.5, 0.0, 0.1, 0.0], [0, 0.6, -0.4, 0.0, 0.1, 0.0],
+                        [0, 0.7, -0.3, 0.0, 0.1, 0.0], [0, 0.2, -0.9, 0.0, 0.1, 0.1],
+                        [1, -0.5, 0.5, 0.0, 0.1, 0.3]])
+    with torch.no_grad():
+        canvas = enc(pts, 2)
+    assert canvas.shape == (2, 4 + 3, 2, 2) and enc.out_channels == 7
+    counts = torch.expm1(canvas[:, 4:])
+    expected = torch.zeros(2, 3, 2, 2)
+    expected[0, 0, 0, 1], expected[0, 1, 0, 1], expected[1, 2, 1, 0] = 3, 1, 1
+    torch.testing.assert_close(counts, expected)
+
+
+def test_motion_correlation_lights_the_shift_of_a_moving_point():
+    counts = torch.zeros(1, 5, 20, 20)
+    counts[0, 0, 10, 12] = 1.0  # newest bin: x = 12
+    counts[0, 4, 11, 4] = 2.0  # oldest bin: x = 4, y = 11 → moved (+8, −1) pillars
+    out = motion_correlation(counts, 4, 8)  # shifts −8, −4, 0, 4, 8 per axis
+    assert out.shape == (1, 25, 20, 20)
+    at = out[0, :, 10, 12].view(5, 5)  # rows: dy, columns: dx
+    # the 3 × 3 dilation lets the one-pillar y offset still match dy = 0, dx = +8
+    expected = torch.zeros(5, 5)
+    expected[2, 4] = 2.0
+    torch.testing.assert_close(at, expected)
+    # a static point correlates at zero shift only
+    static = torch.zeros(1, 5, 20, 20)
+    static[0, 0, 5, 5] = static[0, 4, 5, 5] = 1.0
+    s = motion_correlation(static, 4, 8)[0, :, 5, 5].view(5, 5)
+    assert s[2, 2] == 1.0 and s.sum() == 1.0
+
+
 # --- targets --------------------------------------------------------------------------------
 
 @settings(max_examples=50, deadline=None)
@@ -226,7 +279,9 @@ def test_targets_detector_hand_case():
     assert t["ind"][0, 0, 0] == 11 * w + 18 and t["mask"][0, 0].sum() == 1
     assert t["hm"][0, 0, 11, 18] == 1.0 and t["hm"][0, 0].max() == 1.0
     np.testing.assert_allclose(t["code"][0, 0, 0, :2], [0.5, 0.0], atol=1e-5)
-    np.testing.assert_allclose(t["code"][0, 0, 0, 8:], [1.0, 0.0])
+    # velocity 1 m/s in units of vel_scale_mps (5 m/s)
+    assert cfg.target.vel_scale_mps == 5.0
+    np.testing.assert_allclose(t["code"][0, 0, 0, 8:], [0.2, 0.0], atol=1e-7)
     # pedestrian without velocity: velocity weights 0, box weights 1
     assert t["weight"][0, 1, 0].tolist() == [1] * 8 + [0, 0]
     assert t["hm"][0, 1, int((2.1 + 6.4) / 0.4), int((2.3 + 6.4) / 0.4)] == 1.0
@@ -236,8 +291,8 @@ def test_targets_futuredet_backcast_and_radius():
     cfg, boxes, labels = _one_box_frame(Method.FUTUREDET)
     t = build_targets(boxes, labels, cfg)
     assert t["hm"].shape[0] == NUM_STEPS
-    # step 2 car: backcast = (x1 − x2) / 0.5 = −1 m/s
-    np.testing.assert_allclose(t["code"][2, 0, 0, 8:], [-1.0, 0.0], atol=1e-6)
+    # step 2 car: backcast = (x1 − x2) / 0.5 = −1 m/s = −0.2 in units of 5 m/s
+    np.testing.assert_allclose(t["code"][2, 0, 0, 8:], [-0.2, 0.0], atol=1e-6)
     # pedestrian present at steps 0–2 only
     assert t["mask"][:, 1, 0].tolist() == [1, 1, 1, 0, 0, 0, 0]
     # speed 1 m/s: radius factor min(max(1, 1·(i+1)/2), 4) → wider Gaussian at step 6
@@ -248,7 +303,10 @@ def test_targets_faf_trajectory():
     cfg, boxes, labels = _one_box_frame(Method.FAF)
     t = build_targets(boxes, labels, cfg)
     assert t["code"].shape[-1] == code_dim(cfg) == BASE_CODE + 12
-    np.testing.assert_allclose(t["code"][0, 0, 0, BASE_CODE:], [0.5, 0.0] * 6, atol=1e-6)
+    # 0.5 m per 0.5 s step = 1 m/s = 0.2 in units of 5 m/s; decoded back to metres
+    np.testing.assert_allclose(t["code"][0, 0, 0, BASE_CODE:], [0.2, 0.0] * 6, atol=1e-6)
+    disp = decode_displacements(t["code"][0, 0, :1].astype(np.float64), cfg)
+    np.testing.assert_allclose(disp, [[[0.5, 0.0]] * 6], atol=1e-6)
     # pedestrian has steps 0–2: displacements 1, 2 known (zero), the rest weight 0
     assert t["weight"][0, 1, 0, BASE_CODE:].tolist() == [1] * 4 + [0] * 8
 
@@ -284,6 +342,9 @@ def test_focal_loss_hand_case():
 
 def test_regression_loss_zero_at_target_and_weighted():
     cfg, boxes, labels = _one_box_frame(Method.DETECTOR)
+    # centre-only velocity, plain L1, weight 1 per code unit
+    cfg = replace(cfg, target=replace(cfg.target, dense_vel_radius=0, vel_huber_beta=0.0,
+                                      vel_code_weight=1.0))
     t = {k: torch.from_numpy(v)[None] for k, v in build_targets(boxes, labels, cfg).items()}
     h, w = cfg.out_shape
     code = torch.zeros((1, 1, 2, BASE_CODE, h, w))
@@ -292,7 +353,42 @@ def test_regression_loss_zero_at_target_and_weighted():
         code[0, 0, c].view(BASE_CODE, -1)[:, i] = t["code"][0, 0, c, 0]
     assert regression_loss(code, t, cfg).abs().max() < 1e-6
     code[0, 0, 0].view(BASE_CODE, -1)[8, int(t["ind"][0, 0, 0, 0])] += 1.0  # vx off by 1
-    assert regression_loss(code, t, cfg)[0, 0].item() == pytest.approx(0.2, rel=1e-3)
+    # one code unit (5 m/s) × vel_code_weight 1.0, averaged over the one car
+    assert regression_loss(code, t, cfg)[0, 0].item() == pytest.approx(1.0, rel=1e-3)
+    # Huber (β = 2): 0.5 · 1² / 2 = 0.25 for the same error; the box entries stay L1
+    huber = replace(cfg, target=replace(cfg.target, vel_huber_beta=2.0))
+    assert regression_loss(code, t, huber)[0, 0].item() == pytest.approx(0.25, rel=1e-3)
+    code[0, 0, 0].view(BASE_CODE, -1)[2, int(t["ind"][0, 0, 0, 0])] += 0.5  # z off by 0.5 m
+    assert regression_loss(code, t, huber)[0, 0].item() == pytest.approx(0.75, rel=1e-3)
+
+
+def test_dense_velocity_targets_and_loss():
+    cfg = tiny(Method.DETECTOR, "dense_vel_radius=1")
+    boxes = np.full((2, NUM_STEPS, 9), np.nan)
+    # two cars 0.8 m (2 cells) apart in x, ±5 m/s: centres in cells x = 18 and x = 20, y = 11
+    boxes[0, 0] = [1.0, -2.0, 0.1, 1.9, 4.5, 1.6, 0.3, 5.0, 0.0]
+    boxes[1, 0] = [1.8, -2.0, 0.1, 1.9, 4.5, 1.6, 0.3, -5.0, 0.0]
+    t = build_targets(boxes, np.array([0, 0]), cfg)
+    assert t["vel_map"].shape == (1, 2, 2, *cfg.out_shape)
+    w = t["vel_w"][0, 0]
+    assert w.sum() == 15 and w[10:13, 17:22].all()  # 3 × 3 around each, sharing column 19
+    vx = t["vel_map"][0, 0, 0, 11]
+    # nearest centre wins: 17, 18 → +1 (5 m/s in units of 5), 20, 21 → −1; 19 is a tie
+    assert vx[17] == vx[18] == 1.0 and vx[20] == vx[21] == -1.0 and abs(vx[19]) == 1.0
+    # the loss: zero at the targets, and a 0.5 error on one cell (Huber β = 1: 0.125) × weight
+    # 2, summed over cells and averaged over the 2 cars
+    h, wd = cfg.out_shape
+    code = torch.zeros((1, 1, 2, BASE_CODE, h, wd))
+    code[0, 0, :, 8:10] = torch.from_numpy(t["vel_map"][0])
+    batch = {k: torch.from_numpy(v)[None] for k, v in t.items()}
+    assert dense_velocity_loss(code, batch, cfg).abs().max() < 1e-6
+    code[0, 0, 0, 8, 11, 17] += 0.5
+    assert dense_velocity_loss(code, batch, cfg)[0, 0].item() == pytest.approx(
+        0.125 * 2.0 / 2, rel=1e-4)
+    # with dense targets the centre loss leaves the velocity entries alone
+    assert regression_loss(code, batch, cfg)[0, 0].item() == pytest.approx(
+        regression_loss(torch.where(torch.arange(BASE_CODE).view(1, 1, 1, -1, 1, 1) >= 8,
+                                    torch.zeros(()), code), batch, cfg)[0, 0].item())
 
 
 @pytest.mark.parametrize("method", list(Method))
@@ -305,6 +401,23 @@ def test_detector_shapes(method):
     h, w = cfg.out_shape
     assert hm.shape == (1, cfg.num_steps, 2, h, w)
     assert code.shape == (1, cfg.num_steps, 2, code_dim(cfg), h, w)
+
+
+def test_motion_inputs_reach_the_heads():
+    """With lag bins and the correlation on, moving a point's lag changes the output."""
+    cfg = tiny(Method.DETECTOR, "time_bins=5", "corr_step=2", "corr_radius=4",
+               "time_min_z_m=-10")
+    torch.manual_seed(0)
+    model = Detector(cfg).eval()
+    assert model.encoder.out_channels == 8 + 5 + 25
+    pts = torch.cat([torch.zeros(60, 1), torch.rand(60, 2) * 10 - 5, torch.rand(60, 3)], 1)
+    pts[:, 5] = 0.0
+    older = pts.clone()
+    older[:30, 5] = 0.45
+    with torch.no_grad():
+        a, b = model(pts, 1), model(older, 1)
+    assert a[0].shape == (1, 1, 2, *cfg.out_shape)
+    assert not torch.allclose(a[0], b[0])
 
 
 def test_recurrent_features_path():

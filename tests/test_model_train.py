@@ -48,10 +48,12 @@ def test_epoch_order_is_a_padded_sharded_permutation():
 @pytest.mark.slow
 def test_overfit_reaches_ap_det(toy, tmp_path):
     """A handful of frames, no augmentation: car AP_det (evaluator, paper profile) ≥ 0.9."""
-    cfg = small("classes=car", "nsweeps=2", "epochs=40", "lr_max=5e-3", "augment=false",
+    # 60 epochs (was 40 before the lag-bin channels and dense velocity targets: with them 40
+    # gave 0.897 at seed 0, 0.991 at seed 1; 60 gives 0.942 at seed 0)
+    cfg = small("classes=car", "nsweeps=2", "epochs=60", "lr_max=5e-3", "augment=false",
                 "pct_start=0.3", "validate=false")
     r = train(cfg, toy, tmp_path / "run", progress=False)
-    assert r.global_step == 80 and not r.interrupted
+    assert r.global_step == 120 and not r.interrupted
     cfg, model = load_run(tmp_path / "run")
     frames = train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
     val = train_mod.validate(model, cfg, toy, frames)
