@@ -87,6 +87,7 @@ class ModelConfig:
     head_conv_channels: int = 32  # per (step, class) head conv
     recurrent: bool = True  # FutureDet: step i's head sees a transform of step i−1's features
     recurrent_channels: int = 32
+    recurrent_dilation: int = 1  # > 1: the recurrent block adds a conv of this dilation
 
 
 @dataclass(frozen=True)
@@ -200,6 +201,8 @@ class Config:
         if m.corr_step > 0 and m.time_bins < 2:
             raise FdInputError("model.corr_step > 0 needs model.time_bins ≥ 2 (it correlates "
                                "the newest and the oldest lag bin)")
+        if m.recurrent_dilation < 1:
+            raise FdInputError("model.recurrent_dilation must be ≥ 1")
         if self.target.vel_scale_mps <= 0:
             raise FdInputError("target.vel_scale_mps must be > 0")
         if self.data.nsweeps < 1:

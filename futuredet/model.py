@@ -20,8 +20,10 @@ from futuredet.targets import code_dim, code_weights, velocity_mask
 BN_MOMENTUM = 0.1
 
 
-def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2, bias=False),
+def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1,
+             dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=dilation * (k // 2),
+                                   dilation=dilation, bias=False),
                          nn.BatchNorm2d(cout, eps=1e-3, momentum=BN_MOMENTUM), nn.ReLU(inplace=True))
 
 
@@ -76,7 +78,11 @@ class StepHeads(nn.Module):
         self.step_conv = nn.ModuleList()
         if self.recurrent:
             for _ in range(1, self.num_steps):
-                self.rec.append(_conv_bn(hc, m.recurrent_channels))
+                rc, d = m.recurrent_channels, m.recurrent_dilation
+                # d > 1: a second, dilated conv widens the shift step i can make w.r.t. step
+                # i−1 from ±1 to ±(1 + d) cells (a car at 10 m/s moves 6 cells per step)
+                self.rec.append(_conv_bn(hc, rc) if d == 1 else
+                                nn.Sequential(_conv_bn(hc, rc), _conv_bn(rc, rc, dilation=d)))
                 self.step_conv.append(_conv_bn(hc + m.recurrent_channels, hc))
         per = 1 + self.code_dim
         self.heads = nn.ModuleList()

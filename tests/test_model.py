@@ -84,7 +84,8 @@ def test_overrides_are_typed():
     with pytest.raises(FdInputError, match="time_bins ≥ 2"):
         apply_overrides(make_config(), ["time_bins=0", "corr_step=4"])
     for bad in ["nope=1", "lr_max=fast", "precision=fp8", "train.lr_max", "grid.nx=3",
-                "layer_channels=1,2", "corr_radius=-1", "time_bins=-1", "vel_scale_mps=0"]:
+                "layer_channels=1,2", "corr_radius=-1", "time_bins=-1", "vel_scale_mps=0",
+                "recurrent_dilation=0"]:
         with pytest.raises(FdInputError):
             apply_overrides(make_config(), [bad])
 
@@ -433,6 +434,20 @@ def test_recurrent_features_path():
     assert diff[:3].max() == 0 and (diff[3:] > 0).all()
     no_rec = StepHeads(16, replace(cfg, model=replace(cfg.model, recurrent=False)))
     assert len(no_rec.rec) == 0
+
+
+@pytest.mark.parametrize(("dilation", "reach"), [(1, 3), (3, 6)])
+def test_recurrent_dilation_widens_the_step_shift(dilation, reach):
+    """Step 1's features at a cell see inputs ±reach cells away: shared conv ±1, recurrent
+    block ±1 (one 3×3 conv) or ±(1 + d) (plus a dilated conv), step conv ±1."""
+    torch.manual_seed(0)
+    cfg = tiny(Method.FUTUREDET)
+    cfg = replace(cfg, model=replace(cfg.model, recurrent_dilation=dilation))
+    heads = StepHeads(16, cfg).eval()
+    x = torch.randn(1, 16, 21, 21, requires_grad=True)
+    heads.step_features(heads.shared(x))[1][0, :, 10, 10].sum().backward()
+    rows, cols = torch.nonzero(x.grad[0].abs().sum(0), as_tuple=True)
+    assert (rows - 10).abs().max() == reach and (cols - 10).abs().max() == reach
 
 
 def test_scatter_max_gradient_matches_autograd_reference():
