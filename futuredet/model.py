@@ -158,9 +158,10 @@ def _velocity_penalty(diff: torch.Tensor, beta: float) -> torch.Tensor:
 def dense_velocity_loss(code: torch.Tensor, batch: dict, cfg: Config) -> torch.Tensor:
     """Velocity loss on every cell of `vel_w` (see targets.build_targets), normalised by the
     number of objects like the centre losses. code: (B, S, C, D, H, W) → (S, C)."""
-    pred = code[:, :, :, velocity_mask(cfg).to(code.device)].float()  # (B, S, C, V, H, W)
+    vel = velocity_mask(cfg).to(code.device)
+    pred = code[:, :, :, vel].float()  # (B, S, C, V, H, W)
     diff = (pred - batch["vel_map"]).abs()
-    wts = code_weights(cfg).to(code.device)[velocity_mask(cfg).to(code.device)]  # (V,)
+    wts = code_weights(cfg).to(code.device)[vel]  # (V,)
     pen = _velocity_penalty(diff, cfg.target.vel_huber_beta) * wts[:, None, None]
     pen = pen.sum(3) * batch["vel_w"]
     n = batch["mask"].sum(dim=(0, 3))

@@ -121,7 +121,7 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
     dt = cfg.data.step_dt_s
     speed0 = np.hypot(boxes[:, 0, 7], boxes[:, 0, 8]) if len(boxes) else np.zeros(0)
     speed0 = np.nan_to_num(speed0)
-    r_d = cfg.target.dense_vel_radius
+    r_d, vs = cfg.target.dense_vel_radius, cfg.target.vel_scale_mps
     vmask = velocity_mask(cfg).numpy()
     if r_d > 0:
         vel_map = np.zeros((s_n, c_n, int(vmask.sum()), h, w), np.float32)
@@ -130,8 +130,7 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
         b = boxes[:, s]
         valid = np.isfinite(b[:, 0])
         ix, iy, inside, c = encode_boxes(np.nan_to_num(b, nan=0.0), cfg)
-        vs = cfg.target.vel_scale_mps
-        c[:, VEL] = b[:, 7:9] / vs
+        c[:, VEL] = b[:, 7:9] / vs  # NaN kept where the velocity is unknown
         if cfg.method is Method.FUTUREDET and s > 0:
             c[:, VEL] = (boxes[:, s - 1, 0:2] - b[:, 0:2]) / (dt * vs)
         extra = np.zeros((len(b), d - BASE_CODE))

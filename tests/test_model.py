@@ -411,6 +411,8 @@ def test_motion_inputs_reach_the_heads():
     torch.manual_seed(0)
     model = Detector(cfg).eval()
     assert model.encoder.out_channels == 8 + 5 + 25
+    with torch.no_grad():  # blind the PointNet to the lag: only the new channels can see it
+        model.encoder.layers[0].linear.weight[:, 4] = 0.0
     pts = torch.cat([torch.zeros(60, 1), torch.rand(60, 2) * 10 - 5, torch.rand(60, 3)], 1)
     pts[:, 5] = 0.0
     older = pts.clone()
