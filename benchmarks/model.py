@@ -54,8 +54,8 @@ def bench(method: Method, preset: Preset, ws: Path, steps: int, nsweeps: int,
         t1 = time.perf_counter()
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            hm, code = model(batch["points"], 1)
-        loss, _ = detection_loss(hm, code, batch, cfg)
+            hm, code, flow = model(batch["points"], 1)
+        loss, _ = detection_loss(hm, code, batch, cfg, flow)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -38,7 +38,7 @@ def moving_velocity_error(model, items: list[dict], cfg, dtype) -> tuple[float, 
         for k in range(0, len(items), 4):
             batch = collate(items[k:k + 4])
             with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
-                _, code = model(batch["points"], batch["batch_size"])
+                _, code, _ = model(batch["points"], batch["batch_size"])
             c = code.float()[:, 0]  # (B, C, D, H, W)
             b, cn, d, h, w = c.shape
             ind, mask = batch["ind"][:, 0], batch["mask"][:, 0].bool()  # (B, C, K)
@@ -85,8 +85,8 @@ def main() -> None:
         for k in range(0, len(perm), cfg.train.batch_size):
             batch = collate([ds[i] for i in perm[k:k + cfg.train.batch_size]])
             with torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
-                hm, code = model(batch["points"], batch["batch_size"])
-            loss, parts = detection_loss(hm, code, batch, cfg)
+                hm, code, flow = model(batch["points"], batch["batch_size"])
+            loss, parts = detection_loss(hm, code, batch, cfg, flow)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)

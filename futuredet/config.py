@@ -88,6 +88,12 @@ class ModelConfig:
     recurrent: bool = True  # FutureDet: step i's head sees a transform of step i−1's features
     recurrent_channels: int = 32
     recurrent_dilation: int = 1  # > 1: the recurrent block adds a conv of this dilation
+    # > 0 (FutureDet): motion-warped recurrence. A head on step i−1's features predicts this
+    # many per-cell displacement modes to step i (with mode logits) and step i−1's recurrent
+    # features are forward-splatted along them before step i's conv. 0: the paper's conv-only
+    # block, which can move features only as far as its receptive field (±1 cell per step).
+    warp_modes: int = 2
+    warp_max_code: float = 4.0  # |displacement| clamp, vel_scale_mps · step_dt_s units
 
 
 @dataclass(frozen=True)
@@ -120,6 +126,10 @@ class TargetConfig:
     max_objects: int = 128  # per frame, step and class
     speed_radius: bool = True  # FutureDet: radius × min(max(1, |v|·(i+1)/2), 4)
     hm_weight: float = 1.0
+    # FutureDet: weight of step 0's losses against each future step's (total normalised by the
+    # weight sum). 1 = every step alike; the CPU preset gives step 0 — the current detection and
+    # the velocity every forecast starts from — as much weight as the six futures together
+    step0_weight: float = 6.0
     loc_weight: float = 0.25
     vel_code_weight: float = 2.0  # per vel_scale_mps unit (1.0 = CenterPoint's 0.2 per m/s)
     vel_scale_mps: float = 5.0  # velocities (and FaF* steps) are regressed in these units
@@ -127,6 +137,10 @@ class TargetConfig:
     dense_vel_radius: int = 2  # > 0: supervise velocity on every cell within this many output
     # cells of a centre (nearest centre wins), not at the centre cell only
     traj_code_weight: float = 0.5  # per vel_scale_mps unit: 0.2 per metre of a 0.5 s step
+    warp_weight: float = 0.5  # displacement-mode loss of the warped recurrence (per code unit)
+    warp_radius: int = 2  # displacement targets on cells within this many cells of a centre
+    warp_bg_weight: float = 0.02  # other cells: every mode pulled towards 0 (a static world)
+    warp_mode_weight: float = 0.5  # cross-entropy of the mode logits (winner-takes-all label)
 
 
 @dataclass(frozen=True)
@@ -203,6 +217,12 @@ class Config:
                                "the newest and the oldest lag bin)")
         if m.recurrent_dilation < 1:
             raise FdInputError("model.recurrent_dilation must be ≥ 1")
+        if m.warp_modes < 0 or m.warp_max_code <= 0:
+            raise FdInputError("model.warp_modes must be ≥ 0 and model.warp_max_code > 0")
+        if self.target.step0_weight <= 0:
+            raise FdInputError("target.step0_weight must be > 0")
+        if self.target.warp_radius < 0:
+            raise FdInputError("target.warp_radius must be ≥ 0")
         if self.target.vel_scale_mps <= 0:
             raise FdInputError("target.vel_scale_mps must be > 0")
         if self.data.nsweeps < 1:
@@ -223,10 +243,11 @@ def make_config(method: Method = Method.DETECTOR, preset: Preset = Preset.CPU) -
             model=replace(cfg.model, pfn_channels=(64, 64), layer_nums=(3, 5, 5),
                           layer_channels=(64, 128, 256), up_channels=(128, 128, 128),
                           out_stride=4, head_channels=64, head_conv_channels=64,
-                          recurrent_channels=64, time_bins=0),  # the paper's inputs
+                          recurrent_channels=64, time_bins=0,  # the paper's inputs
+                          warp_modes=0),  # and its conv-only recurrence
             data=replace(cfg.data, nsweeps=10),
             target=replace(cfg.target, vel_code_weight=1.0, vel_huber_beta=0.0,
-                           dense_vel_radius=0),
+                           dense_vel_radius=0, step0_weight=1.0),
             train=replace(cfg.train, epochs=20, batch_size=4, num_workers=4, lr_max=1e-3),
         )
     return cfg.validate()
@@ -319,5 +340,10 @@ def _from_json_value(value: typing.Any, tp: typing.Any) -> typing.Any:
 
 
 def config_from_json(obj: dict) -> Config:
-    """Inverse of `pipeline.io.to_jsonable(config)` (unknown keys are ignored)."""
+    """Inverse of `pipeline.io.to_jsonable(config)` (unknown keys are ignored; runs recorded
+    before the warped recurrence and the step-0 weight existed load as they were trained)."""
+    if "warp_modes" not in obj.get("model", {"warp_modes": None}):
+        obj = {**obj, "model": {**obj["model"], "warp_modes": 0}}
+    if "step0_weight" not in obj.get("target", {"step0_weight": None}):
+        obj = {**obj, "target": {**obj["target"], "step0_weight": 1.0}}
     return _from_json_value(obj, Config).validate()

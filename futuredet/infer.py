@@ -98,7 +98,7 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
         tb = time.perf_counter()
         pts = batch["points"].to(device)
         with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            hm, code = model(pts, batch["batch_size"])
+            hm, code, _ = model(pts, batch["batch_size"])
         if device.type == "cuda":
             torch.cuda.synchronize()
         tc = time.perf_counter()

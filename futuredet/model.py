@@ -1,8 +1,10 @@
 """PointPillars + BEV backbone/neck + CenterPoint heads, one head set per step (t only for the
 detector and FaF*, t … t+6 for FutureDet), with the losses.
 
-Outputs: hm (B, S, C, H, W) heatmap logits and code (B, S, C, D, H, W) regression codes
-(see `futuredet.targets`), S steps, C classes, H × W the output grid.
+Outputs: hm (B, S, C, H, W) heatmap logits, code (B, S, C, D, H, W) regression codes
+(see `futuredet.targets`) and, with FutureDet's warped recurrence, flow (B, S−1, M, 3, H, W):
+per step i−1 → i, M displacement modes (dx, dy in vel_scale_mps · step_dt_s units, mode
+logit) at every cell, else None. S steps, C classes, H × W the output grid.
 """
 
 from __future__ import annotations
@@ -10,14 +12,17 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from futuredet.config import Config, Method
 from futuredet.pillars import PillarEncoder
-from futuredet.targets import code_dim, code_weights, velocity_mask
+from futuredet.targets import VEL, code_dim, code_weights, velocity_mask
 
 # CenterPoint uses 0.01 for ~100k-step schedules; short CPU schedules need faster statistics
 BN_MOMENTUM = 0.1
+# cells whose step-0 heat is below this keep a zero constant-velocity base in the warp
+BASE_HEAT = 0.05
 
 
 def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1,
@@ -60,11 +65,40 @@ class Backbone(nn.Module):
         return torch.cat(outs, 1)
 
 
+def forward_splat(src: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Forward splatting: every cell's features added to the cell it moves to, per mode.
+
+    src (B, M, F, H, W) features per mode; disp (B, M, 2, H, W) displacements in cells (x, y),
+    rounded to the nearest cell; weight (B, M, H, W). Returns (B, F, H, W): Σ over modes and
+    cells of weight · src at the destinations; what leaves the grid is dropped. Differentiable
+    in src and weight (the displacement is learnt from its own targets). Cells that stay put
+    are summed densely; only the moving ones (a few per object) go through a scatter."""
+    b, _, f, h, w = src.shape
+    step = torch.round(disp.detach()).long()  # (B, M, 2, H, W)
+    vals = src.float() * weight.float()[:, :, None]  # (B, M, F, H, W)
+    still = (step == 0).all(2)  # (B, M, H, W)
+    out = (vals * still[:, :, None]).sum(1)  # (B, F, H, W)
+    ys, xs = torch.meshgrid(torch.arange(h, device=src.device), torch.arange(w, device=src.device),
+                            indexing="ij")
+    tx, ty = xs + step[:, :, 0], ys + step[:, :, 1]
+    moving = ~still & (tx >= 0) & (tx < w) & (ty >= 0) & (ty < h)
+    bi, mi, yi, xi = torch.nonzero(moving, as_tuple=True)
+    if len(bi) == 0:
+        return out
+    dest = (bi * h + ty[bi, mi, yi, xi]) * w + tx[bi, mi, yi, xi]
+    moved = vals.permute(0, 1, 3, 4, 2)[bi, mi, yi, xi]  # (N, F)
+    flat = out.permute(0, 2, 3, 1).reshape(b * h * w, f).index_add(0, dest, moved)
+    return flat.view(b, h, w, f).permute(0, 3, 1, 2)
+
+
 class StepHeads(nn.Module):
     """Shared conv, then per step a feature map and per class a heatmap + code head.
 
     With `model.recurrent` (FutureDet), step i > 0's features are a conv of the shared features
-    concatenated with a shallow conv block applied to step i−1's features."""
+    concatenated with a shallow conv block applied to step i−1's features. With
+    `model.warp_modes` M > 0 that block's output is first forward-splatted along M predicted
+    displacement modes (weighted by their softmax), together with the splatted mass and
+    displacement, so step i sees step i−1's objects where they have moved to."""
 
     def __init__(self, cin: int, cfg: Config):
         super().__init__()
@@ -76,6 +110,10 @@ class StepHeads(nn.Module):
         self.shared = _conv_bn(cin, hc)
         self.rec = nn.ModuleList()
         self.step_conv = nn.ModuleList()
+        self.flow = nn.ModuleList()
+        self.warp_modes = m.warp_modes if self.recurrent else 0
+        self.warp_max_code = m.warp_max_code
+        self.code_to_cells = cfg.target.vel_scale_mps * cfg.data.step_dt_s / cfg.out_cell_m
         if self.recurrent:
             for _ in range(1, self.num_steps):
                 rc, d = m.recurrent_channels, m.recurrent_dilation
@@ -83,7 +121,15 @@ class StepHeads(nn.Module):
                 # i−1 from ±1 to ±(1 + d) cells (a car at 10 m/s moves 6 cells per step)
                 self.rec.append(_conv_bn(hc, rc) if d == 1 else
                                 nn.Sequential(_conv_bn(hc, rc), _conv_bn(rc, rc, dilation=d)))
-                self.step_conv.append(_conv_bn(hc + m.recurrent_channels, hc))
+                extra = 3 if self.warp_modes else 0  # splatted mass and displacement
+                self.step_conv.append(_conv_bn(hc + rc + extra, hc))
+                if self.warp_modes:
+                    out = nn.Conv2d(rc, 3 * self.warp_modes, 1)
+                    # small random residuals: constant velocity at first, modes not identical
+                    # (winner-takes-all would train only the first of identical modes)
+                    nn.init.normal_(out.weight, std=1e-3)
+                    nn.init.zeros_(out.bias)
+                    self.flow.append(out)  # on the recurrent block's output
         per = 1 + self.code_dim
         self.heads = nn.ModuleList()
         for _ in range(self.num_steps):
@@ -96,29 +142,70 @@ class StepHeads(nn.Module):
                 bias[:, 0] = -math.log((1 - 0.1) / 0.1)  # CenterPoint heatmap prior
             self.heads.append(head)
 
-    def step_features(self, shared: torch.Tensor) -> list[torch.Tensor]:
-        feats = [shared]
-        for i in range(1, self.num_steps):
-            if self.recurrent:
-                prev = self.rec[i - 1](feats[-1])
-                feats.append(self.step_conv[i - 1](torch.cat([shared, prev], 1)))
-            else:
-                feats.append(shared)
-        return feats
+    def run_steps(self, shared: torch.Tensor):
+        """Shared features (B, hc, H, W) → per-step features [(B, hc, H, W)] × S, heatmap
+        logits [(B, C, H, W)] × S, codes [(B, C, D, H, W)] × S and the flow or None.
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        shared = self.shared(x)
+        Warped recurrence: mode m's displacement from step i−1 to i is a predicted residual on
+        a constant-velocity base — at step 0 the step-0 velocity of the most likely class at
+        the cell, later the displacement that brought the splatted features to the cell — so
+        an untrained warp already moves objects like constant velocity and the modes learn the
+        departures from it (turns, stops, the alternatives of a multi-future world)."""
         b, _, h, w = shared.shape
-        hms, codes = [], []
-        for head, f in zip(self.heads, self.step_features(shared)):
-            o = head(f).view(b, self.num_classes, 1 + self.code_dim, h, w)
+        feats, hms, codes, flows = [shared], [], [], []
+        carried_code = objectness = None
+        for i in range(self.num_steps):
+            o = self.heads[i](feats[i]).view(b, self.num_classes, 1 + self.code_dim, h, w)
             hms.append(o[:, :, 0])
             codes.append(o[:, :, 1:])
-        return torch.stack(hms, 1), torch.stack(codes, 1)
+            if i + 1 == self.num_steps:
+                break
+            if not self.recurrent:
+                feats.append(shared)
+                continue
+            prev = self.rec[i](feats[i])
+            if self.warp_modes:
+                if i == 0:
+                    heat, best = hms[0].detach().float().max(1)  # (B, H, W) likeliest class
+                    vel = codes[0][:, :, VEL].detach().float()  # (B, C, 2, H, W)
+                    base = torch.gather(vel, 1, best[:, None, None].expand(-1, 1, 2, -1, -1))[:, 0]
+                    objectness = torch.sigmoid(heat)
+                    # the velocity head is trained near objects only: background stays put
+                    base = base * (objectness > BASE_HEAT)[:, None]
+                else:
+                    base = carried_code
+                res = self.flow[i](prev).float().view(b, self.warp_modes, 3, h, w)
+                fl = torch.cat([res[:, :, :2] + base[:, None], res[:, :, 2:]], 2)
+                flows.append(fl)
+                code = fl[:, :, :2].clamp(-self.warp_max_code, self.warp_max_code)
+                prob = torch.softmax(fl[:, :, 2], 1)  # (B, M, H, W)
+                # each mode carries the features, the cell's objectness and its displacement
+                # weighted by it: where a moving car lands on static road, the average
+                # displacement arriving there is the car's, not diluted towards 0 by the road
+                obj = objectness[:, None, None].expand(-1, self.warp_modes, 1, -1, -1)
+                carried = torch.cat([prev.float()[:, None].expand(-1, self.warp_modes, -1, -1, -1),
+                                     obj, obj * code], 2)
+                moved = forward_splat(carried, code * self.code_to_cells, prob)
+                mass = moved[:, -3:-2].detach()
+                carried_code = (moved[:, -2:].detach() / mass.clamp(min=1e-3) * (mass > 1e-2))
+                objectness = mass[:, 0].clamp(max=1.0)
+                prev = moved.to(shared.dtype).contiguous(memory_format=torch.channels_last)
+            feats.append(self.step_conv[i](torch.cat([shared, prev], 1)))
+        return feats, hms, codes, (torch.stack(flows, 1) if flows else None)
+
+    def step_features(self, shared: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """Per-step features [(B, hc, H, W)] × S and the flow (B, S−1, M, 3, H, W) or None."""
+        feats, _, _, flow = self.run_steps(shared)
+        return feats, flow
+
+    def forward(self, x: torch.Tensor):
+        """(B, cin, H, W) → hm (B, S, C, H, W), code (B, S, C, D, H, W), flow or None."""
+        _, hms, codes, flow = self.run_steps(self.shared(x))
+        return torch.stack(hms, 1), torch.stack(codes, 1), flow
 
 
 class Detector(nn.Module):
-    """(N, 6) batched points (batch index first) → (hm, code) head outputs."""
+    """(N, 6) batched points (batch index first) → (hm, code, flow) head outputs."""
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -193,16 +280,48 @@ def regression_loss(code: torch.Tensor, batch: dict, cfg: Config) -> torch.Tenso
     return err.sum(dim=(0, 3, 4)) / (n + 1e-4)
 
 
-def detection_loss(hm: torch.Tensor, code: torch.Tensor, batch: dict, cfg: Config):
-    """Total loss (summed over classes, averaged over steps) and its parts (floats)."""
+def warp_loss(flow: torch.Tensor, batch: dict, cfg: Config) -> torch.Tensor:
+    """Displacement-mode loss of the warped recurrence. flow (B, S−1, M, 3, H, W) → (S−1,).
+
+    On object cells (`flow_w` > 0) the best mode's (Huber) error plus the cross-entropy of the
+    mode logits towards it (winner takes all, so modes can specialise to distinct futures);
+    on the other cells of step 0 every mode is pulled towards 0 with `target.warp_bg_weight`.
+    Not at later steps: there the features sit where the chain put them, often a metre or two
+    off the truth, and a pull to 0 there would teach the warp to stop objects that drift.
+    Normalised by the number of objects like the other losses."""
+    t = cfg.target
+    pred, logits = flow[:, :, :, :2], flow[:, :, :, 2]
+    err = _velocity_penalty((pred - batch["flow_map"][:, :, None]).abs(), t.vel_huber_beta).sum(3)
+    best, win = err.min(2)  # (B, S−1, H, W)
+    obj = batch["flow_w"]
+    ce = F.cross_entropy(logits.transpose(1, 2), win, reduction="none") if logits.shape[2] > 1 else 0.0
+    bg = torch.zeros(flow.shape[1], device=flow.device)
+    bg[0] = t.warp_bg_weight
+    per_cell = obj * (best + t.warp_mode_weight * ce) + (1 - obj) * bg[:, None, None] * err.mean(2)
+    n = batch["mask"][:, :-1].sum(dim=(0, 2, 3))
+    return per_cell.sum(dim=(0, 2, 3)) / (n + 1e-4)
+
+
+def detection_loss(hm: torch.Tensor, code: torch.Tensor, batch: dict, cfg: Config,
+                   flow: torch.Tensor | None = None):
+    """Total loss (summed over classes, a weighted mean over steps: `target.step0_weight` for
+    step 0, 1 for each future step) and its parts (floats, plain means over steps)."""
     hm_l = focal_loss(hm, batch["hm"], batch["ind"], batch["mask"])
     reg_l = regression_loss(code, batch, cfg)
     if "vel_map" in batch:
         reg_l = reg_l + dense_velocity_loss(code, batch, cfg)
     t = cfg.target
-    total = (t.hm_weight * hm_l + t.loc_weight * reg_l).sum(1).mean()
-    return total, {"loss": float(total.detach()), "hm_loss": float(hm_l.sum(1).mean().detach()),
-                   "reg_loss": float(reg_l.sum(1).mean().detach())}
+    steps = torch.ones(hm_l.shape[0], device=hm_l.device)
+    steps[0] = t.step0_weight
+    steps = steps / steps.sum()
+    total = ((t.hm_weight * hm_l + t.loc_weight * reg_l).sum(1) * steps).sum()
+    parts = {"hm_loss": float(hm_l.sum(1).mean().detach()),
+             "reg_loss": float(reg_l.sum(1).mean().detach())}
+    if flow is not None:
+        wl = warp_loss(flow.float(), batch, cfg).mean()
+        total = total + t.warp_weight * wl
+        parts["warp_loss"] = float(wl.detach())
+    return total, {"loss": float(total.detach()), **parts}
 
 
 def build_model(cfg: Config) -> Detector:
@@ -211,4 +330,5 @@ def build_model(cfg: Config) -> Detector:
     return Detector(cfg)
 
 
-__all__ = ["Detector", "build_model", "detection_loss", "focal_loss", "regression_loss"]
+__all__ = ["Detector", "build_model", "detection_loss", "focal_loss", "forward_splat",
+           "regression_loss", "warp_loss"]

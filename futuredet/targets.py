@@ -109,6 +109,10 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
     the V velocity-like code entries (`velocity_mask`) of the nearest object on every cell
     within r cells of its centre (weight 1 where they are all known), supervised densely
     instead of at the centre only.
+    With FutureDet's warped recurrence (`model.warp_modes` > 0) also flow_map (S−1, 2, H, W)
+    and flow_w (S−1, H, W): on the cells within `target.warp_radius` of each step-s centre
+    the displacement of that object from step s to s+1 (units vel_scale_mps · step_dt_s),
+    weight 1 where known (class-agnostic; nearest centre wins).
     """
     s_n, c_n, k_n, d = cfg.num_steps, len(cfg.data.classes), cfg.target.max_objects, code_dim(cfg)
     h, w = cfg.out_shape
@@ -126,6 +130,10 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
     if r_d > 0:
         vel_map = np.zeros((s_n, c_n, int(vmask.sum()), h, w), np.float32)
         vel_w = np.zeros((s_n, c_n, h, w), np.float32)
+    warp = cfg.method is Method.FUTUREDET and cfg.model.warp_modes > 0 and s_n > 1
+    if warp:
+        flow_map = np.zeros((s_n - 1, 1, 2, h, w), np.float32)
+        flow_w = np.zeros((s_n - 1, 1, h, w), np.float32)
     for s in range(s_n):
         b = boxes[:, s]
         valid = np.isfinite(b[:, 0])
@@ -145,7 +153,11 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
         radius = np.maximum(cfg.target.min_radius, radius.astype(np.int64))
         draw_gaussians(hm[s], labels[ok], ix[ok], iy[ok], radius[ok])
         if r_d > 0:
-            _draw_dense_velocity(vel_map[s], vel_w[s], b, full[:, vmask], labels, ok, cfg)
+            _draw_dense_velocity(vel_map[s], vel_w[s], b, full[:, vmask], labels, ok, r_d, cfg)
+        if warp and s < s_n - 1:
+            disp = (boxes[:, s + 1, 0:2] - b[:, 0:2]) / (dt * vs)  # NaN where s+1 is unknown
+            _draw_dense_velocity(flow_map[s], flow_w[s], b, disp, np.zeros_like(labels), ok,
+                                 cfg.target.warp_radius, cfg)
         for ci in range(c_n):
             sel = np.flatnonzero(ok & (labels == ci))[:k_n]
             m = len(sel)
@@ -157,16 +169,18 @@ def build_targets(boxes: np.ndarray, labels: np.ndarray, cfg: Config) -> dict[st
     out = {"hm": hm, "ind": ind, "mask": mask, "code": code, "weight": weight}
     if r_d > 0:
         out.update(vel_map=vel_map, vel_w=vel_w)
+    if warp:
+        out.update(flow_map=flow_map[:, 0], flow_w=flow_w[:, 0])
     return out
 
 
 def _draw_dense_velocity(vel_map: np.ndarray, vel_w: np.ndarray, boxes: np.ndarray,
-                         vel_code: np.ndarray, labels: np.ndarray, ok: np.ndarray,
+                         vel_code: np.ndarray, labels: np.ndarray, ok: np.ndarray, r: int,
                          cfg: Config) -> None:
-    """Write each object's velocity codes on the cells within `dense_vel_radius` of its centre
+    """Write each object's velocity codes on the cells within `r` cells of its centre
     (nearest centre wins). vel_map (C, V, H, W), vel_w (C, H, W) in place; boxes (M, 9),
     vel_code (M, V), labels (M,), ok (M,) bool (present and on the grid)."""
-    g, cell, r = cfg.grid, cfg.out_cell_m, cfg.target.dense_vel_radius
+    g, cell = cfg.grid, cfg.out_cell_m
     _, _, h, w = vel_map.shape
     sel = np.flatnonzero(ok)
     if len(sel) == 0:

@@ -287,8 +287,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
                 with torch.autocast(dev.type, dtype=dtype or torch.float32,
                                     enabled=dtype is not None):
-                    hm, code = net(batch["points"], batch["batch_size"])
-                loss, parts = detection_loss(hm, code, batch, cfg)
+                    hm, code, flow = net(batch["points"], batch["batch_size"])
+                loss, parts = detection_loss(hm, code, batch, cfg, flow)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)

@@ -27,8 +27,11 @@ from futuredet.model import (
     Detector,
     StepHeads,
     dense_velocity_loss,
+    detection_loss,
     focal_loss,
+    forward_splat,
     regression_loss,
+    warp_loss,
 )
 from futuredet.pillars import (
     PillarEncoder,
@@ -398,7 +401,7 @@ def test_detector_shapes(method):
     model = Detector(cfg).eval()
     pts = torch.cat([torch.zeros(50, 1), torch.rand(50, 2) * 10 - 5, torch.rand(50, 3)], 1)
     with torch.no_grad():
-        hm, code = model(pts, 1)
+        hm, code, _ = model(pts, 1)
     h, w = cfg.out_shape
     assert hm.shape == (1, cfg.num_steps, 2, h, w)
     assert code.shape == (1, cfg.num_steps, 2, code_dim(cfg), h, w)
@@ -429,9 +432,9 @@ def test_recurrent_features_path():
     heads = StepHeads(16, cfg).eval()
     x = torch.randn(1, 16, 8, 8)
     with torch.no_grad():
-        hm_a, _ = heads(x)
+        hm_a, _, _ = heads(x)
         heads.rec[2][0].weight.add_(0.5)  # the block feeding step 3 from step 2
-        hm_b, _ = heads(x)
+        hm_b, _, _ = heads(x)
     diff = (hm_a - hm_b).abs().flatten(2).amax(2)[0]  # (S, C)
     assert diff[:3].max() == 0 and (diff[3:] > 0).all()
     no_rec = StepHeads(16, replace(cfg, model=replace(cfg.model, recurrent=False)))
@@ -444,10 +447,10 @@ def test_recurrent_dilation_widens_the_step_shift(dilation, reach):
     block ±1 (one 3×3 conv) or ±(1 + d) (plus a dilated conv), step conv ±1."""
     torch.manual_seed(0)
     cfg = tiny(Method.FUTUREDET)
-    cfg = replace(cfg, model=replace(cfg.model, recurrent_dilation=dilation))
+    cfg = replace(cfg, model=replace(cfg.model, recurrent_dilation=dilation, warp_modes=0))
     heads = StepHeads(16, cfg).eval()
     x = torch.randn(1, 16, 21, 21, requires_grad=True)
-    heads.step_features(heads.shared(x))[1][0, :, 10, 10].sum().backward()
+    heads.step_features(heads.shared(x))[0][1][0, :, 10, 10].sum().backward()
     rows, cols = torch.nonzero(x.grad[0].abs().sum(0), as_tuple=True)
     assert (rows - 10).abs().max() == reach and (cols - 10).abs().max() == reach
 
@@ -480,3 +483,121 @@ def test_futuredet_per_step_targets_decode_to_step_boxes():
         if s:  # velocity slot: backcast to the previous step
             prev = boxes[:, s - 1][np.isfinite(boxes[:, s, 0])]
             np.testing.assert_allclose(want[:, :2] + got[:, 7:9] * 0.5, prev[:, :2], atol=1e-5)
+
+
+# --- warped recurrence ----------------------------------------------------------------------
+
+def test_forward_splat_hand_case():
+    """Two modes: a cell moved by (+1.25, −2) lands on (+1, −2) with its mode weight, the other
+    mode keeps it in place; a cell moved off the grid is dropped; collisions add up."""
+    src = torch.zeros(1, 2, 2, 4, 5)
+    src[0, :, :, 3, 1] = torch.tensor([2.0, 1.0])
+    src[0, 0, :, 0, 4] = 7.0  # mode 0 moves it off the right edge
+    src[0, 0, :, 1, 3] = 1.0  # stays put: collides with the moved cell's mode-0 copy
+    disp = torch.zeros(1, 2, 2, 4, 5)
+    disp[0, 0, :, 3, 1] = torch.tensor([1.25, -2.0])
+    disp[0, 0, 0, 0, 4] = 3.0
+    weight = torch.zeros(1, 2, 4, 5)
+    weight[0, 0], weight[0, 1] = 0.75, 0.25
+    out = forward_splat(src, disp, weight)
+    expect = torch.zeros(1, 2, 4, 5)
+    expect[0, :, 1, 2] = 0.75 * torch.tensor([2.0, 1.0])
+    expect[0, :, 3, 1] = 0.25 * torch.tensor([2.0, 1.0])
+    expect[0, :, 1, 3] = 0.75
+    expect[0, :, 1, 2] += 0.0
+    assert torch.allclose(out, expect)
+
+
+def test_forward_splat_gradient_reaches_features_and_weights():
+    src = torch.rand(1, 2, 3, 6, 6, requires_grad=True)
+    disp = torch.full((1, 2, 2, 6, 6), 2.0)
+    wt = torch.rand(1, 2, 6, 6, requires_grad=True)
+    out = forward_splat(src, disp, wt)
+    assert out[..., :2, :].abs().sum() == 0 and out[..., :, :2].abs().sum() == 0
+    out[..., 2:, 2:].sum().backward()
+    assert src.grad[..., :4, :4].abs().min() > 0 and wt.grad[..., :4, :4].abs().min() > 0
+    assert src.grad[..., 4:, :].abs().sum() == 0  # those cells left the grid
+
+
+def test_warp_moves_step_features_beyond_the_receptive_field():
+    """With a predicted displacement of 10 cells per step, step 1's features at a cell depend
+    on inputs 10 cells away — beyond the ±3 cells of the conv-only recurrence."""
+    torch.manual_seed(0)
+    cfg = tiny(Method.FUTUREDET, "warp_modes=1", "warp_max_code=8")
+    heads = StepHeads(16, cfg).eval()
+    cells = 10.0
+    with torch.no_grad():  # no step-0 velocity; flow residual of step 0 → 1: dx of `cells`
+        heads.heads[0][1].weight.zero_()
+        heads.heads[0][1].bias.zero_()
+        heads.flow[0].weight.zero_()
+        heads.flow[0].bias[0] = cells / heads.code_to_cells
+    x = torch.randn(1, 16, 32, 32, requires_grad=True)
+    heads.step_features(heads.shared(x))[0][1][0, :, 16, 20].sum().backward()
+    _, cols = torch.nonzero(x.grad[0].abs().sum(0), as_tuple=True)
+    assert (cols < 20 - 6).any()  # inputs around column 10 reach column 20
+    assert (cols - 10).abs().min() <= 1
+
+
+def test_warp_loss_winner_takes_all():
+    """Two modes; the object cell's target is matched by mode 1: loss is its CE only; a
+    background cell adds warp_bg_weight × the mean mode error at step 0 only."""
+    cfg = tiny(Method.FUTUREDET, "warp_modes=2", "warp_bg_weight=0.5", "warp_mode_weight=1",
+               "vel_huber_beta=0")
+    s1 = NUM_STEPS - 1
+    flow = torch.zeros(1, s1, 2, 3, 1, 2)
+    flow[0, 0, 1, 0, 0, 0] = 1.0  # mode 1 predicts dx = 1 on the object cell, mode 0 dx = 0
+    flow[0, 0, 0, 2, 0, 0] = 2.0  # but mode 0 has the larger logit
+    flow[0, 0, :, 1, 0, 1] = 0.4  # background cell: both modes predict dy = 0.4
+    flow[0, 1, :, 1, 0, 1] = 0.4  # the same at step 1 → 2: not pulled (chains drift there)
+    batch = {"flow_map": torch.zeros(1, s1, 2, 1, 2), "flow_w": torch.zeros(1, s1, 1, 2),
+             "mask": torch.zeros(1, NUM_STEPS, 2, 4)}
+    batch["flow_map"][0, 0, 0, 0, 0] = 1.0
+    batch["flow_w"][0, 0, 0, 0] = 1.0
+    batch["mask"][0, 0, 0, 0] = 1.0
+    loss = warp_loss(flow, batch, cfg)
+    ce = -math.log(math.exp(0.0) / (math.exp(2.0) + math.exp(0.0)))
+    assert loss[0].item() == pytest.approx(ce + 0.5 * 0.4, rel=1e-4)
+    assert loss[1:].abs().max().item() < 1e-6
+
+
+def test_flow_targets_hold_the_step_displacement():
+    cfg = tiny(Method.FUTUREDET, "warp_modes=2", "warp_radius=1")
+    boxes = np.full((1, NUM_STEPS, 9), np.nan)
+    for s in range(NUM_STEPS):
+        boxes[0, s] = [1.0 + 2.0 * s, -3.0, 0.0, 2.0, 4.5, 1.6, 0.0, 4.0, 0.0]
+    boxes[0, 4:] = np.nan  # unknown from step 4: displacement 3 → 4 unknown
+    t = build_targets(boxes, np.array([0]), cfg)
+    fm, fw = t["flow_map"], t["flow_w"]
+    assert fm.shape == (NUM_STEPS - 1, 2, *cfg.out_shape)
+    unit = cfg.target.vel_scale_mps * cfg.data.step_dt_s
+    for s in range(3):
+        on = fw[s] > 0
+        assert on.sum() == 9  # the 3 × 3 cells around the step-s centre
+        assert np.allclose(fm[s, 0][on], 2.0 / unit) and np.allclose(fm[s, 1][on], 0.0)
+    assert fw[3:].sum() == 0
+
+
+def test_step0_weight_mixes_the_step_losses():
+    """total = Σ_s w_s (hm_s + loc·reg_s) / Σ_s w_s with w_0 = step0_weight, w_s = 1 after."""
+    torch.manual_seed(0)
+    cfg = tiny(Method.FUTUREDET, "warp_modes=0", "step0_weight=3", "dense_vel_radius=0")
+    h, w = cfg.out_shape
+    boxes = np.full((1, NUM_STEPS, 9), np.nan)
+    for s in range(NUM_STEPS):
+        boxes[0, s] = [0.5 * s, 0.0, 0.0, 2.0, 4.5, 1.6, 0.0, 1.0, 0.0]
+    batch = {k: torch.from_numpy(v)[None] for k, v in build_targets(boxes, np.array([0]), cfg).items()}
+    hm = torch.randn(1, NUM_STEPS, 2, h, w)
+    code = torch.randn(1, NUM_STEPS, 2, code_dim(cfg), h, w)
+    per_step = (focal_loss(hm, batch["hm"], batch["ind"], batch["mask"])
+                + cfg.target.loc_weight * regression_loss(code, batch, cfg)).sum(1)
+    expect = (3 * per_step[0] + per_step[1:].sum()) / (3 + NUM_STEPS - 1)
+    total, _ = detection_loss(hm, code, batch, cfg)
+    assert total.item() == pytest.approx(expect.item(), rel=1e-5)
+
+
+def test_runs_recorded_before_the_warp_load_as_trained():
+    old = to_jsonable(make_config(Method.FUTUREDET))
+    del old["model"]["warp_modes"], old["target"]["step0_weight"]
+    cfg = config_from_json(old)
+    assert cfg.model.warp_modes == 0 and cfg.target.step0_weight == 1.0
+    assert config_from_json(to_jsonable(make_config(Method.FUTUREDET))).model.warp_modes == 2
