@@ -88,10 +88,10 @@ class ModelConfig:
     recurrent: bool = True  # FutureDet: step i's head sees a transform of step i−1's features
     recurrent_channels: int = 32
     recurrent_dilation: int = 1  # > 1: the recurrent block adds a conv of this dilation
-    # > 0 (FutureDet): motion-warped recurrence. A head on step i−1's features predicts this
-    # many per-cell displacement modes to step i (with mode logits) and step i−1's recurrent
-    # features are forward-splatted along them before step i's conv. 0: the paper's conv-only
-    # block, which can move features only as far as its receptive field (±1 cell per step).
+    # > 0 (FutureDet): motion-warped recurrence. A 1×1 conv on step i−1's recurrent block
+    # predicts this many per-cell displacement modes to step i (residuals on constant velocity,
+    # with mode logits) and the block's output is forward-splatted along them before step i's
+    # conv. 0: the paper's conv-only block, which shifts features ±1 cell per step.
     warp_modes: int = 2
     warp_max_code: float = 4.0  # |displacement| clamp, vel_scale_mps · step_dt_s units
 
@@ -139,13 +139,13 @@ class TargetConfig:
     traj_code_weight: float = 0.5  # per vel_scale_mps unit: 0.2 per metre of a 0.5 s step
     warp_weight: float = 0.5  # displacement-mode loss of the warped recurrence (per code unit)
     warp_radius: int = 2  # displacement targets on cells within this many cells of a centre
-    warp_bg_weight: float = 0.02  # other cells: every mode pulled towards 0 (a static world)
+    warp_bg_weight: float = 0.02  # other cells of step 0: every mode pulled towards 0
     warp_mode_weight: float = 0.5  # cross-entropy of the mode logits (winner-takes-all label)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 5  # CPU preset: FutureDet ≈ 20 min on 2 cores on the default `fd synth` world
+    epochs: int = 5  # CPU preset: FutureDet ≈ 32 min on 2 cores on the default `fd synth` world
     batch_size: int = 2
     lr_max: float = 2e-3  # CPU preset; the nuscenes preset uses the reference's 1e-3
     weight_decay: float = 0.01
@@ -339,11 +339,14 @@ def _from_json_value(value: typing.Any, tp: typing.Any) -> typing.Any:
     return value
 
 
+# keys added after runs were recorded without them → the value those runs were trained with
+_LEGACY_VALUES = {("model", "warp_modes"): 0, ("target", "step0_weight"): 1.0}
+
+
 def config_from_json(obj: dict) -> Config:
     """Inverse of `pipeline.io.to_jsonable(config)` (unknown keys are ignored; runs recorded
     before the warped recurrence and the step-0 weight existed load as they were trained)."""
-    if "warp_modes" not in obj.get("model", {"warp_modes": None}):
-        obj = {**obj, "model": {**obj["model"], "warp_modes": 0}}
-    if "step0_weight" not in obj.get("target", {"step0_weight": None}):
-        obj = {**obj, "target": {**obj["target"], "step0_weight": 1.0}}
+    for (section, key), value in _LEGACY_VALUES.items():
+        if section in obj and key not in obj[section]:
+            obj = {**obj, section: {**obj[section], key: value}}
     return _from_json_value(obj, Config).validate()

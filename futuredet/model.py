@@ -97,7 +97,7 @@ class StepHeads(nn.Module):
     With `model.recurrent` (FutureDet), step i > 0's features are a conv of the shared features
     concatenated with a shallow conv block applied to step i−1's features. With
     `model.warp_modes` M > 0 that block's output is first forward-splatted along M predicted
-    displacement modes (weighted by their softmax), together with the splatted mass and
+    displacement modes (weighted by their softmax), together with the splatted objectness and
     displacement, so step i sees step i−1's objects where they have moved to."""
 
     def __init__(self, cin: int, cfg: Config):
@@ -121,7 +121,7 @@ class StepHeads(nn.Module):
                 # i−1 from ±1 to ±(1 + d) cells (a car at 10 m/s moves 6 cells per step)
                 self.rec.append(_conv_bn(hc, rc) if d == 1 else
                                 nn.Sequential(_conv_bn(hc, rc), _conv_bn(rc, rc, dilation=d)))
-                extra = 3 if self.warp_modes else 0  # splatted mass and displacement
+                extra = 3 if self.warp_modes else 0  # splatted objectness and displacement
                 self.step_conv.append(_conv_bn(hc + rc + extra, hc))
                 if self.warp_modes:
                     out = nn.Conv2d(rc, 3 * self.warp_modes, 1)
@@ -192,11 +192,6 @@ class StepHeads(nn.Module):
                 prev = moved.to(shared.dtype).contiguous(memory_format=torch.channels_last)
             feats.append(self.step_conv[i](torch.cat([shared, prev], 1)))
         return feats, hms, codes, (torch.stack(flows, 1) if flows else None)
-
-    def step_features(self, shared: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor | None]:
-        """Per-step features [(B, hc, H, W)] × S and the flow (B, S−1, M, 3, H, W) or None."""
-        feats, _, _, flow = self.run_steps(shared)
-        return feats, flow
 
     def forward(self, x: torch.Tensor):
         """(B, cin, H, W) → hm (B, S, C, H, W), code (B, S, C, D, H, W), flow or None."""

@@ -450,7 +450,7 @@ def test_recurrent_dilation_widens_the_step_shift(dilation, reach):
     cfg = replace(cfg, model=replace(cfg.model, recurrent_dilation=dilation, warp_modes=0))
     heads = StepHeads(16, cfg).eval()
     x = torch.randn(1, 16, 21, 21, requires_grad=True)
-    heads.step_features(heads.shared(x))[0][1][0, :, 10, 10].sum().backward()
+    heads.run_steps(heads.shared(x))[0][1][0, :, 10, 10].sum().backward()
     rows, cols = torch.nonzero(x.grad[0].abs().sum(0), as_tuple=True)
     assert (rows - 10).abs().max() == reach and (cols - 10).abs().max() == reach
 
@@ -493,7 +493,7 @@ def test_forward_splat_hand_case():
     src = torch.zeros(1, 2, 2, 4, 5)
     src[0, :, :, 3, 1] = torch.tensor([2.0, 1.0])
     src[0, 0, :, 0, 4] = 7.0  # mode 0 moves it off the right edge
-    src[0, 0, :, 1, 3] = 1.0  # stays put: collides with the moved cell's mode-0 copy
+    src[0, 0, :, 1, 2] = 1.0  # stays put where the moved cell's mode-0 copy lands: they add
     disp = torch.zeros(1, 2, 2, 4, 5)
     disp[0, 0, :, 3, 1] = torch.tensor([1.25, -2.0])
     disp[0, 0, 0, 0, 4] = 3.0
@@ -501,10 +501,8 @@ def test_forward_splat_hand_case():
     weight[0, 0], weight[0, 1] = 0.75, 0.25
     out = forward_splat(src, disp, weight)
     expect = torch.zeros(1, 2, 4, 5)
-    expect[0, :, 1, 2] = 0.75 * torch.tensor([2.0, 1.0])
+    expect[0, :, 1, 2] = 0.75 * torch.tensor([2.0, 1.0]) + 0.75
     expect[0, :, 3, 1] = 0.25 * torch.tensor([2.0, 1.0])
-    expect[0, :, 1, 3] = 0.75
-    expect[0, :, 1, 2] += 0.0
     assert torch.allclose(out, expect)
 
 
@@ -532,7 +530,7 @@ def test_warp_moves_step_features_beyond_the_receptive_field():
         heads.flow[0].weight.zero_()
         heads.flow[0].bias[0] = cells / heads.code_to_cells
     x = torch.randn(1, 16, 32, 32, requires_grad=True)
-    heads.step_features(heads.shared(x))[0][1][0, :, 16, 20].sum().backward()
+    heads.run_steps(heads.shared(x))[0][1][0, :, 16, 20].sum().backward()
     _, cols = torch.nonzero(x.grad[0].abs().sum(0), as_tuple=True)
     assert (cols < 20 - 6).any()  # inputs around column 10 reach column 20
     assert (cols - 10).abs().min() <= 1
