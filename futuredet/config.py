@@ -44,6 +44,13 @@ class RankMode(str, enum.Enum):
     PRODUCT = "product"
 
 
+class WarpCarry(str, enum.Enum):
+    """What a cell carries on to the next step of FutureDet's warped recurrence."""
+
+    STRONGEST = "strongest"  # the displacement of the arrival with the highest objectness
+    MEAN = "mean"  # the objectness-weighted mean of the arrivals (runs before 2026-12-16)
+
+
 @dataclass(frozen=True)
 class GridConfig:
     """The BEV grid in the keyframe LiDAR frame (metres)."""
@@ -94,6 +101,7 @@ class ModelConfig:
     # conv. 0: the paper's conv-only block, which shifts features ±1 cell per step.
     warp_modes: int = 2
     warp_max_code: float = 4.0  # |displacement| clamp, vel_scale_mps · step_dt_s units
+    warp_carry: WarpCarry = WarpCarry.STRONGEST
 
 
 @dataclass(frozen=True)
@@ -340,7 +348,8 @@ def _from_json_value(value: typing.Any, tp: typing.Any) -> typing.Any:
 
 
 # keys added after runs were recorded without them → the value those runs were trained with
-_LEGACY_VALUES = {("model", "warp_modes"): 0, ("target", "step0_weight"): 1.0}
+_LEGACY_VALUES = {("model", "warp_modes"): 0, ("target", "step0_weight"): 1.0,
+                  ("model", "warp_carry"): WarpCarry.MEAN.value}
 
 
 def config_from_json(obj: dict) -> Config:

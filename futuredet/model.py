@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from futuredet.config import Config, Method
+from futuredet.config import Config, Method, WarpCarry
 from futuredet.pillars import PillarEncoder
 from futuredet.targets import VEL, code_dim, code_weights, velocity_mask
 
@@ -23,6 +23,8 @@ from futuredet.targets import VEL, code_dim, code_weights, velocity_mask
 BN_MOMENTUM = 0.1
 # cells whose step-0 heat is below this keep a zero constant-velocity base in the warp
 BASE_HEAT = 0.05
+# cells whose strongest arrival has less objectness than this carry no displacement on
+CARRY_MIN_OBJECTNESS = 1e-2
 
 
 def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1,
@@ -91,6 +93,38 @@ def forward_splat(src: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor) -
     return flat.view(b, h, w, f).permute(0, 3, 1, 2)
 
 
+def strongest_arrival(score: torch.Tensor, code: torch.Tensor,
+                      disp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per destination cell, the displacement code of the strongest arrival.
+
+    score (B, M, H, W) ≥ 0 per mode and source cell; code (B, M, 2, H, W); disp
+    (B, M, 2, H, W) in cells, rounded to the nearest cell like `forward_splat`. Returns code
+    (B, 2, H, W), the code of the arrival with the highest score (the mean over ties), and
+    that score (B, H, W); 0 where nothing arrives. Differentiable in code.
+
+    An average of the arrivals would let a car's outer cells — lower objectness, a weaker or
+    gated velocity, landing on its centre's destination — slow the carried velocity a little
+    at every step; the strongest arrival is the object's own peak wherever that lands."""
+    b, m, h, w = score.shape
+    step = torch.round(disp.detach()).long()
+    ys, xs = torch.meshgrid(torch.arange(h, device=score.device),
+                            torch.arange(w, device=score.device), indexing="ij")
+    tx, ty = xs + step[:, :, 0], ys + step[:, :, 1]
+    valid = (tx >= 0) & (tx < w) & (ty >= 0) & (ty < h)
+    bi = torch.arange(b, device=score.device)[:, None, None, None].expand(b, m, h, w)
+    dest = ((bi * h + ty) * w + tx)[valid]
+    s = score.detach().float()[valid]
+    best = torch.zeros(b * h * w, device=score.device).scatter_reduce(0, dest, s, "amax")
+    win = (s >= best[dest]) & (s > 0)
+    dest_win = dest[win]
+    count = torch.zeros(b * h * w, device=score.device).index_add(
+        0, dest_win, torch.ones_like(s[win]))
+    summed = torch.zeros(b * h * w, 2, device=score.device).index_add(
+        0, dest_win, code.float().permute(0, 1, 3, 4, 2)[valid][win])
+    out = (summed / count.clamp(min=1)[:, None]).view(b, h, w, 2).permute(0, 3, 1, 2)
+    return out, best.view(b, h, w)
+
+
 class StepHeads(nn.Module):
     """Shared conv, then per step a feature map and per class a heatmap + code head.
 
@@ -113,6 +147,7 @@ class StepHeads(nn.Module):
         self.flow = nn.ModuleList()
         self.warp_modes = m.warp_modes if self.recurrent else 0
         self.warp_max_code = m.warp_max_code
+        self.warp_carry = m.warp_carry
         self.code_to_cells = cfg.target.vel_scale_mps * cfg.data.step_dt_s / cfg.out_cell_m
         if self.recurrent:
             for _ in range(1, self.num_steps):
@@ -177,21 +212,39 @@ class StepHeads(nn.Module):
                 res = self.flow[i](prev).float().view(b, self.warp_modes, 3, h, w)
                 fl = torch.cat([res[:, :, :2] + base[:, None], res[:, :, 2:]], 2)
                 flows.append(fl)
-                code = fl[:, :, :2].clamp(-self.warp_max_code, self.warp_max_code)
-                prob = torch.softmax(fl[:, :, 2], 1)  # (B, M, H, W)
-                # each mode carries the features, the cell's objectness and its displacement
-                # weighted by it: where a moving car lands on static road, the average
-                # displacement arriving there is the car's, not diluted towards 0 by the road
-                obj = objectness[:, None, None].expand(-1, self.warp_modes, 1, -1, -1)
-                carried = torch.cat([prev.float()[:, None].expand(-1, self.warp_modes, -1, -1, -1),
-                                     obj, obj * code], 2)
-                moved = forward_splat(carried, code * self.code_to_cells, prob)
-                mass = moved[:, -3:-2].detach()
-                carried_code = (moved[:, -2:].detach() / mass.clamp(min=1e-3) * (mass > 1e-2))
-                objectness = mass[:, 0].clamp(max=1.0)
-                prev = moved.to(shared.dtype).contiguous(memory_format=torch.channels_last)
+                prev, objectness, carried_code = self.warp(prev, fl, objectness)
             feats.append(self.step_conv[i](torch.cat([shared, prev], 1)))
         return feats, hms, codes, (torch.stack(flows, 1) if flows else None)
+
+    def warp(self, prev: torch.Tensor, flow: torch.Tensor, objectness: torch.Tensor):
+        """One warped step: recurrent features prev (B, F, H, W), flow (B, M, 3, H, W) (the
+        displacement codes and mode logit of each mode), objectness (B, H, W) of the cells.
+        Returns the moved features (B, F + 3, H, W) — splatted features, the objectness and the
+        carried displacement code at each destination — that objectness (B, H, W) and the
+        carried code (B, 2, H, W), detached: the next step's constant-velocity base."""
+        m = self.warp_modes
+        code = flow[:, :, :2].clamp(-self.warp_max_code, self.warp_max_code)
+        prob = torch.softmax(flow[:, :, 2], 1)  # (B, M, H, W)
+        cells = code * self.code_to_cells
+        if self.warp_carry is WarpCarry.STRONGEST:
+            moved = forward_splat(prev.float()[:, None].expand(-1, m, -1, -1, -1), cells, prob)
+            # each destination takes the displacement and objectness of its strongest arrival
+            # (objectness × mode probability relative to the cell's best mode), so neither
+            # static road nor a car's own outer cells dilute what is carried on
+            score = objectness[:, None] * prob / prob.amax(1, keepdim=True)
+            arrived, objectness = strongest_arrival(score, code, cells)
+            arrived = arrived * (objectness > CARRY_MIN_OBJECTNESS)[:, None]
+            moved = torch.cat([moved, objectness[:, None], arrived], 1)
+        else:  # MEAN: the objectness-weighted mean of what arrives
+            obj = objectness[:, None, None].expand(-1, m, 1, -1, -1)
+            moved = forward_splat(torch.cat([prev.float()[:, None].expand(-1, m, -1, -1, -1),
+                                             obj, obj * code], 2), cells, prob)
+            mass = moved[:, -3].detach()
+            arrived = (moved[:, -2:] / mass[:, None].clamp(min=1e-3)
+                       * (mass > CARRY_MIN_OBJECTNESS)[:, None])
+            objectness = mass.clamp(max=1.0)
+        out = moved.to(prev.dtype).contiguous(memory_format=torch.channels_last)
+        return out, objectness, arrived.detach()
 
     def forward(self, x: torch.Tensor):
         """(B, cin, H, W) → hm (B, S, C, H, W), code (B, S, C, D, H, W), flow or None."""

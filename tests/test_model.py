@@ -18,6 +18,7 @@ from futuredet.config import (
     Method,
     Precision,
     Preset,
+    WarpCarry,
     apply_overrides,
     config_from_json,
     make_config,
@@ -31,6 +32,7 @@ from futuredet.model import (
     focal_loss,
     forward_splat,
     regression_loss,
+    strongest_arrival,
     warp_loss,
 )
 from futuredet.pillars import (
@@ -599,3 +601,64 @@ def test_runs_recorded_before_the_warp_load_as_trained():
     cfg = config_from_json(old)
     assert cfg.model.warp_modes == 0 and cfg.target.step0_weight == 1.0
     assert config_from_json(to_jsonable(make_config(Method.FUTUREDET))).model.warp_modes == 2
+    del old["model"]["warp_carry"]  # warped runs recorded before the strongest-arrival carry
+    old["model"]["warp_modes"] = 2
+    assert config_from_json(old).model.warp_carry is WarpCarry.MEAN
+    assert make_config(Method.FUTUREDET).model.warp_carry is WarpCarry.STRONGEST
+
+
+def test_strongest_arrival_hand_case():
+    """Three cells land on (row 1, col 3): scores 0.5, 0.25 and 0.5 — the two strongest tie and
+    their codes are averaged; a cell landing alone keeps its code and score; a cell that
+    leaves the grid and a zero-score cell carry nothing."""
+    score = torch.zeros(1, 2, 3, 5)
+    code = torch.zeros(1, 2, 2, 3, 5)
+    disp = torch.zeros(1, 2, 2, 3, 5)
+    for (m, y, x), (s, dx, c) in {(0, 1, 0): (0.5, 3.0, (1.0, 2.0)),
+                                  (1, 1, 2): (0.25, 0.6, (9.0, 9.0)),
+                                  (0, 1, 3): (0.5, 0.2, (3.0, 0.0)),
+                                  (0, 0, 0): (0.75, 1.0, (4.0, -4.0)),
+                                  (1, 2, 4): (0.9, 1.0, (5.0, 5.0)),
+                                  (0, 2, 0): (0.0, 1.0, (6.0, 6.0))}.items():
+        score[0, m, y, x], disp[0, m, 0, y, x], code[0, m, :, y, x] = s, dx, torch.tensor(c)
+    out, best = strongest_arrival(score, code, disp)
+    expect = torch.zeros(1, 2, 3, 5)
+    expect[0, :, 1, 3] = torch.tensor([2.0, 1.0])
+    expect[0, :, 0, 1] = torch.tensor([4.0, -4.0])
+    assert torch.equal(out, expect)
+    want = torch.zeros(1, 3, 5)
+    want[0, 1, 3], want[0, 0, 1] = 0.5, 0.75
+    assert torch.equal(best, want)
+
+
+@pytest.mark.parametrize("carry", list(WarpCarry))
+def test_carried_velocity_of_a_car_whose_velocity_fades_ahead_of_it(carry):
+    """A car moving 4 cells per step whose regressed velocity fades linearly to 0 over the 4
+    cells ahead of its centre (as a velocity head trained near centres may): every one of those
+    cells lands on the centre's destination. With zero residuals (pure constant velocity) the
+    strongest arrival carries the centre's velocity for all six steps; the weighted mean of the
+    arrivals slows the car to 0.69 of its speed at the first step, so its chain falls behind —
+    the decay `benchmarks/chain_probe.py --zero-residuals` measured on a run with that carry."""
+    cfg = tiny(Method.FUTUREDET, "warp_modes=2", f"warp_carry={carry.value}")
+    heads = StepHeads(16, cfg)
+    v_cells, h, w = 4.0, 9, 48
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    ahead = (xs - 4).float()
+    objectness = torch.exp(-(ahead ** 2 + (ys - 4) ** 2) / 8.0)[None]  # σ = 2 cells
+    base = torch.zeros(1, 2, h, w)
+    base[:, 0] = (v_cells * (1 - ahead.clamp(min=0) / v_cells).clamp(min=0)
+                  * (objectness[0] > 0.05)) / heads.code_to_cells
+    features = torch.randn(1, 4, h, w)
+    x, speeds = 4, []  # the chain from the centre: x += its displacement at every step
+    for _ in range(NUM_STEPS - 1):
+        x += round(base[0, 0, 4, x].item() * heads.code_to_cells)
+        flow = torch.cat([base[:, None].expand(-1, 2, -1, -1, -1), torch.zeros(1, 2, 1, h, w)], 2)
+        moved, objectness, base = heads.warp(features, flow, objectness)
+        assert moved.shape == (1, 4 + 3, h, w)
+        speeds.append(base[0, 0, 4, x].item() * heads.code_to_cells)
+    if carry is WarpCarry.STRONGEST:
+        assert speeds == pytest.approx([v_cells] * (NUM_STEPS - 1))
+        assert x == 4 + (NUM_STEPS - 1) * v_cells
+        assert objectness[0, 4, x] == pytest.approx(1.0)
+    else:
+        assert speeds[0] < 0.7 * v_cells and x < 4 + (NUM_STEPS - 1) * v_cells
