@@ -93,6 +93,19 @@ def forward_splat(src: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor) -
     return flat.view(b, h, w, f).permute(0, 3, 1, 2)
 
 
+def constant_velocity_base(hm0: torch.Tensor,
+                           code0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step-0 heatmap logits (B, C, H, W) and codes (B, C, D, H, W) → the warp's base
+    displacement code for step 0 → 1 (B, 2, H, W): the velocity code of the likeliest class,
+    0 where its heat is below BASE_HEAT (the velocity head is trained near objects only, so
+    background stays put), and the objectness (B, H, W), its heat. Both detached."""
+    heat, best = hm0.detach().float().max(1)
+    vel = code0[:, :, VEL].detach().float()  # (B, C, 2, H, W)
+    base = torch.gather(vel, 1, best[:, None, None].expand(-1, 1, 2, -1, -1))[:, 0]
+    objectness = torch.sigmoid(heat)
+    return base * (objectness > BASE_HEAT)[:, None], objectness
+
+
 def strongest_arrival(score: torch.Tensor, code: torch.Tensor,
                       disp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per destination cell, the displacement code of the strongest arrival.
@@ -201,12 +214,7 @@ class StepHeads(nn.Module):
             prev = self.rec[i](feats[i])
             if self.warp_modes:
                 if i == 0:
-                    heat, best = hms[0].detach().float().max(1)  # (B, H, W) likeliest class
-                    vel = codes[0][:, :, VEL].detach().float()  # (B, C, 2, H, W)
-                    base = torch.gather(vel, 1, best[:, None, None].expand(-1, 1, 2, -1, -1))[:, 0]
-                    objectness = torch.sigmoid(heat)
-                    # the velocity head is trained near objects only: background stays put
-                    base = base * (objectness > BASE_HEAT)[:, None]
+                    base, objectness = constant_velocity_base(hms[0], codes[0])
                 else:
                     base = carried_code
                 res = self.flow[i](prev).float().view(b, self.warp_modes, 3, h, w)
@@ -328,24 +336,31 @@ def regression_loss(code: torch.Tensor, batch: dict, cfg: Config) -> torch.Tenso
     return err.sum(dim=(0, 3, 4)) / (n + 1e-4)
 
 
-def warp_loss(flow: torch.Tensor, batch: dict, cfg: Config) -> torch.Tensor:
+def warp_loss(flow: torch.Tensor, batch: dict, cfg: Config,
+              base0: torch.Tensor | None = None) -> torch.Tensor:
     """Displacement-mode loss of the warped recurrence. flow (B, S−1, M, 3, H, W) → (S−1,).
 
     On object cells (`flow_w` > 0) the best mode's (Huber) error plus the cross-entropy of the
     mode logits towards it (winner takes all, so modes can specialise to distinct futures);
-    on the other cells of step 0 every mode is pulled towards 0 with `target.warp_bg_weight`.
-    Not at later steps: there the features sit where the chain put them, often a metre or two
-    off the truth, and a pull to 0 there would teach the warp to stop objects that drift.
-    Normalised by the number of objects like the other losses."""
+    on the other cells of step 0 every mode is pulled towards the constant-velocity base
+    base0 (B, 2, H, W; `constant_velocity_base`, 0 when None) with `target.warp_bg_weight`:
+    their residual towards 0. A pull of the displacement itself to 0 would fight the base on
+    the many cells around a moving car that are outside `warp_radius` yet above BASE_HEAT, and
+    the 1×1 residual head would carry that brake onto the car (measured: chains at
+    along-track 0.84 of the true distance). Not at later steps: there the features sit where
+    the chain put them, often a metre or two off the truth, and a pull there would teach the
+    warp to stop objects that drift. Normalised by the number of objects like the other
+    losses."""
     t = cfg.target
     pred, logits = flow[:, :, :, :2], flow[:, :, :, 2]
     err = _velocity_penalty((pred - batch["flow_map"][:, :, None]).abs(), t.vel_huber_beta).sum(3)
     best, win = err.min(2)  # (B, S−1, H, W)
     obj = batch["flow_w"]
     ce = F.cross_entropy(logits.transpose(1, 2), win, reduction="none") if logits.shape[2] > 1 else 0.0
-    bg = torch.zeros(flow.shape[1], device=flow.device)
-    bg[0] = t.warp_bg_weight
-    per_cell = obj * (best + t.warp_mode_weight * ce) + (1 - obj) * bg[:, None, None] * err.mean(2)
+    per_cell = obj * (best + t.warp_mode_weight * ce)
+    bg_target = torch.zeros_like(pred[:, 0]) if base0 is None else base0[:, None]
+    bg_err = _velocity_penalty((pred[:, 0] - bg_target).abs(), t.vel_huber_beta).sum(2)
+    per_cell[:, 0] = per_cell[:, 0] + (1 - obj[:, 0]) * t.warp_bg_weight * bg_err.mean(1)
     n = batch["mask"][:, :-1].sum(dim=(0, 2, 3))
     return per_cell.sum(dim=(0, 2, 3)) / (n + 1e-4)
 
@@ -366,7 +381,8 @@ def detection_loss(hm: torch.Tensor, code: torch.Tensor, batch: dict, cfg: Confi
     parts = {"hm_loss": float(hm_l.sum(1).mean().detach()),
              "reg_loss": float(reg_l.sum(1).mean().detach())}
     if flow is not None:
-        wl = warp_loss(flow.float(), batch, cfg).mean()
+        base0, _ = constant_velocity_base(hm[:, 0], code[:, 0])
+        wl = warp_loss(flow.float(), batch, cfg, base0).mean()
         total = total + t.warp_weight * wl
         parts["warp_loss"] = float(wl.detach())
     return total, {"loss": float(total.detach()), **parts}
