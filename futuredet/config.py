@@ -153,7 +153,7 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 5  # CPU preset: FutureDet ≈ 32 min on 2 cores on the default `fd synth` world
+    epochs: int = 5  # CPU preset: FutureDet ≈ 37 min on 2 cores on the default `fd synth` world
     batch_size: int = 2
     lr_max: float = 2e-3  # CPU preset; the nuscenes preset uses the reference's 1e-3
     weight_decay: float = 0.01
