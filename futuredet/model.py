@@ -67,6 +67,17 @@ class Backbone(nn.Module):
         return torch.cat(outs, 1)
 
 
+def _splat_destinations(disp: torch.Tensor):
+    """disp (B, M, 2, H, W) in cells → the rounded step (B, M, 2, H, W), destination column
+    and row (B, M, H, W) and whether the destination is on the grid (B, M, H, W)."""
+    h, w = disp.shape[-2:]
+    step = torch.round(disp.detach()).long()
+    ys, xs = torch.meshgrid(torch.arange(h, device=disp.device),
+                            torch.arange(w, device=disp.device), indexing="ij")
+    tx, ty = xs + step[:, :, 0], ys + step[:, :, 1]
+    return step, tx, ty, (tx >= 0) & (tx < w) & (ty >= 0) & (ty < h)
+
+
 def forward_splat(src: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """Forward splatting: every cell's features added to the cell it moves to, per mode.
 
@@ -76,14 +87,11 @@ def forward_splat(src: torch.Tensor, disp: torch.Tensor, weight: torch.Tensor) -
     in src and weight (the displacement is learnt from its own targets). Cells that stay put
     are summed densely; only the moving ones (a few per object) go through a scatter."""
     b, _, f, h, w = src.shape
-    step = torch.round(disp.detach()).long()  # (B, M, 2, H, W)
+    step, tx, ty, on_grid = _splat_destinations(disp)
     vals = src.float() * weight.float()[:, :, None]  # (B, M, F, H, W)
     still = (step == 0).all(2)  # (B, M, H, W)
     out = (vals * still[:, :, None]).sum(1)  # (B, F, H, W)
-    ys, xs = torch.meshgrid(torch.arange(h, device=src.device), torch.arange(w, device=src.device),
-                            indexing="ij")
-    tx, ty = xs + step[:, :, 0], ys + step[:, :, 1]
-    moving = ~still & (tx >= 0) & (tx < w) & (ty >= 0) & (ty < h)
+    moving = ~still & on_grid
     bi, mi, yi, xi = torch.nonzero(moving, as_tuple=True)
     if len(bi) == 0:
         return out
@@ -119,11 +127,7 @@ def strongest_arrival(score: torch.Tensor, code: torch.Tensor,
     gated velocity, landing on its centre's destination — slow the carried velocity a little
     at every step; the strongest arrival is the object's own peak wherever that lands."""
     b, m, h, w = score.shape
-    step = torch.round(disp.detach()).long()
-    ys, xs = torch.meshgrid(torch.arange(h, device=score.device),
-                            torch.arange(w, device=score.device), indexing="ij")
-    tx, ty = xs + step[:, :, 0], ys + step[:, :, 1]
-    valid = (tx >= 0) & (tx < w) & (ty >= 0) & (ty < h)
+    _, tx, ty, valid = _splat_destinations(disp)
     bi = torch.arange(b, device=score.device)[:, None, None, None].expand(b, m, h, w)
     dest = ((bi * h + ty) * w + tx)[valid]
     s = score.detach().float()[valid]
@@ -234,8 +238,9 @@ class StepHeads(nn.Module):
         code = flow[:, :, :2].clamp(-self.warp_max_code, self.warp_max_code)
         prob = torch.softmax(flow[:, :, 2], 1)  # (B, M, H, W)
         cells = code * self.code_to_cells
+        src = prev.float()[:, None].expand(-1, m, -1, -1, -1)  # every mode carries the features
         if self.warp_carry is WarpCarry.STRONGEST:
-            moved = forward_splat(prev.float()[:, None].expand(-1, m, -1, -1, -1), cells, prob)
+            moved = forward_splat(src, cells, prob)
             # each destination takes the displacement and objectness of its strongest arrival
             # (objectness × mode probability relative to the cell's best mode), so neither
             # static road nor a car's own outer cells dilute what is carried on
@@ -245,8 +250,7 @@ class StepHeads(nn.Module):
             moved = torch.cat([moved, objectness[:, None], arrived], 1)
         else:  # MEAN: the objectness-weighted mean of what arrives
             obj = objectness[:, None, None].expand(-1, m, 1, -1, -1)
-            moved = forward_splat(torch.cat([prev.float()[:, None].expand(-1, m, -1, -1, -1),
-                                             obj, obj * code], 2), cells, prob)
+            moved = forward_splat(torch.cat([src, obj, obj * code], 2), cells, prob)
             mass = moved[:, -3].detach()
             arrived = (moved[:, -2:] / mass[:, None].clamp(min=1e-3)
                        * (mass > CARRY_MIN_OBJECTNESS)[:, None])
@@ -336,14 +340,13 @@ def regression_loss(code: torch.Tensor, batch: dict, cfg: Config) -> torch.Tenso
     return err.sum(dim=(0, 3, 4)) / (n + 1e-4)
 
 
-def warp_loss(flow: torch.Tensor, batch: dict, cfg: Config,
-              base0: torch.Tensor | None = None) -> torch.Tensor:
+def warp_loss(flow: torch.Tensor, batch: dict, cfg: Config, base0: torch.Tensor) -> torch.Tensor:
     """Displacement-mode loss of the warped recurrence. flow (B, S−1, M, 3, H, W) → (S−1,).
 
     On object cells (`flow_w` > 0) the best mode's (Huber) error plus the cross-entropy of the
     mode logits towards it (winner takes all, so modes can specialise to distinct futures);
     on the other cells of step 0 every mode is pulled towards the constant-velocity base
-    base0 (B, 2, H, W; `constant_velocity_base`, 0 when None) with `target.warp_bg_weight`:
+    base0 (B, 2, H, W; `constant_velocity_base`) with `target.warp_bg_weight`:
     their residual towards 0. A pull of the displacement itself to 0 would fight the base on
     the many cells around a moving car that are outside `warp_radius` yet above BASE_HEAT, and
     the 1×1 residual head would carry that brake onto the car (measured: chains at
@@ -358,8 +361,7 @@ def warp_loss(flow: torch.Tensor, batch: dict, cfg: Config,
     obj = batch["flow_w"]
     ce = F.cross_entropy(logits.transpose(1, 2), win, reduction="none") if logits.shape[2] > 1 else 0.0
     per_cell = obj * (best + t.warp_mode_weight * ce)
-    bg_target = torch.zeros_like(pred[:, 0]) if base0 is None else base0[:, None]
-    bg_err = _velocity_penalty((pred[:, 0] - bg_target).abs(), t.vel_huber_beta).sum(2)
+    bg_err = _velocity_penalty((pred[:, 0] - base0[:, None]).abs(), t.vel_huber_beta).sum(2)
     per_cell[:, 0] = per_cell[:, 0] + (1 - obj[:, 0]) * t.warp_bg_weight * bg_err.mean(1)
     n = batch["mask"][:, :-1].sum(dim=(0, 2, 3))
     return per_cell.sum(dim=(0, 2, 3)) / (n + 1e-4)

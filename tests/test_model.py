@@ -541,7 +541,7 @@ def test_warp_moves_step_features_beyond_the_receptive_field():
 def test_warp_loss_winner_takes_all():
     """Two modes; the object cell's target is matched by mode 1: loss is its CE only; a
     background cell adds warp_bg_weight × the mean mode error w.r.t. the constant-velocity
-    base (0 without one) at step 0 only."""
+    base at step 0 only."""
     cfg = tiny(Method.FUTUREDET, "warp_modes=2", "warp_bg_weight=0.5", "warp_mode_weight=1",
                "vel_huber_beta=0")
     s1 = NUM_STEPS - 1
@@ -555,7 +555,7 @@ def test_warp_loss_winner_takes_all():
     batch["flow_map"][0, 0, 0, 0, 0] = 1.0
     batch["flow_w"][0, 0, 0, 0] = 1.0
     batch["mask"][0, 0, 0, 0] = 1.0
-    loss = warp_loss(flow, batch, cfg)
+    loss = warp_loss(flow, batch, cfg, torch.zeros(1, 2, 1, 2))
     ce = -math.log(math.exp(0.0) / (math.exp(2.0) + math.exp(0.0)))
     assert loss[0].item() == pytest.approx(ce + 0.5 * 0.4, rel=1e-4)
     assert loss[1:].abs().max().item() < 1e-6
