@@ -4,7 +4,9 @@ Every step-6 detection is cast back with its backcast velocity to step 5 and mat
 nearest step-5 detection of its class within a gate; that one is cast back to step 4, and so
 on down to step 0. Matching is many-to-one, so several futures can hang off one current
 detection. A chain broken by the gate is dropped. Current detections that no chain reaches
-keep a constant-velocity future. Vectorised per step (a distance matrix per step pair).
+keep a constant-velocity future (with `cv_always`, every detection gets one, ranked after its
+chains: a K = 1 forecast is unchanged, a top-K set gains the constant-velocity future that
+chains on moving cars often miss). Vectorised per step (a distance matrix per step pair).
 
 Arrays per step s: boxes (N_s, 9) (x, y, z, w, l, h, yaw, vx, vy; at s ≥ 1 the velocity slot
 holds the backcast velocity: (centre at s−1 − centre at s) / dt), scores (N_s,), labels (N_s,).
@@ -76,11 +78,14 @@ def _ranks_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
 
 def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np.ndarray], *,
               dt_s: float, gates_m: np.ndarray, rank: RankMode = RankMode.LAST,
-              max_hypotheses: int = 0) -> Trajectories:
+              max_hypotheses: int = 0, cv_always: bool = False) -> Trajectories:
     """Backcast association of one frame's per-step detections (see the module doc).
 
     gates_m: (C,) gate per class index. max_hypotheses: keep at most this many per current
-    detection (0 = all). Returns every current detection with ≥ 1 hypothesis."""
+    detection (0 = all). cv_always: a constant-velocity hypothesis for every current
+    detection, scored with its detection's lowest chain score and ranked after its chains
+    (a detection without chains: its detection score, as the fallback). Returns every current
+    detection with ≥ 1 hypothesis."""
     s_n = len(boxes)
     n0 = len(boxes[0])
     parents = [backcast_parents(boxes[s], labels[s], boxes[s - 1], labels[s - 1], dt_s, gates_m)
@@ -106,15 +111,20 @@ def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np
         chain_boxes[:, 1:, 7:9] = -chain_boxes[:, 1:, 7:9]
     det = idx[:, 0]
     f_score = rank_scores(chain_scores, rank)
-    # constant-velocity future for current detections no chain reaches
-    orphan = np.setdiff1d(np.arange(n0), det)
+    # constant-velocity future for current detections no chain reaches (or all of them)
+    orphan = np.arange(n0) if cv_always else np.setdiff1d(np.arange(n0), det)
+    cv_score = scores[0][orphan].astype(np.float64)
+    if cv_always and len(det):
+        lowest = np.full(n0, np.inf)
+        np.minimum.at(lowest, det, f_score)
+        cv_score = np.where(np.isfinite(lowest), lowest, cv_score)
     b0 = boxes[0][orphan]
     t = dt_s * np.arange(s_n)
     cv = np.repeat(b0[:, None, :], s_n, axis=1)
     cv[:, :, 0:2] = b0[:, None, 0:2] + np.nan_to_num(b0[:, None, 7:9]) * t[None, :, None]
     all_boxes = np.concatenate([chain_boxes, cv])
     all_det = np.concatenate([det, orphan])
-    all_f = np.concatenate([f_score, scores[0][orphan]])
+    all_f = np.concatenate([f_score, cv_score])
     from_chain = np.r_[np.ones(len(det), bool), np.zeros(len(orphan), bool)]
     if len(all_det):
         # the current box of every hypothesis is its detection's own box

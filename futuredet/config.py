@@ -44,6 +44,14 @@ class RankMode(str, enum.Enum):
     PRODUCT = "product"
 
 
+class CvHypothesis(str, enum.Enum):
+    """Which FutureDet current detections get a constant-velocity future (their step-0 box
+    and velocity held constant) besides their backcast chains."""
+
+    FALLBACK = "fallback"  # only detections that no backcast chain reaches (the paper)
+    ALWAYS = "always"  # every detection: ranked after its chains, so K = 1 is unchanged
+
+
 class WarpCarry(str, enum.Enum):
     """What a cell carries on to the next step of FutureDet's warped recurrence."""
 
@@ -170,13 +178,15 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class DecodeConfig:
-    score_threshold: float = 0.1
+    score_threshold: float = 0.1  # step-0 (current) detections
+    future_score_threshold: float = 0.1  # FutureDet's steps 1 … 6
     max_per_class: int = 100  # per frame, step and class
     nms_kernel: int = 3  # local-maximum window (output cells)
     rank: RankMode = RankMode.LAST
     max_hypotheses: int = 0  # FutureDet hypotheses kept per current detection (0 = all)
     gate_car_m: float = 2.0  # backcast association gates
     gate_pedestrian_m: float = 1.0
+    cv_hypothesis: CvHypothesis = CvHypothesis.FALLBACK
 
 
 @dataclass(frozen=True)
@@ -233,6 +243,12 @@ class Config:
             raise FdInputError("target.warp_radius must be ≥ 0")
         if self.target.vel_scale_mps <= 0:
             raise FdInputError("target.vel_scale_mps must be > 0")
+        d = self.decode
+        if not (0 <= d.score_threshold < 1 and 0 <= d.future_score_threshold < 1):
+            raise FdInputError("decode.score_threshold and decode.future_score_threshold must "
+                               "be in [0, 1)")
+        if d.gate_car_m <= 0 or d.gate_pedestrian_m <= 0:
+            raise FdInputError("decode.gate_car_m and decode.gate_pedestrian_m must be > 0")
         if self.data.nsweeps < 1:
             raise FdInputError("data.nsweeps must be ≥ 1")
         if not self.data.classes:

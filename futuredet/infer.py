@@ -15,7 +15,7 @@ import torch
 from tqdm import tqdm
 
 from futuredet.association import associate, integrate_faf
-from futuredet.config import Config, Method, Precision, config_from_json
+from futuredet.config import Config, CvHypothesis, Method, Precision, config_from_json
 from futuredet.data import Frame, FrameDataset, collate, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
 from futuredet.targets import decode_displacements, decode_step
@@ -102,7 +102,7 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
         if device.type == "cuda":
             torch.cuda.synchronize()
         tc = time.perf_counter()
-        per_step = [decode_step(hm[:, s], code[:, s], cfg) for s in range(hm.shape[1])]
+        per_step = [decode_step(hm[:, s], code[:, s], cfg, s) for s in range(hm.shape[1])]
         for bi, idx in enumerate(batch["index"].tolist()):
             out[idx] = [{k: v.cpu().numpy() for k, v in per_step[s][bi].items()}
                         for s in range(len(per_step))]
@@ -155,7 +155,8 @@ def frame_trajectories(res: list[dict], cfg: Config):
         tr = associate([r["boxes"].astype(np.float64) for r in res],
                        [r["scores"].astype(np.float64) for r in res],
                        [r["labels"] for r in res], dt_s=dt, gates_m=gates, rank=cfg.decode.rank,
-                       max_hypotheses=cfg.decode.max_hypotheses)
+                       max_hypotheses=cfg.decode.max_hypotheses,
+                       cv_always=cfg.decode.cv_hypothesis is CvHypothesis.ALWAYS)
         return (tr.detection, tr.hypothesis, tr.boxes, tr.detection_score, tr.forecast_score,
                 r0["labels"][tr.detection])
     b0 = r0["boxes"].astype(np.float64)

@@ -227,13 +227,16 @@ def code_weights(cfg: Config) -> torch.Tensor:
     return wts
 
 
-def decode_step(hm_logits: torch.Tensor, code: torch.Tensor, cfg: Config) -> list[dict]:
+def decode_step(hm_logits: torch.Tensor, code: torch.Tensor, cfg: Config,
+                step: int = 0) -> list[dict]:
     """Peaks of one step's heads → boxes per frame.
 
     hm_logits: (B, C, H, W); code: (B, C, D, H, W). Returns per frame a dict with boxes
     (N, 9), scores (N,), labels (N,) int64, code (N, D) raw regression (for backcast / traj),
-    all float32, peaks above `decode.score_threshold`, at most `max_per_class` per class."""
+    all float32, peaks above `decode.score_threshold` (step 0) or
+    `decode.future_score_threshold` (steps ≥ 1), at most `max_per_class` per class."""
     dc = cfg.decode
+    threshold = dc.score_threshold if step == 0 else dc.future_score_threshold
     b_n, c_n, h, w = hm_logits.shape
     heat = torch.sigmoid(hm_logits.float())
     k = dc.nms_kernel
@@ -248,7 +251,7 @@ def decode_step(hm_logits: torch.Tensor, code: torch.Tensor, cfg: Config) -> lis
     out = []
     labels_all = torch.arange(c_n)[:, None].expand(c_n, top)
     for bi in range(b_n):
-        keep = scores[bi] > dc.score_threshold  # (C, top)
+        keep = scores[bi] > threshold  # (C, top)
         ii = idx[bi][keep]
         cd = picked[bi][keep]
         boxes = decode_boxes(ii % w, ii // w, cd, cfg)

@@ -332,6 +332,12 @@ def test_decode_step_recovers_encoded_boxes():
     np.testing.assert_allclose(out["boxes"][0].numpy(), boxes[0, 0], atol=1e-5)
     np.testing.assert_allclose(out["boxes"][1, :7].numpy(), boxes[1, 0, :7], atol=1e-5)
     assert out["scores"][0] == pytest.approx(1 / (1 + math.exp(-3)))
+    # steps ≥ 1 use decode.future_score_threshold, step 0 decode.score_threshold
+    hm[0, 1] -= 4.0  # the pedestrian peak: sigmoid(−1) = 0.27
+    cfg2 = replace(cfg, decode=replace(cfg.decode, score_threshold=0.5,
+                                       future_score_threshold=0.2))
+    assert decode_step(hm, code, cfg2, 0)[0]["labels"].tolist() == [0]
+    assert decode_step(hm, code, cfg2, 3)[0]["labels"].tolist() == [0, 1]
 
 
 # --- losses and model -----------------------------------------------------------------------

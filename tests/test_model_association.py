@@ -99,6 +99,31 @@ def test_chain_broken_by_gate_is_dropped_and_orphan_keeps_cv():
     assert tr.forecast_score[1] == 0.5
 
 
+def test_cv_always_adds_a_last_ranked_constant_velocity_hypothesis():
+    boxes, scores, labels = two_futures()
+    boxes[0] = np.vstack([boxes[0], box(30.0, 30.0, 1.0, -1.0)])
+    scores[0] = np.array([0.9, 0.5])
+    labels[0] = np.array([0, 0])
+    tr = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES, cv_always=True)
+    # detection 0: its two chains, then constant velocity at 2 m/s along x with the lowest
+    # chain score (0.3); detection 1 (no chain): the fallback with its detection score
+    assert tr.detection.tolist() == [0, 0, 0, 1]
+    assert tr.hypothesis.tolist() == [0, 1, 2, 0]
+    assert tr.from_chain.tolist() == [True, True, False, False]
+    np.testing.assert_allclose(tr.forecast_score, [0.8, 0.3, 0.3, 0.5])
+    np.testing.assert_allclose(tr.boxes[2, :, 0], 1.0 * np.arange(7))
+    np.testing.assert_allclose(tr.boxes[2, :, 1], 0.0)
+    np.testing.assert_allclose(tr.boxes[3, :, 0], 30.0 + 0.5 * np.arange(7))
+    # the K = 1 forecast of every detection is the one without the option
+    plain = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES)
+    top = tr.hypothesis == 0
+    np.testing.assert_array_equal(tr.boxes[top], plain.boxes[plain.hypothesis == 0])
+    # max_hypotheses counts the constant-velocity one like any other
+    tr2 = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES, cv_always=True,
+                    max_hypotheses=2)
+    assert tr2.hypothesis.tolist() == [0, 1, 0] and tr2.from_chain.tolist() == [True, True, False]
+
+
 def test_many_to_one_and_classes_do_not_mix():
     # two step-1 pedestrians backcast onto one step-0 pedestrian; a car nearby is ignored
     boxes, scores, labels = steps_of(

@@ -1,0 +1,116 @@
+"""FutureDet decoding and association settings, scored side by side from one network pass.
+
+The network runs once over the split with the lowest future-step score threshold of the
+sweep; every combination of future threshold, constant-velocity hypothesis rule and car
+gate then filters those peaks (exactly what `fd infer --set decode.…` would decode: per step
+and class the top `max_per_class` local maxima above the threshold), associates them and is
+scored with `fd evaluate`'s paper profile, all combinations in one evaluation. Tune on the
+train split, report on val.
+
+    python benchmarks/decode_sweep.py --run RUN --data WORKSPACE --split train \\
+        --future-thresholds 0.1,0.05 --cv fallback,always --gates-car 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from futuredet.config import CvHypothesis, Method
+from futuredet.data import load_frames
+from futuredet.infer import load_run, predict, predictions_table
+from pipeline.evaluate import MEAN, GroundTruth, evaluate, make_config
+from pipeline.workspace import Workspace
+
+
+def _floats(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v]
+
+
+def filter_peaks(res: list[dict], threshold: float, max_per_class: int) -> list[dict]:
+    """One frame's decoded steps → the same with steps ≥ 1 cut to peaks above `threshold`,
+    at most `max_per_class` per class (the highest)."""
+    out = [res[0]]
+    for r in res[1:]:
+        sc, lab = r["scores"], r["labels"]
+        order = np.lexsort((-sc, lab))
+        rank = np.empty(len(sc), np.int64)
+        start = np.r_[0, np.flatnonzero(np.diff(lab[order])) + 1] if len(sc) else np.zeros(0, int)
+        first = np.repeat(start, np.diff(np.r_[start, len(sc)]))
+        rank[order] = np.arange(len(sc)) - first
+        keep = (sc > threshold) & (rank < max_per_class)
+        out.append({k: v[keep] for k, v in r.items()})
+    return out
+
+
+def multi_hypothesis_share(table: pa.Table, cls: str) -> float:
+    """Share of the current detections of `cls` with more than one hypothesis."""
+    import pyarrow.compute as pc
+
+    t = table.filter(pc.and_(pc.equal(table["class"], cls), pc.equal(table["step"], 0)))
+    counts = t.group_by(["sample_token", "detection_id"]).aggregate([("hypothesis", "count")])
+    n = counts["hypothesis_count"].to_numpy()
+    return float((n > 1).mean()) if len(n) else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True, help="a FutureDet training run")
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--future-thresholds", type=_floats, default=[0.1, 0.05])
+    ap.add_argument("--cv", default="fallback,always",
+                    help="constant-velocity hypothesis rules (fallback, always)")
+    ap.add_argument("--gates-car", type=_floats, default=[2.0], help="car backcast gates (m)")
+    ap.add_argument("--out", type=Path, help="write the metrics of every setting here (.parquet)")
+    args = ap.parse_args()
+
+    cfg, model = load_run(args.run)
+    if cfg.method is not Method.FUTUREDET:
+        raise SystemExit(f"{args.run} is a {cfg.method.value} run; the sweep is for FutureDet")
+    rules = [CvHypothesis(v) for v in args.cv.split(",")]
+    base_max = cfg.decode.max_per_class
+    wide = replace(cfg, decode=replace(cfg.decode, max_per_class=3 * base_max,
+                                       future_score_threshold=min(args.future_thresholds)))
+    frames = load_frames(Workspace(args.data), wide, args.split)
+    t0 = time.perf_counter()
+    results, _ = predict(model, frames, wide, progress=True)
+    print(f"network + decoding: {len(frames)} frames in {time.perf_counter() - t0:.0f} s")
+
+    tables, names = [], []
+    for thr, rule, gate in itertools.product(args.future_thresholds, rules, args.gates_car):
+        name = f"thr{thr:g}-{rule.value}-gate{gate:g}"
+        c = replace(cfg, decode=replace(cfg.decode, future_score_threshold=thr,
+                                        cv_hypothesis=rule, gate_car_m=gate))
+        cut = [filter_peaks(r, thr, base_max) for r in results]
+        tables.append(predictions_table(frames, cut, c, name))
+        names.append(name)
+    gt = GroundTruth.from_workspace(args.data)
+    res = evaluate(gt, pa.concat_tables(tables), make_config(), split=args.split)
+    if args.out:
+        from pipeline.io import write_parquet_atomic
+        write_parquet_atomic(res.metrics, args.out)
+
+    cols = [("car", "static"), ("car", "linear"), ("car", "nonlinear"), ("car", MEAN),
+            ("pedestrian", "nonlinear"), ("pedestrian", MEAN)]
+    head = " | ".join(f"{c[:3]} {s[:6]} K1/K5" for c, s in cols)
+    print(f"AP_f (%), split {args.split}; multi = share of car detections with > 1 hypothesis")
+    print(f"{'setting':<28} | {head} | multi")
+    for name, table in zip(names, tables):
+        cells = []
+        for cls, sub in cols:
+            k1, k5 = (100 * res.value("AP_f", method=name, cls=cls, subclass=sub, k=k)
+                      for k in (1, 5))
+            cells.append(f"{k1:5.1f} / {k5:5.1f}".ljust(len(f"{cls[:3]} {sub[:6]} K1/K5")))
+        multi = 100 * multi_hypothesis_share(table, "car")
+        print(f"{name:<28} | " + " | ".join(cells) + f" | {multi:4.1f} %")
+
+
+if __name__ == "__main__":
+    main()
