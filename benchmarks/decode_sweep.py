@@ -1,14 +1,14 @@
 """FutureDet decoding and association settings, scored side by side from one network pass.
 
 The network runs once over the split with the lowest future-step score threshold of the
-sweep; every combination of future threshold, constant-velocity hypothesis rule and car
-gate then filters those peaks (exactly what `fd infer --set decode.…` would decode: per step
+sweep; every combination of future threshold, constant-velocity hypothesis rule, ranking
+rule and car gate then filters those peaks (exactly what `fd infer --set decode.…` would decode: per step
 and class the top `max_per_class` local maxima above the threshold), associates them and is
 scored with `fd evaluate`'s paper profile, all combinations in one evaluation. Tune on the
 train split, report on val.
 
     python benchmarks/decode_sweep.py --run RUN --data WORKSPACE --split train \\
-        --future-thresholds 0.1,0.05 --cv fallback,always --gates-car 2
+        --future-thresholds 0.1,0.05 --cv fallback,always --ranks last,mean --gates-car 2 --every 4
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from futuredet.config import CvHypothesis, Method
+from futuredet.config import CvHypothesis, Method, RankMode
 from futuredet.data import load_frames
 from futuredet.infer import load_run, predict, predictions_table
 from pipeline.evaluate import MEAN, GroundTruth, evaluate, make_config
@@ -67,7 +67,11 @@ def main() -> None:
     ap.add_argument("--future-thresholds", type=_floats, default=[0.1, 0.05])
     ap.add_argument("--cv", default="fallback,always",
                     help="constant-velocity hypothesis rules (fallback, always)")
+    ap.add_argument("--ranks", default="last", help="hypothesis ranking rules (last, first, "
+                    "mean, product)")
     ap.add_argument("--gates-car", type=_floats, default=[2.0], help="car backcast gates (m)")
+    ap.add_argument("--every", type=int, default=1,
+                    help="score every n-th keyframe of the split only (a quicker sweep)")
     ap.add_argument("--out", type=Path, help="write the metrics of every setting here (.parquet)")
     args = ap.parse_args()
 
@@ -75,24 +79,27 @@ def main() -> None:
     if cfg.method is not Method.FUTUREDET:
         raise SystemExit(f"{args.run} is a {cfg.method.value} run; the sweep is for FutureDet")
     rules = [CvHypothesis(v) for v in args.cv.split(",")]
+    ranks = [RankMode(v) for v in args.ranks.split(",")]
     base_max = cfg.decode.max_per_class
     wide = replace(cfg, decode=replace(cfg.decode, max_per_class=3 * base_max,
                                        future_score_threshold=min(args.future_thresholds)))
-    frames = load_frames(Workspace(args.data), wide, args.split)
+    frames = load_frames(Workspace(args.data), wide, args.split)[::max(args.every, 1)]
     t0 = time.perf_counter()
     results, _ = predict(model, frames, wide, progress=True)
     print(f"network + decoding: {len(frames)} frames in {time.perf_counter() - t0:.0f} s")
 
     tables, names = [], []
-    for thr, rule, gate in itertools.product(args.future_thresholds, rules, args.gates_car):
-        name = f"thr{thr:g}-{rule.value}-gate{gate:g}"
+    for thr, rule, rank, gate in itertools.product(args.future_thresholds, rules, ranks,
+                                                   args.gates_car):
+        name = f"thr{thr:g}-{rule.value}-{rank.value}-gate{gate:g}"
         c = replace(cfg, decode=replace(cfg.decode, future_score_threshold=thr,
-                                        cv_hypothesis=rule, gate_car_m=gate))
+                                        cv_hypothesis=rule, rank=rank, gate_car_m=gate))
         cut = [filter_peaks(r, thr, base_max) for r in results]
         tables.append(predictions_table(frames, cut, c, name))
         names.append(name)
     gt = GroundTruth.from_workspace(args.data)
-    res = evaluate(gt, pa.concat_tables(tables), make_config(), split=args.split)
+    res = evaluate(gt, pa.concat_tables(tables), make_config(),
+                   sample_tokens=[f.sample_token for f in frames])
     if args.out:
         from pipeline.io import write_parquet_atomic
         write_parquet_atomic(res.metrics, args.out)
@@ -101,7 +108,7 @@ def main() -> None:
             ("pedestrian", "nonlinear"), ("pedestrian", MEAN)]
     head = " | ".join(f"{c[:3]} {s[:6]} K1/K5" for c, s in cols)
     print(f"AP_f (%), split {args.split}; multi = share of car detections with > 1 hypothesis")
-    print(f"{'setting':<28} | {head} | multi")
+    print(f"{'setting':<34} | {head} | multi")
     for name, table in zip(names, tables):
         cells = []
         for cls, sub in cols:
@@ -109,7 +116,7 @@ def main() -> None:
                       for k in (1, 5))
             cells.append(f"{k1:5.1f} / {k5:5.1f}".ljust(len(f"{cls[:3]} {sub[:6]} K1/K5")))
         multi = 100 * multi_hypothesis_share(table, "car")
-        print(f"{name:<28} | " + " | ".join(cells) + f" | {multi:4.1f} %")
+        print(f"{name:<34} | " + " | ".join(cells) + f" | {multi:4.1f} %")
 
 
 if __name__ == "__main__":
