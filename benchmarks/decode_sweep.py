@@ -26,6 +26,7 @@ from futuredet.config import CvHypothesis, Method, RankMode
 from futuredet.data import load_frames
 from futuredet.infer import load_run, predict, predictions_table
 from pipeline.evaluate import MEAN, GroundTruth, evaluate, make_config
+from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
 
 
@@ -59,6 +60,48 @@ def multi_hypothesis_share(table: pa.Table, cls: str) -> float:
     return float((n > 1).mean()) if len(n) else float("nan")
 
 
+def peak_coverage(frames, results, gt: GroundTruth, cls_index: int = 0, cls: str = "car",
+                  range_m: float = 50.0) -> None:
+    """Print, per motion subclass of the `cls` objects of the swept keyframes, how close the
+    nearest last-step peak comes to the true final centre (whatever its score, down to the
+    lowest swept threshold), and the share with a peak within 1 / 2 / 4 m: whether the model
+    places a future there at all, before association and ranking."""
+    from futuredet.data import transform_boxes
+
+    pos = {t: i for i, t in enumerate(gt.samples.tokens)}
+    sub = gt.subclass(HORIZON_STEPS)
+    rows = []
+    for frame, res in zip(frames, results):
+        last = res[-1]
+        sel = last["labels"] == cls_index
+        peaks = transform_boxes(last["boxes"][sel].astype(np.float64), frame.lidar_to_global)
+        score = last["scores"][sel]
+        tracks = np.flatnonzero((gt.sample_idx == pos[frame.sample_token]) & (gt.cls == cls)
+                                & (gt.ego_dist_m < range_m) & (gt.num_points > 0))
+        final = gt.boxes[tracks, HORIZON_STEPS, :2]
+        ok = np.isfinite(final).all(1)
+        tracks, final = tracks[ok], final[ok]
+        if len(peaks):
+            d = np.linalg.norm(final[:, None] - peaks[None, :, :2], axis=-1)
+            j = d.argmin(1)
+            nearest, s = d[np.arange(len(tracks)), j], score[j]
+        else:
+            nearest, s = np.full(len(tracks), np.inf), np.zeros(len(tracks))
+        rows += list(zip(sub[tracks], nearest, s))
+    print(f"\n{cls}: nearest last-step peak to the true final centre (swept keyframes)")
+    print(f"{'subclass':<10} {'n':>5} {'median m':>9} {'≤1 m':>6} {'≤2 m':>6} {'≤4 m':>6} "
+          f"{'score of the ≤2 m ones (median)':>32}")
+    for name in ("static", "linear", "nonlinear"):
+        d = np.array([r[1] for r in rows if r[0] == name])
+        s = np.array([r[2] for r in rows if r[0] == name])
+        if not len(d):
+            continue
+        near = d <= 2
+        med_s = f"{np.median(s[near]):.3f}" if near.any() else "-"
+        print(f"{name:<10} {len(d):>5} {np.median(d):>9.2f} {100 * (d <= 1).mean():>5.0f}% "
+              f"{100 * near.mean():>5.0f}% {100 * (d <= 4).mean():>5.0f}% {med_s:>32}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="a FutureDet training run")
@@ -72,6 +115,8 @@ def main() -> None:
     ap.add_argument("--gates-car", type=_floats, default=[2.0], help="car backcast gates (m)")
     ap.add_argument("--every", type=int, default=1,
                     help="score every n-th keyframe of the split only (a quicker sweep)")
+    ap.add_argument("--coverage", action="store_true",
+                    help="also print how close the last-step peaks come to the true futures")
     ap.add_argument("--out", type=Path, help="write the metrics of every setting here (.parquet)")
     args = ap.parse_args()
 
@@ -98,6 +143,8 @@ def main() -> None:
         tables.append(predictions_table(frames, cut, c, name))
         names.append(name)
     gt = GroundTruth.from_workspace(args.data)
+    if args.coverage:
+        peak_coverage(frames, results, gt)
     res = evaluate(gt, pa.concat_tables(tables), make_config(),
                    sample_tokens=[f.sample_token for f in frames])
     if args.out:
