@@ -121,6 +121,7 @@ def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dic
     """Per-frame latency of a trained FutureDet run: network, decoding, association (ours and
     the naive loop)."""
     from futuredet.association import associate
+    from futuredet.config import CvHypothesis
     from futuredet.infer import load_run
 
     cfg, model = load_run(run, device)
@@ -140,7 +141,8 @@ def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dic
         tr = associate([x["boxes"].astype(np.float64) for x in r],
                        [x["scores"].astype(np.float64) for x in r], [x["labels"] for x in r],
                        dt_s=cfg.data.step_dt_s, gates_m=np.asarray(gates),
-                       rank=cfg.decode.rank, max_hypotheses=cfg.decode.max_hypotheses)
+                       rank=cfg.decode.rank, max_hypotheses=cfg.decode.max_hypotheses,
+                       cv_always=cfg.decode.cv_hypothesis is CvHypothesis.ALWAYS)
         t1 = time.perf_counter()
         ref = naive_associate(r, cfg)
         t2 = time.perf_counter()

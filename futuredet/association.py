@@ -34,7 +34,7 @@ class Trajectories:
     boxes: np.ndarray
     detection_score: np.ndarray
     forecast_score: np.ndarray
-    from_chain: np.ndarray  # (T,) bool: False for the constant-velocity fallback
+    from_chain: np.ndarray  # (T,) bool: False for a constant-velocity hypothesis
 
 
 def backcast_parents(cur: np.ndarray, cur_labels: np.ndarray, prev: np.ndarray,

@@ -186,7 +186,7 @@ class DecodeConfig:
     max_hypotheses: int = 0  # FutureDet hypotheses kept per current detection (0 = all)
     gate_car_m: float = 2.0  # backcast association gates
     gate_pedestrian_m: float = 1.0
-    cv_hypothesis: CvHypothesis = CvHypothesis.FALLBACK
+    cv_hypothesis: CvHypothesis = CvHypothesis.ALWAYS
 
 
 @dataclass(frozen=True)
