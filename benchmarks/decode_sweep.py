@@ -112,6 +112,8 @@ def main() -> None:
                     help="constant-velocity hypothesis rules (fallback, always)")
     ap.add_argument("--ranks", default="last", help="hypothesis ranking rules (last, first, "
                     "mean, product)")
+    ap.add_argument("--cv-first-below", type=_floats, default=[0.0],
+                    help="decode.cv_first_below values (with always)")
     ap.add_argument("--gates-car", type=_floats, default=[2.0], help="car backcast gates (m)")
     ap.add_argument("--every", type=int, default=1,
                     help="score every n-th keyframe of the split only (a quicker sweep)")
@@ -134,11 +136,14 @@ def main() -> None:
     print(f"network + decoding: {len(frames)} frames in {time.perf_counter() - t0:.0f} s")
 
     tables, names = [], []
-    for thr, rule, rank, gate in itertools.product(args.future_thresholds, rules, ranks,
-                                                   args.gates_car):
-        name = f"thr{thr:g}-{rule.value}-{rank.value}-gate{gate:g}"
+    for thr, rule, rank, gate, tau in itertools.product(args.future_thresholds, rules, ranks,
+                                                        args.gates_car, args.cv_first_below):
+        if tau > 0 and rule is not CvHypothesis.ALWAYS:
+            continue
+        name = f"thr{thr:g}-{rule.value}-{rank.value}-gate{gate:g}" + (f"-cv<{tau:g}" if tau else "")
         c = replace(cfg, decode=replace(cfg.decode, future_score_threshold=thr,
-                                        cv_hypothesis=rule, rank=rank, gate_car_m=gate))
+                                        cv_hypothesis=rule, rank=rank, gate_car_m=gate,
+                                        cv_first_below=tau))
         cut = [filter_peaks(r, thr, base_max) for r in results]
         tables.append(predictions_table(frames, cut, c, name))
         names.append(name)
@@ -155,7 +160,7 @@ def main() -> None:
             ("pedestrian", "nonlinear"), ("pedestrian", MEAN)]
     head = " | ".join(f"{c[:3]} {s[:6]} K1/K5" for c, s in cols)
     print(f"AP_f (%), split {args.split}; multi = share of car detections with > 1 hypothesis")
-    print(f"{'setting':<34} | {head} | multi")
+    print(f"{'setting':<40} | {head} | multi")
     for name, table in zip(names, tables):
         cells = []
         for cls, sub in cols:
@@ -163,7 +168,7 @@ def main() -> None:
                       for k in (1, 5))
             cells.append(f"{k1:5.1f} / {k5:5.1f}".ljust(len(f"{cls[:3]} {sub[:6]} K1/K5")))
         multi = 100 * multi_hypothesis_share(table, "car")
-        print(f"{name:<34} | " + " | ".join(cells) + f" | {multi:4.1f} %")
+        print(f"{name:<40} | " + " | ".join(cells) + f" | {multi:4.1f} %")
 
 
 if __name__ == "__main__":

@@ -78,13 +78,16 @@ def _ranks_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
 
 def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np.ndarray], *,
               dt_s: float, gates_m: np.ndarray, rank: RankMode = RankMode.LAST,
-              max_hypotheses: int = 0, cv_always: bool = False) -> Trajectories:
+              max_hypotheses: int = 0, cv_always: bool = False,
+              cv_first_below: float = 0.0) -> Trajectories:
     """Backcast association of one frame's per-step detections (see the module doc).
 
     gates_m: (C,) gate per class index. max_hypotheses: keep at most this many per current
     detection (0 = all). cv_always: a constant-velocity hypothesis for every current
     detection, scored with its detection's lowest chain score and ranked after its chains
-    (a detection without chains: its detection score, as the fallback). Returns every current
+    (a detection without chains: its detection score, as the fallback). cv_first_below (with
+    cv_always): where a detection's best chain scores below this, its constant-velocity
+    hypothesis is ranked first instead (scored just above that chain). Returns every current
     detection with ≥ 1 hypothesis."""
     s_n = len(boxes)
     n0 = len(boxes[0])
@@ -117,7 +120,12 @@ def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np
     if cv_always and len(det):
         lowest = np.full(n0, np.inf)
         np.minimum.at(lowest, det, f_score)
-        cv_score = np.where(np.isfinite(lowest), lowest, cv_score)
+        best = np.full(n0, -np.inf)
+        np.maximum.at(best, det, f_score)
+        chained = np.isfinite(lowest)
+        first = chained & (best < cv_first_below)
+        cv_score = np.where(first, np.nextafter(best, np.inf),
+                            np.where(chained, lowest, cv_score))
     b0 = boxes[0][orphan]
     t = dt_s * np.arange(s_n)
     cv = np.repeat(b0[:, None, :], s_n, axis=1)

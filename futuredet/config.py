@@ -187,6 +187,9 @@ class DecodeConfig:
     gate_car_m: float = 2.0  # backcast association gates
     gate_pedestrian_m: float = 1.0
     cv_hypothesis: CvHypothesis = CvHypothesis.ALWAYS
+    # with `always`: a detection whose best chain scores below this is forecast at constant
+    # velocity first (0 = chains always first)
+    cv_first_below: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -247,6 +250,8 @@ class Config:
         if not (0 <= d.score_threshold < 1 and 0 <= d.future_score_threshold < 1):
             raise FdInputError("decode.score_threshold and decode.future_score_threshold must "
                                "be in [0, 1)")
+        if not 0 <= d.cv_first_below <= 1:
+            raise FdInputError("decode.cv_first_below must be in [0, 1]")
         if d.gate_car_m <= 0 or d.gate_pedestrian_m <= 0:
             raise FdInputError("decode.gate_car_m and decode.gate_pedestrian_m must be > 0")
         if self.data.nsweeps < 1:

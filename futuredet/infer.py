@@ -156,7 +156,8 @@ def frame_trajectories(res: list[dict], cfg: Config):
                        [r["scores"].astype(np.float64) for r in res],
                        [r["labels"] for r in res], dt_s=dt, gates_m=gates, rank=cfg.decode.rank,
                        max_hypotheses=cfg.decode.max_hypotheses,
-                       cv_always=cfg.decode.cv_hypothesis is CvHypothesis.ALWAYS)
+                       cv_always=cfg.decode.cv_hypothesis is CvHypothesis.ALWAYS,
+                       cv_first_below=cfg.decode.cv_first_below)
         return (tr.detection, tr.hypothesis, tr.boxes, tr.detection_score, tr.forecast_score,
                 r0["labels"][tr.detection])
     b0 = r0["boxes"].astype(np.float64)

@@ -124,6 +124,19 @@ def test_cv_always_adds_a_last_ranked_constant_velocity_hypothesis():
     assert tr2.hypothesis.tolist() == [0, 1, 0] and tr2.from_chain.tolist() == [True, True, False]
 
 
+def test_cv_first_below_ranks_constant_velocity_first_for_weak_chains():
+    boxes, scores, labels = two_futures()  # best chain of detection 0 scores 0.8 at step 6
+    weak = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES, cv_always=True,
+                     cv_first_below=0.9)
+    assert weak.from_chain.tolist() == [False, True, True]  # CV first, then the chains
+    assert weak.hypothesis.tolist() == [0, 1, 2]
+    assert weak.forecast_score[0] == np.nextafter(0.8, np.inf)
+    np.testing.assert_allclose(weak.boxes[0, :, 0], 1.0 * np.arange(7))
+    strong = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES, cv_always=True,
+                       cv_first_below=0.8)  # not strictly below: chains stay first
+    assert strong.from_chain.tolist() == [True, True, False]
+
+
 def test_many_to_one_and_classes_do_not_mix():
     # two step-1 pedestrians backcast onto one step-0 pedestrian; a car nearby is ignored
     boxes, scores, labels = steps_of(
