@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from futuredet.association import ranks_within
 from futuredet.config import CvHypothesis, Method, RankMode
 from futuredet.data import load_frames
 from futuredet.infer import load_run, predict, predictions_table
@@ -39,13 +40,8 @@ def filter_peaks(res: list[dict], threshold: float, max_per_class: int) -> list[
     at most `max_per_class` per class (the highest)."""
     out = [res[0]]
     for r in res[1:]:
-        sc, lab = r["scores"], r["labels"]
-        order = np.lexsort((-sc, lab))
-        rank = np.empty(len(sc), np.int64)
-        start = np.r_[0, np.flatnonzero(np.diff(lab[order])) + 1] if len(sc) else np.zeros(0, int)
-        first = np.repeat(start, np.diff(np.r_[start, len(sc)]))
-        rank[order] = np.arange(len(sc)) - first
-        keep = (sc > threshold) & (rank < max_per_class)
+        rank = ranks_within(r["labels"], r["scores"]) if len(r["scores"]) else np.zeros(0, int)
+        keep = (r["scores"] > threshold) & (rank < max_per_class)
         out.append({k: v[keep] for k, v in r.items()})
     return out
 
@@ -70,7 +66,7 @@ def peak_coverage(frames, results, gt: GroundTruth, cls_index: int = 0, cls: str
 
     pos = {t: i for i, t in enumerate(gt.samples.tokens)}
     sub = gt.subclass(HORIZON_STEPS)
-    rows = []
+    subs, dists, scores = [], [], []
     for frame, res in zip(frames, results):
         last = res[-1]
         sel = last["labels"] == cls_index
@@ -84,16 +80,18 @@ def peak_coverage(frames, results, gt: GroundTruth, cls_index: int = 0, cls: str
         if len(peaks):
             d = np.linalg.norm(final[:, None] - peaks[None, :, :2], axis=-1)
             j = d.argmin(1)
-            nearest, s = d[np.arange(len(tracks)), j], score[j]
+            dists.append(d[np.arange(len(tracks)), j])
+            scores.append(score[j])
         else:
-            nearest, s = np.full(len(tracks), np.inf), np.zeros(len(tracks))
-        rows += list(zip(sub[tracks], nearest, s))
+            dists.append(np.full(len(tracks), np.inf))
+            scores.append(np.zeros(len(tracks)))
+        subs.append(sub[tracks])
+    subs, dists, scores = (np.concatenate(v) for v in (subs, dists, scores))
     print(f"\n{cls}: nearest last-step peak to the true final centre (swept keyframes)")
     print(f"{'subclass':<10} {'n':>5} {'median m':>9} {'≤1 m':>6} {'≤2 m':>6} {'≤4 m':>6} "
           f"{'score of the ≤2 m ones (median)':>32}")
     for name in ("static", "linear", "nonlinear"):
-        d = np.array([r[1] for r in rows if r[0] == name])
-        s = np.array([r[2] for r in rows if r[0] == name])
+        d, s = dists[subs == name], scores[subs == name]
         if not len(d):
             continue
         near = d <= 2
@@ -135,6 +133,8 @@ def main() -> None:
     results, _ = predict(model, frames, wide, progress=True)
     print(f"network + decoding: {len(frames)} frames in {time.perf_counter() - t0:.0f} s")
 
+    cut = {thr: [filter_peaks(r, thr, base_max) for r in results]
+           for thr in args.future_thresholds}
     tables, names = [], []
     for thr, rule, rank, gate, tau in itertools.product(args.future_thresholds, rules, ranks,
                                                         args.gates_car, args.cv_first_below):
@@ -144,8 +144,7 @@ def main() -> None:
         c = replace(cfg, decode=replace(cfg.decode, future_score_threshold=thr,
                                         cv_hypothesis=rule, rank=rank, gate_car_m=gate,
                                         cv_first_below=tau))
-        cut = [filter_peaks(r, thr, base_max) for r in results]
-        tables.append(predictions_table(frames, cut, c, name))
+        tables.append(predictions_table(frames, cut[thr], c, name))
         names.append(name)
     gt = GroundTruth.from_workspace(args.data)
     if args.coverage:

@@ -27,7 +27,9 @@ import torch
 from futuredet.config import Method, Preset, apply_overrides, make_config
 from futuredet.data import FrameDataset, collate, load_frames
 from futuredet.infer import (
+    associate_steps,
     autocast_dtype,
+    class_gates,
     detections_table,
     predict,
     predictions_table,
@@ -90,8 +92,7 @@ def naive_associate(res: list[dict], cfg) -> list[tuple[int, ...]]:
     """Reference-style backcast association: a Python loop over every detection of every step
     and every candidate of the previous step. Returns each surviving chain as step indices."""
     dt = cfg.data.step_dt_s
-    gates = [cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
-             for c in cfg.data.classes]
+    gates = class_gates(cfg)
     s_n = len(res)
     chains = []
     for j in range(len(res[-1]["scores"])):
@@ -120,8 +121,6 @@ def naive_associate(res: list[dict], cfg) -> list[tuple[int, ...]]:
 def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dict:
     """Per-frame latency of a trained FutureDet run: network, decoding, association (ours and
     the naive loop)."""
-    from futuredet.association import associate
-    from futuredet.config import CvHypothesis
     from futuredet.infer import load_run
 
     cfg, model = load_run(run, device)
@@ -130,19 +129,11 @@ def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dic
     frames = load_frames(Workspace(data), cfg, cfg.data.val_split)[:frames_n]
     predict(model, frames[:1], cfg, batch_size=1, device=device)  # warm-up
     res, tm = predict(model, frames, cfg, batch_size=1, device=device)
-    gates = [cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
-             for c in cfg.data.classes]
-    import numpy as np
-
     t_ours = t_naive = 0.0
     peaks = chains = 0
     for r in res:
         t0 = time.perf_counter()
-        tr = associate([x["boxes"].astype(np.float64) for x in r],
-                       [x["scores"].astype(np.float64) for x in r], [x["labels"] for x in r],
-                       dt_s=cfg.data.step_dt_s, gates_m=np.asarray(gates),
-                       rank=cfg.decode.rank, max_hypotheses=cfg.decode.max_hypotheses,
-                       cv_always=cfg.decode.cv_hypothesis is CvHypothesis.ALWAYS)
+        tr = associate_steps(r, cfg)
         t1 = time.perf_counter()
         ref = naive_associate(r, cfg)
         t2 = time.perf_counter()

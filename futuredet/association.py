@@ -65,7 +65,7 @@ def rank_scores(chain_scores: np.ndarray, rank: RankMode) -> np.ndarray:
     return chain_scores.prod(1)
 
 
-def _ranks_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
+def ranks_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
     """0-based rank of each item within its group by descending score (ties: input order)."""
     order = np.lexsort((np.arange(len(score)), -score, groups))
     g = groups[order]
@@ -137,7 +137,7 @@ def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np
     if len(all_det):
         # the current box of every hypothesis is its detection's own box
         all_boxes[:, 0] = boxes[0][all_det]
-    hyp = _ranks_within(all_det, all_f) if len(all_det) else np.zeros(0, np.int64)
+    hyp = ranks_within(all_det, all_f) if len(all_det) else np.zeros(0, np.int64)
     keep = hyp < max_hypotheses if max_hypotheses > 0 else np.ones(len(hyp), bool)
     order = np.lexsort((hyp[keep], all_det[keep]))
     sel = np.flatnonzero(keep)[order]

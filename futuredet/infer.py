@@ -14,7 +14,7 @@ import pyarrow as pa
 import torch
 from tqdm import tqdm
 
-from futuredet.association import associate, integrate_faf
+from futuredet.association import Trajectories, associate, integrate_faf
 from futuredet.config import Config, CvHypothesis, Method, Precision, config_from_json
 from futuredet.data import Frame, FrameDataset, collate, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
@@ -143,6 +143,24 @@ def detections_table(frames: list[Frame], results: list[list[dict]], cfg: Config
     return conform(pa.table(cols), DETECTIONS, "detections")
 
 
+def class_gates(cfg: Config) -> np.ndarray:
+    """(C,) backcast association gate (m) per class index."""
+    return np.array([cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
+                     for c in cfg.data.classes])
+
+
+def associate_steps(res: list[dict], cfg: Config) -> Trajectories:
+    """One frame's decoded FutureDet steps → its trajectories, with the run's `decode.*`
+    association settings."""
+    d = cfg.decode
+    return associate([r["boxes"].astype(np.float64) for r in res],
+                     [r["scores"].astype(np.float64) for r in res],
+                     [r["labels"] for r in res], dt_s=cfg.data.step_dt_s, gates_m=class_gates(cfg),
+                     rank=d.rank, max_hypotheses=d.max_hypotheses,
+                     cv_always=d.cv_hypothesis is CvHypothesis.ALWAYS,
+                     cv_first_below=d.cv_first_below)
+
+
 def frame_trajectories(res: list[dict], cfg: Config):
     """One frame's decoded steps → (detection (T,), hypothesis (T,), boxes (T, 7, 9) in the
     keyframe LiDAR frame, detection_score (T,), forecast_score (T,), label (T,))."""
@@ -150,14 +168,7 @@ def frame_trajectories(res: list[dict], cfg: Config):
     r0 = res[0]
     n = len(r0["scores"])
     if cfg.method is Method.FUTUREDET:
-        gates = np.array([cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
-                          for c in cfg.data.classes])
-        tr = associate([r["boxes"].astype(np.float64) for r in res],
-                       [r["scores"].astype(np.float64) for r in res],
-                       [r["labels"] for r in res], dt_s=dt, gates_m=gates, rank=cfg.decode.rank,
-                       max_hypotheses=cfg.decode.max_hypotheses,
-                       cv_always=cfg.decode.cv_hypothesis is CvHypothesis.ALWAYS,
-                       cv_first_below=cfg.decode.cv_first_below)
+        tr = associate_steps(res, cfg)
         return (tr.detection, tr.hypothesis, tr.boxes, tr.detection_score, tr.forecast_score,
                 r0["labels"][tr.detection])
     b0 = r0["boxes"].astype(np.float64)

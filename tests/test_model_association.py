@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from futuredet.association import _ranks_within, associate, backcast_parents, integrate_faf
+from futuredet.association import associate, backcast_parents, integrate_faf, ranks_within
 from futuredet.config import RankMode
 
 DT = 0.5
@@ -155,8 +155,8 @@ def test_empty_steps():
     assert associate(boxes, scores, labels, dt_s=DT, gates_m=GATES).boxes.shape == (0, 7, 9)
 
 
-def test_ranks_within_groups():
-    r = _ranks_within(np.array([2, 0, 2, 0, 2]), np.array([0.1, 0.5, 0.9, 0.5, 0.3]))
+def testranks_within_groups():
+    r = ranks_within(np.array([2, 0, 2, 0, 2]), np.array([0.1, 0.5, 0.9, 0.5, 0.3]))
     assert r.tolist() == [2, 0, 0, 1, 1]
 
 
