@@ -2,7 +2,7 @@
 
 The network runs once over the split with the lowest future-step score threshold of the
 sweep; every combination of future threshold, constant-velocity hypothesis rule, ranking
-rule and car gate then filters those peaks (exactly what `fd infer --set decode.…` would decode: per step
+rule, car gate and number of warp-mode rollouts then filters those peaks (exactly what `fd infer --set decode.…` would decode: per step
 and class the top `max_per_class` local maxima above the threshold), associates them and is
 scored with `fd evaluate`'s paper profile, all combinations in one evaluation. Tune on the
 train split, report on val.
@@ -113,6 +113,8 @@ def main() -> None:
     ap.add_argument("--cv-first-below", type=_floats, default=[0.0],
                     help="decode.cv_first_below values (with always)")
     ap.add_argument("--gates-car", type=_floats, default=[2.0], help="car backcast gates (m)")
+    ap.add_argument("--mode-beams", type=_floats, default=[0],
+                    help="decode.mode_beam values (warp-mode rollouts per detection)")
     ap.add_argument("--every", type=int, default=1,
                     help="score every n-th keyframe of the split only (a quicker sweep)")
     ap.add_argument("--coverage", action="store_true",
@@ -126,8 +128,10 @@ def main() -> None:
     rules = [CvHypothesis(v) for v in args.cv.split(",")]
     ranks = [RankMode(v) for v in args.ranks.split(",")]
     base_max = cfg.decode.max_per_class
+    beams = [int(b) for b in args.mode_beams]
     wide = replace(cfg, decode=replace(cfg.decode, max_per_class=3 * base_max,
-                                       future_score_threshold=min(args.future_thresholds)))
+                                       future_score_threshold=min(args.future_thresholds),
+                                       mode_beam=max(beams)))
     frames = load_frames(Workspace(args.data), wide, args.split)[::max(args.every, 1)]
     t0 = time.perf_counter()
     results, _ = predict(model, frames, wide, progress=True)
@@ -136,14 +140,15 @@ def main() -> None:
     cut = {thr: [filter_peaks(r, thr, base_max) for r in results]
            for thr in args.future_thresholds}
     tables, names = [], []
-    for thr, rule, rank, gate, tau in itertools.product(args.future_thresholds, rules, ranks,
-                                                        args.gates_car, args.cv_first_below):
+    for thr, rule, rank, gate, tau, beam in itertools.product(
+            args.future_thresholds, rules, ranks, args.gates_car, args.cv_first_below, beams):
         if tau > 0 and rule is not CvHypothesis.ALWAYS:
             continue
-        name = f"thr{thr:g}-{rule.value}-{rank.value}-gate{gate:g}" + (f"-cv<{tau:g}" if tau else "")
+        name = (f"thr{thr:g}-{rule.value}-{rank.value}-gate{gate:g}" + (f"-cv<{tau:g}" if tau else "")
+                + (f"-beam{beam}" if beam else ""))
         c = replace(cfg, decode=replace(cfg.decode, future_score_threshold=thr,
                                         cv_hypothesis=rule, rank=rank, gate_car_m=gate,
-                                        cv_first_below=tau))
+                                        cv_first_below=tau, mode_beam=beam))
         tables.append(predictions_table(frames, cut[thr], c, name))
         names.append(name)
     gt = GroundTruth.from_workspace(args.data)

@@ -6,7 +6,9 @@ on down to step 0. Matching is many-to-one, so several futures can hang off one 
 detection. A chain broken by the gate is dropped. Current detections that no chain reaches
 keep a constant-velocity future (with `cv_always`, every detection gets one, ranked after its
 chains: a K = 1 forecast is unchanged, a top-K set gains the constant-velocity future that
-chains on moving cars often miss). Vectorised per step (a distance matrix per step pair).
+chains on moving cars often miss). With the warped recurrence, warp-mode rollouts
+(`futuredet.rollout`) can be appended as further hypotheses, ranked last. Vectorised per step
+(a distance matrix per step pair).
 
 Arrays per step s: boxes (N_s, 9) (x, y, z, w, l, h, yaw, vx, vy; at s ≥ 1 the velocity slot
 holds the backcast velocity: (centre at s−1 − centre at s) / dt), scores (N_s,), labels (N_s,).
@@ -79,7 +81,8 @@ def ranks_within(groups: np.ndarray, score: np.ndarray) -> np.ndarray:
 def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np.ndarray], *,
               dt_s: float, gates_m: np.ndarray, rank: RankMode = RankMode.LAST,
               max_hypotheses: int = 0, cv_always: bool = False,
-              cv_first_below: float = 0.0) -> Trajectories:
+              cv_first_below: float = 0.0,
+              rollouts: tuple[np.ndarray, np.ndarray] | None = None) -> Trajectories:
     """Backcast association of one frame's per-step detections (see the module doc).
 
     gates_m: (C,) gate per class index. max_hypotheses: keep at most this many per current
@@ -87,8 +90,11 @@ def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np
     detection, scored with its detection's lowest chain score and ranked after its chains
     (a detection without chains: its detection score, as the fallback). cv_first_below (with
     cv_always): where a detection's best chain scores below this, its constant-velocity
-    hypothesis is ranked first instead (scored just above that chain). Returns every current
-    detection with ≥ 1 hypothesis."""
+    hypothesis is ranked first instead (scored just above that chain). rollouts: (xy
+    (N0, B, S, 2), logp (N0, B)) warp-mode paths of the current detections
+    (`futuredet.rollout.mode_beam`; −inf logp = none): each becomes a hypothesis ranked after
+    the detection's others, scored with their lowest score × its path probability. Returns
+    every current detection with ≥ 1 hypothesis."""
     s_n = len(boxes)
     n0 = len(boxes[0])
     parents = [backcast_parents(boxes[s], labels[s], boxes[s - 1], labels[s - 1], dt_s, gates_m)
@@ -134,6 +140,12 @@ def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np
     all_det = np.concatenate([det, orphan])
     all_f = np.concatenate([f_score, cv_score])
     from_chain = np.r_[np.ones(len(det), bool), np.zeros(len(orphan), bool)]
+    if rollouts is not None and len(all_det):
+        r_boxes, r_det, r_score = _rollout_hypotheses(boxes[0], rollouts, all_det, all_f, dt_s)
+        all_boxes = np.concatenate([all_boxes, r_boxes])
+        all_det = np.concatenate([all_det, r_det])
+        all_f = np.concatenate([all_f, r_score])
+        from_chain = np.r_[from_chain, np.zeros(len(r_det), bool)]
     if len(all_det):
         # the current box of every hypothesis is its detection's own box
         all_boxes[:, 0] = boxes[0][all_det]
@@ -144,6 +156,24 @@ def associate(boxes: list[np.ndarray], scores: list[np.ndarray], labels: list[np
     return Trajectories(detection=all_det[sel], hypothesis=hyp[sel], boxes=all_boxes[sel],
                         detection_score=scores[0][all_det[sel]], forecast_score=all_f[sel],
                         from_chain=from_chain[sel])
+
+
+def _rollout_hypotheses(boxes0: np.ndarray, rollouts: tuple[np.ndarray, np.ndarray],
+                        det: np.ndarray, f_score: np.ndarray, dt_s: float):
+    """Rollout paths → (boxes (R, S, 9), detection (R,), score (R,)): the current box carried
+    along each path (forward velocity = step displacement / dt), scored with its detection's
+    lowest other hypothesis score × the path probability."""
+    xy, logp = rollouts
+    n0 = logp.shape[0]
+    lowest = np.full(n0, np.inf)
+    np.minimum.at(lowest, det, f_score)
+    ok = np.isfinite(logp) & np.isfinite(lowest)[:, None]
+    r_det, r_beam = np.nonzero(ok)
+    path = xy[r_det, r_beam]  # (R, S, 2)
+    out = np.repeat(boxes0[r_det][:, None, :], path.shape[1], axis=1)
+    out[:, :, 0:2] = path
+    out[:, 1:, 7:9] = np.diff(path, axis=1) / dt_s
+    return out, r_det, lowest[r_det] * np.exp(logp[r_det, r_beam])
 
 
 def integrate_faf(boxes0: np.ndarray, displacements: np.ndarray, dt_s: float) -> np.ndarray:

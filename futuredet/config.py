@@ -190,6 +190,10 @@ class DecodeConfig:
     # with `always`: a detection whose best chain scores below this is forecast at constant
     # velocity first (0 = chains always first)
     cv_first_below: float = 0.2
+    # FutureDet with the warped recurrence: this many warp-mode rollouts per detection (the
+    # most probable paths along its own displacement modes, `futuredet.rollout`), ranked after
+    # its chains and constant-velocity future (0 = none)
+    mode_beam: int = 5
 
 
 @dataclass(frozen=True)
@@ -252,6 +256,8 @@ class Config:
                                "be in [0, 1)")
         if not 0 <= d.cv_first_below <= 1:
             raise FdInputError("decode.cv_first_below must be in [0, 1]")
+        if d.mode_beam < 0:
+            raise FdInputError("decode.mode_beam must be ≥ 0")
         if d.gate_car_m <= 0 or d.gate_pedestrian_m <= 0:
             raise FdInputError("decode.gate_car_m and decode.gate_pedestrian_m must be > 0")
         if self.data.nsweeps < 1:

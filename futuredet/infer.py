@@ -18,6 +18,7 @@ from futuredet.association import Trajectories, associate, integrate_faf
 from futuredet.config import Config, CvHypothesis, Method, Precision, config_from_json
 from futuredet.data import Frame, FrameDataset, collate, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
+from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir, write_parquet_atomic
@@ -98,7 +99,7 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
         tb = time.perf_counter()
         pts = batch["points"].to(device)
         with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            hm, code, _ = model(pts, batch["batch_size"])
+            hm, code, flow = model(pts, batch["batch_size"])
         if device.type == "cuda":
             torch.cuda.synchronize()
         tc = time.perf_counter()
@@ -106,6 +107,8 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
         for bi, idx in enumerate(batch["index"].tolist()):
             out[idx] = [{k: v.cpu().numpy() for k, v in per_step[s][bi].items()}
                         for s in range(len(per_step))]
+            if cfg.decode.mode_beam > 0 and flow is not None:
+                out[idx][0].update(rollouts(flow[bi].float().cpu().numpy(), out[idx][0], cfg))
         td = time.perf_counter()
         t_data += tb - ta
         t_model += tc - tb
@@ -114,6 +117,16 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
     bar.close()
     total = time.perf_counter() - t0
     return out, {"data_s": t_data, "model_s": t_model, "decode_s": t_decode, "total_s": total}
+
+
+def rollouts(flow: np.ndarray, step0: dict, cfg: Config) -> dict:
+    """One frame's warp flow (S−1, M, 3, H, W) and decoded step-0 peaks → rollout_xy
+    (N, B, S, 2) and rollout_logp (N, B): its `decode.mode_beam` most probable mode paths."""
+    unit = cfg.target.vel_scale_mps * cfg.data.step_dt_s
+    xy, logp = mode_beam(flow, step0["cell"], step0["boxes"][:, :2], cfg.decode.mode_beam,
+                         unit_m=unit, code_to_cells=unit / cfg.out_cell_m,
+                         max_code=cfg.model.warp_max_code)
+    return {"rollout_xy": xy, "rollout_logp": logp}
 
 
 def detections_table(frames: list[Frame], results: list[list[dict]], cfg: Config,
@@ -158,7 +171,14 @@ def associate_steps(res: list[dict], cfg: Config) -> Trajectories:
                      [r["labels"] for r in res], dt_s=cfg.data.step_dt_s, gates_m=class_gates(cfg),
                      rank=d.rank, max_hypotheses=d.max_hypotheses,
                      cv_always=d.cv_hypothesis is CvHypothesis.ALWAYS,
-                     cv_first_below=d.cv_first_below)
+                     cv_first_below=d.cv_first_below, rollouts=_rollouts_of(res[0], d.mode_beam))
+
+
+def _rollouts_of(step0: dict, beam: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The first `beam` rollouts predict() attached to the step-0 peaks, or None."""
+    if beam <= 0 or "rollout_xy" not in step0:
+        return None
+    return step0["rollout_xy"][:, :beam], step0["rollout_logp"][:, :beam]
 
 
 def frame_trajectories(res: list[dict], cfg: Config):

@@ -233,7 +233,7 @@ def decode_step(hm_logits: torch.Tensor, code: torch.Tensor, cfg: Config,
 
     hm_logits: (B, C, H, W); code: (B, C, D, H, W). Returns per frame a dict with boxes
     (N, 9), scores (N,), labels (N,) int64, code (N, D) raw regression (for backcast / traj),
-    all float32, peaks above `decode.score_threshold` (step 0) or
+    float32, and cell (N,) int64, the flat index (row · W + column) of each peak; peaks above `decode.score_threshold` (step 0) or
     `decode.future_score_threshold` (steps ≥ 1), at most `max_per_class` per class."""
     dc = cfg.decode
     threshold = dc.score_threshold if step == 0 else dc.future_score_threshold
@@ -256,5 +256,5 @@ def decode_step(hm_logits: torch.Tensor, code: torch.Tensor, cfg: Config,
         cd = picked[bi][keep]
         boxes = decode_boxes(ii % w, ii // w, cd, cfg)
         out.append({"boxes": boxes, "scores": scores[bi][keep], "labels": labels_all[keep],
-                    "code": cd})
+                    "code": cd, "cell": ii})
     return out

@@ -167,3 +167,30 @@ def test_integrate_faf_hand_case():
     np.testing.assert_allclose(out[0, :, 0], [1, 1.5, 2, 2, 2, 2, 3])
     np.testing.assert_allclose(out[0, :, 1], [2, 2, 2.5, 2.5, 2.5, 2.5, 2.5])
     np.testing.assert_allclose(out[0, 1:, 7], [1, 1, 0, 0, 0, 2])
+
+
+def test_rollouts_are_ranked_after_a_detections_other_hypotheses():
+    boxes, scores, labels = two_futures()  # detection 0: chains scored 0.8 and 0.3
+    boxes[0] = np.vstack([boxes[0], box(30.0, 30.0, 1.0, -1.0)])
+    scores[0] = np.array([0.9, 0.5])
+    labels[0] = np.array([0, 0])
+    t = np.arange(7.0)
+    xy = np.zeros((2, 2, 7, 2))
+    xy[0, 0] = np.c_[-t, 0 * t]  # detection 0: backwards along x, then a second path
+    xy[0, 1] = np.c_[0 * t, -t]
+    xy[1, 0] = np.c_[30 + 2 * t, 30 + 0 * t]  # detection 1: one path only
+    logp = np.array([[np.log(0.6), np.log(0.4)], [0.0, -np.inf]])
+    tr = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES, rollouts=(xy, logp))
+    assert tr.detection.tolist() == [0, 0, 0, 0, 1, 1]
+    assert tr.hypothesis.tolist() == [0, 1, 2, 3, 0, 1]
+    assert tr.from_chain.tolist() == [True, True, False, False, False, False]
+    # lowest other score × path probability: 0.3 · 0.6, 0.3 · 0.4; the fallback's 0.5 · 1.0
+    # ties and stays first
+    np.testing.assert_allclose(tr.forecast_score, [0.8, 0.3, 0.18, 0.12, 0.5, 0.5])
+    np.testing.assert_allclose(tr.boxes[2, :, 0], -t)
+    np.testing.assert_allclose(tr.boxes[2, 1:, 7], -1.0 / DT)  # forward velocity, m/s
+    np.testing.assert_allclose(tr.boxes[5, :, 0], 30 + 2 * t)
+    np.testing.assert_allclose(tr.boxes[4, :, 0], 30.0 + 0.5 * t)  # the fallback, CV
+    plain = associate(boxes, scores, labels, dt_s=DT, gates_m=GATES)
+    top = tr.hypothesis == 0
+    np.testing.assert_array_equal(tr.boxes[top], plain.boxes[plain.hypothesis == 0])

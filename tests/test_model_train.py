@@ -8,6 +8,7 @@ import socket
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -226,6 +227,19 @@ def test_forecasting_runs_write_predictions(toy, tmp_path, method):
     det0 = key[s0, 0]
     for d in np.unique(det0)[:5]:
         assert np.ptp(x0[det0 == d]) == 0
+    if method is Method.FUTUREDET:
+        # warp-mode rollouts: 5 per detection by default (2 modes over 6 steps allow 64),
+        # ranked after its other hypotheses
+        def rows(beam: int):
+            res = infer(tmp_path / "run", toy, tmp_path / f"beam{beam}.parquet", split="train",
+                        progress=False, num_workers=0, overrides=(f"decode.mode_beam={beam}",))
+            return pq.read_table(res.out)
+        t0, t2 = rows(0), rows(2)
+        n_det = len(np.unique(det0))
+        assert t2.num_rows == t0.num_rows + 2 * n_det * 7
+        assert t.num_rows == t0.num_rows + 5 * n_det * 7
+        top = [x.filter(pc.equal(x["hypothesis"], 0)).column("x_m").to_pylist() for x in (t0, t2)]
+        assert top[0] == top[1]
     r.out.unlink()
 
 
