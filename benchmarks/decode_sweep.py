@@ -35,6 +35,10 @@ def _floats(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v]
 
 
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v]
+
+
 def filter_peaks(res: list[dict], threshold: float, max_per_class: int) -> list[dict]:
     """One frame's decoded steps → the same with steps ≥ 1 cut to peaks above `threshold`,
     at most `max_per_class` per class (the highest)."""
@@ -113,7 +117,7 @@ def main() -> None:
     ap.add_argument("--cv-first-below", type=_floats, default=[0.0],
                     help="decode.cv_first_below values (with always)")
     ap.add_argument("--gates-car", type=_floats, default=[2.0], help="car backcast gates (m)")
-    ap.add_argument("--mode-beams", type=_floats, default=[0],
+    ap.add_argument("--mode-beams", type=_ints, default=[0],
                     help="decode.mode_beam values (warp-mode rollouts per detection)")
     ap.add_argument("--every", type=int, default=1,
                     help="score every n-th keyframe of the split only (a quicker sweep)")
@@ -128,7 +132,7 @@ def main() -> None:
     rules = [CvHypothesis(v) for v in args.cv.split(",")]
     ranks = [RankMode(v) for v in args.ranks.split(",")]
     base_max = cfg.decode.max_per_class
-    beams = [int(b) for b in args.mode_beams]
+    beams = args.mode_beams
     wide = replace(cfg, decode=replace(cfg.decode, max_per_class=3 * base_max,
                                        future_score_threshold=min(args.future_thresholds),
                                        mode_beam=max(beams)))

@@ -155,7 +155,7 @@ def test_empty_steps():
     assert associate(boxes, scores, labels, dt_s=DT, gates_m=GATES).boxes.shape == (0, 7, 9)
 
 
-def testranks_within_groups():
+def test_ranks_within_groups():
     r = ranks_within(np.array([2, 0, 2, 0, 2]), np.array([0.1, 0.5, 0.9, 0.5, 0.3]))
     assert r.tolist() == [2, 0, 0, 1, 1]
 

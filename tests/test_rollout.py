@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from futuredet.config import Method, apply_overrides, make_config
 from futuredet.rollout import mode_beam
+from pipeline.errors import FdInputError
 
 
 def hand_flow() -> np.ndarray:
@@ -49,11 +52,6 @@ def test_metres_cells_and_the_clamp_are_separate_scales():
 
 
 def test_negative_beam_is_rejected():
-    import pytest
-
-    from futuredet.config import Method, apply_overrides, make_config
-    from pipeline.errors import FdInputError
-
     assert make_config(Method.FUTUREDET).decode.mode_beam == 5
     with pytest.raises(FdInputError, match="decode.mode_beam must be ≥ 0"):
         apply_overrides(make_config(Method.FUTUREDET), ["decode.mode_beam=-1"])
