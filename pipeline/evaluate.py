@@ -33,13 +33,14 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.errors import FdInputError
-from pipeline.geometry import SUBCLASSES, boxes_overlap, subclass_codes
+from pipeline.geometry import boxes_overlap, subclass_codes
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
     MATCHES,
     METRICS,
     PREDICTIONS,
+    SUBCLASSES,
     ObjectClass,
     conform,
 )

@@ -10,9 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 import shapely
 
-from pipeline.schemas import Subclass
-
-SUBCLASSES = (Subclass.STATIC.value, Subclass.LINEAR.value, Subclass.NONLINEAR.value)  # code order
+from pipeline.schemas import SUBCLASSES
 
 
 def bev_corners(x, y, w, l, yaw) -> np.ndarray:

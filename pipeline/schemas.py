@@ -21,6 +21,8 @@ from pipeline.errors import FdInputError
 
 HORIZON_STEPS = 6  # t … t+6 keyframes at 2 Hz = 3 s
 NUM_STEPS = HORIZON_STEPS + 1
+KEYFRAME_STEP_S = 0.5  # nominal keyframe spacing (2 Hz), used only where no later keyframe exists
+MAX_BOXES_PER_SAMPLE = 500  # nuScenes detection cap: highest detection scores first
 
 
 class ObjectClass(str, enum.Enum):
@@ -32,6 +34,9 @@ class Subclass(str, enum.Enum):
     STATIC = "static"
     LINEAR = "linear"
     NONLINEAR = "nonlinear"
+
+
+SUBCLASSES = tuple(s.value for s in Subclass)  # code order of int8 subclass codes
 
 
 # nuScenes category → fd class (BRIEF §2).
