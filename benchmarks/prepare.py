@@ -103,7 +103,7 @@ def main() -> None:
     args = ap.parse_args()
     from nuscenes.nuscenes import NuScenes
 
-    from pipeline.prepare import prepare
+    from pipeline.prepare import prepare_workspace
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "root"
@@ -114,7 +114,7 @@ def main() -> None:
         nusc = NuScenes("v1.0-bench", str(root), verbose=False)
         print(f"devkit load {time.perf_counter() - t0:.1f} s (not counted)")
         t0 = time.perf_counter()
-        res = prepare(root, "v1.0-bench", Path(tmp) / "ws", nsweeps=10, allow_missing_sweeps=True,
+        res = prepare_workspace(root, "v1.0-bench", Path(tmp) / "ws", nsweeps=10, allow_missing_sweeps=True,
                       workers=args.workers, nusc=nusc, progress=False)
         fd_s = time.perf_counter() - t0
         samples = res.counts["samples"]

@@ -22,9 +22,9 @@ def prepare_command(
     overwrite: bool = typer.Option(False, help="Rebuild every scene, replacing existing tables."),
 ) -> None:
     """nuScenes (real or simulated) → Parquet tables with motion subclasses."""
-    from pipeline.prepare import prepare
+    from pipeline.prepare import prepare_workspace
 
-    result = prepare(dataroot, version, out, split=split,
+    result = prepare_workspace(dataroot, version, out, split=split,
                      scenes=[s for s in scenes.split(",") if s] if scenes else None,
                      nsweeps=nsweeps, classes=[c.strip() for c in classes.split(",") if c.strip()],
                      allow_missing_sweeps=allow_missing_sweeps, workers=workers,

@@ -51,7 +51,7 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
     """Run (or resume) every stage of the demo; returns the output paths and stage timings."""
     from baselines.constant import Baseline, write_baselines
     from pipeline.evaluate import evaluate_workspace
-    from pipeline.prepare import prepare
+    from pipeline.prepare import prepare_workspace
     from pipeline.simdet import SimDetConfig, write_simdet
     from pipeline.synth import SynthConfig, synthesize
     from reports.plots import plot_bev, plot_pr
@@ -83,7 +83,7 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
     stage("synth", dataroot / synth_cfg.version / "scene.json",
           lambda: synthesize(synth_cfg, dataroot, workers=config.workers))
     stage("prepare", ws / "prepare.json",
-          lambda: prepare(dataroot, synth_cfg.version, ws, workers=config.workers))
+          lambda: prepare_workspace(dataroot, synth_cfg.version, ws, workers=config.workers))
     stage("detect (simulated)", det_path,
           lambda: write_simdet(ws, det_path, split=config.split,
                                config=SimDetConfig(seed=config.seed)))

@@ -442,7 +442,7 @@ def _scene_done(out: Path, scene: str) -> bool:
     return all((out / t / f"{scene}.parquet").exists() for t in DATASET_TABLES)
 
 
-def prepare(dataroot: Path | str, version: str, out: Path | str, *, split: str | None = None,
+def prepare_workspace(dataroot: Path | str, version: str, out: Path | str, *, split: str | None = None,
             scenes: list[str] | tuple[str, ...] | None = None, nsweeps: int = 10,
             classes: list[str] | tuple[str, ...] = ("car", "pedestrian"),
             allow_missing_sweeps: bool = False, workers: int = 1, overwrite: bool = False,

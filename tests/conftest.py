@@ -31,8 +31,8 @@ def real_nusc(real_root):
 @pytest.fixture(scope="session")
 def real_workspace(real_root, tmp_path_factory) -> Path:
     """The real scene prepared with keyframes only (it ships no sweep files)."""
-    from pipeline.prepare import prepare
+    from pipeline.prepare import prepare_workspace
 
     out = tmp_path_factory.mktemp("real_ws")
-    prepare(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
+    prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
     return out

@@ -200,12 +200,12 @@ def test_table1_finding_real_scene(tmp_path):
     import csv
 
     from pipeline.evaluate import evaluate_workspace
-    from pipeline.prepare import prepare
+    from pipeline.prepare import prepare_workspace
     from pipeline.simdet import write_simdet
     from reports.render import ReportFormat, ReportTable, report_table
 
     w = tmp_path / "real"
-    prepare(dataroot=REAL, version="v1.0-mini", out=w, allow_missing_sweeps=True,
+    prepare_workspace(dataroot=REAL, version="v1.0-mini", out=w, allow_missing_sweeps=True,
                      progress=False)
     write_simdet(w)
     preds, _ = write_baselines(w, "simdet", [Baseline.CP_STATIC, Baseline.CV])

@@ -21,11 +21,11 @@ pytestmark = pytest.mark.skipif(not DATAROOT.exists(), reason="shared nuscenes-r
 def scene(tmp_path_factory):
     from nuscenes import NuScenes
 
-    import pipeline
+    from pipeline.prepare import prepare_workspace
 
     tmp = tmp_path_factory.mktemp("devkit")
     nusc = NuScenes(version="v1.0-mini", dataroot=str(DATAROOT), verbose=False)
-    pipeline.prepare(dataroot=DATAROOT, version="v1.0-mini", out=tmp / "ws",
+    prepare_workspace(dataroot=DATAROOT, version="v1.0-mini", out=tmp / "ws",
                      allow_missing_sweeps=True, progress=False, nusc=nusc)
     return nusc, tmp
 

@@ -16,12 +16,14 @@ import json
 import duckdb
 import numpy as np
 import pyarrow.parquet as pq
+from unittest import mock
+
 import pytest
 from pyquaternion import Quaternion
 from shapely.geometry import Polygon
 
 from pipeline.errors import FdInputError
-from pipeline.prepare import prepare
+from pipeline.prepare import prepare_workspace
 from pipeline.workspace import Workspace
 from tests.conftest import REAL_VERSION
 
@@ -46,9 +48,9 @@ def test_golden_counts(real_workspace):
 
 def test_sweeps_with_allow_missing(real_root, tmp_path):
     with pytest.raises(FdInputError, match=r"359 sweep file\(s\) missing, first: .*sweeps/LIDAR_TOP/"):
-        prepare(real_root, REAL_VERSION, tmp_path / "a", progress=False)
+        prepare_workspace(real_root, REAL_VERSION, tmp_path / "a", progress=False)
     assert not (tmp_path / "a").exists()
-    res = prepare(real_root, REAL_VERSION, tmp_path / "b", allow_missing_sweeps=True, progress=False)
+    res = prepare_workspace(real_root, REAL_VERSION, tmp_path / "b", allow_missing_sweeps=True, progress=False)
     assert res.counts["sweeps"] == 42 and res.missing_sweeps == 359
     assert _q(tmp_path / "b", "select sum(num_sweeps), sum(num_missing_sweeps) from samples") == [(42, 359)]
     # the one non-key sweep record is the previous keyframe: its transform maps its points
@@ -126,20 +128,20 @@ def test_subclass_counts_match_naive_devkit_loop(real_workspace, real_nusc):
 
 
 def test_resume_after_interruption_gives_identical_tables(real_root, tmp_path):
-    full = prepare(real_root, REAL_VERSION, tmp_path / "full", nsweeps=1, progress=False)
+    full = prepare_workspace(real_root, REAL_VERSION, tmp_path / "full", nsweeps=1, progress=False)
     out = tmp_path / "resumed"
-    prepare(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
+    prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
     # simulate a crash mid-scene: two of the scene's files gone, progress marker present
     (out / "samples" / "scene-0916.parquet").unlink()
     (out / "gt_boxes" / "scene-0916.parquet").unlink()
     (out / "prepare.json").rename(out / ".prepare-progress.json")
-    res = prepare(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
+    res = prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
     assert res.scenes_skipped == 0
     for t in ("samples", "sweeps", "gt_tracks", "gt_boxes"):
         a = pq.read_table(full.out / t / "scene-0916.parquet")
         b = pq.read_table(out / t / "scene-0916.parquet")
         assert a.equals(b), t
-    again = prepare(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
+    again = prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
     assert again.scenes_skipped == 1
     cfg = json.loads((out / "prepare.json").read_text())
     assert cfg["config"]["nsweeps"] == 1 and cfg["scenes"] == ["scene-0916"]
@@ -147,10 +149,10 @@ def test_resume_after_interruption_gives_identical_tables(real_root, tmp_path):
 
 
 def test_other_settings_refused_without_overwrite(real_root, tmp_path):
-    prepare(real_root, REAL_VERSION, tmp_path, nsweeps=1, progress=False)
+    prepare_workspace(real_root, REAL_VERSION, tmp_path, nsweeps=1, progress=False)
     with pytest.raises(FdInputError, match="other settings"):
-        prepare(real_root, REAL_VERSION, tmp_path, nsweeps=1, classes=["car"], progress=False)
-    res = prepare(real_root, REAL_VERSION, tmp_path, nsweeps=1, classes=["car"], overwrite=True,
+        prepare_workspace(real_root, REAL_VERSION, tmp_path, nsweeps=1, classes=["car"], progress=False)
+    res = prepare_workspace(real_root, REAL_VERSION, tmp_path, nsweeps=1, classes=["car"], overwrite=True,
                   progress=False)
     assert res.counts["gt_tracks"] == 1598
 
@@ -171,7 +173,7 @@ def test_bad_input_writes_nothing(real_root, tmp_path, kwargs, message):
         (tmp_path / "file").write_text("x")
         args["out"] = tmp_path / "file" / "ws"
     with pytest.raises(FdInputError, match=message):
-        prepare(progress=False, **args)
+        prepare_workspace(progress=False, **args)
     assert not (tmp_path / "ws").exists()
 
 
@@ -184,7 +186,7 @@ def test_unwritable_output(real_root, tmp_path):
         if os.access(ro, os.W_OK):
             pytest.skip("running as a user that can write read-only folders")
         with pytest.raises(FdInputError, match="not writable"):
-            prepare(real_root, REAL_VERSION, ro / "ws", nsweeps=1, progress=False)
+            prepare_workspace(real_root, REAL_VERSION, ro / "ws", nsweeps=1, progress=False)
     finally:
         ro.chmod(0o700)
 
@@ -202,11 +204,12 @@ def test_cli_exit_code_and_stderr(real_root, tmp_path):
     assert not (tmp_path / "w").exists()
 
 
-def test_python_api_is_the_function_and_module_stays_importable(real_root, tmp_path):
-    import pipeline
-    import pipeline.prepare  # noqa: F401  (must not rebind pipeline.prepare to the module)
-    from pipeline.prepare import PrepareConfig  # noqa: F401
+def test_module_and_function_have_different_names(real_root, tmp_path):
+    import pipeline.prepare as m  # the module, not a function rebound over it
 
-    res = pipeline.prepare(real_root, REAL_VERSION, tmp_path, nsweeps=1, progress=False)
+    assert m.__name__ == "pipeline.prepare" and callable(m.prepare_workspace)
+    with mock.patch("pipeline.prepare.prepare_workspace", return_value="patched"):
+        assert m.prepare_workspace() == "patched"
+    res = m.prepare_workspace(real_root, REAL_VERSION, tmp_path, nsweeps=1, progress=False)
     assert res.counts["samples"] == 41
     assert Workspace(tmp_path).dataroot == real_root.resolve()

@@ -268,11 +268,11 @@ def test_plot_pr(tmp_path):
 @pytest.mark.skipif(not REAL.exists(), reason="shared real nuScenes scene absent")
 def test_plot_bev_real_scene(tmp_path):
     from baselines.constant import Baseline, write_baselines
-    from pipeline.prepare import prepare
+    from pipeline.prepare import prepare_workspace
     from pipeline.simdet import write_simdet
 
     w = tmp_path / "real"
-    prepare(dataroot=REAL, version="v1.0-mini", out=w, allow_missing_sweeps=True,
+    prepare_workspace(dataroot=REAL, version="v1.0-mini", out=w, allow_missing_sweeps=True,
                      progress=False)
     write_simdet(w)
     write_baselines(w, "simdet", [Baseline.CV, Baseline.CP_STATIC])

@@ -263,7 +263,7 @@ def test_prepare_reads_synth(tiny, tmp_path):
 
     from pipeline.io import read_table
 
-    prepare.prepare(dataroot=tiny, version=TINY.version, out=tmp_path / "ws")
+    prepare.prepare_workspace(dataroot=tiny, version=TINY.version, out=tmp_path / "ws")
     tracks = read_table(tmp_path / "ws" / "gt_tracks")
     cars = tracks.filter(pc.equal(tracks["class"], "car"))
     got = collections.Counter(v for v in cars["subclass"].to_pylist() if v is not None)
