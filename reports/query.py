@@ -22,6 +22,7 @@ import duckdb
 import pyarrow as pa
 
 from pipeline.errors import FdInputError
+from reports.tabular import csv_text, markdown_text
 
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -132,19 +133,8 @@ def format_table(table: pa.Table, fmt: OutputFormat) -> str:
     if fmt is OutputFormat.JSON:
         return json.dumps(rows, indent=2, default=_json_default) + "\n"
     if fmt is OutputFormat.CSV:
-        import csv
-        import io
-
-        buf = io.StringIO()
-        wr = csv.writer(buf, lineterminator="\n")
-        wr.writerow(cols)
-        for r in rows:
-            wr.writerow(["" if r[c] is None else r[c] for c in cols])
-        return buf.getvalue()
-    cells = [[_cell(r[c]).replace("|", "\\|") for c in cols] for r in rows]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in cells]
-    return "\n".join(lines) + "\n"
+        return csv_text(cols, [[r[c] for c in cols] for r in rows])
+    return markdown_text(cols, [[_cell(r[c]) for c in cols] for r in rows])
 
 
 def query_workspace(root: Path, sql: str, fmt: OutputFormat = OutputFormat.MARKDOWN) -> str:

@@ -25,6 +25,7 @@ import pyarrow as pa
 
 from pipeline.errors import FdInputError
 from reports.query import connect, execute, workspace_tables
+from reports.tabular import csv_text, markdown_text
 
 _DIRECTIVE = re.compile(r"^--\s*@(\w+)(?:\s+(\d+))?\s*:\s*(.*)$")
 DAGGER = "†"
@@ -176,15 +177,8 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
     cols = table.column_names
     rows = table.to_pylist()
     if fmt is ReportFormat.CSV:
-        import csv
-        import io
-
-        buf = io.StringIO()
-        wr = csv.writer(buf, lineterminator="\n")
-        wr.writerow(cols)
-        for r in rows:
-            wr.writerow(["" if r[c] is None else _fmt(r[c], report.digits(c)) for c in cols])
-        return buf.getvalue()
+        return csv_text(cols, [[None if r[c] is None else _fmt(r[c], report.digits(c))
+                                for c in cols] for r in rows])
     best = best_rows(table, report)
     sim_used = False
     cells = []
@@ -211,11 +205,8 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
     if caption:
         notes.append(caption)
     if fmt is ReportFormat.MARKDOWN:
-        head = [c + arrows.get(c, "") for c in cols]
-        align = ["---"] + ["---:"] * (len(cols) - 1)
-        out = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
-        out += ["| " + " | ".join(c.replace("|", "\\|") for c in line) + " |" for line in cells]
-        text = "\n".join(out) + "\n"
+        text = markdown_text([c + arrows.get(c, "") for c in cols], cells,
+                             ["---"] + ["---:"] * (len(cols) - 1))
         if notes:
             text += "\n" + "\n".join(notes) + "\n"
         return text

@@ -1,0 +1,91 @@
+"""The `fd` command line: a thin typer layer over the stage and method functions.
+
+Every command raises `FdInputError` for bad input, and click raises a usage error for a bad
+option; `main` turns either into one line `fd: error: …` on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from fd.commands.data import prepare_command, synth_command
+from fd.commands.demo import demo_command
+from fd.commands.detections import detect_command, run_baselines_command
+from fd.commands.models import infer_command, train_command
+from fd.commands.results import query_command, report_command
+from fd.commands.scoring import evaluate_command, export_command, import_command
+from pipeline import __version__
+from pipeline.errors import FdInputError
+
+app = typer.Typer(
+    name="fd",
+    help="End-to-end LiDAR detection and forecasting benchmark (FutureDet, CVPR 2022).",
+    invoke_without_command=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"fd {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    ctx: typer.Context,
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    """End-to-end LiDAR detection and forecasting benchmark (FutureDet, CVPR 2022)."""
+    if ctx.invoked_subcommand is None:  # `fd` alone: the help is the answer, not an error
+        typer.echo(ctx.get_help())
+
+
+# In fd's workflow order.
+_COMMANDS = [
+    ("demo", demo_command,
+     "Main job: synth → prepare → simulated detector → baselines → evaluate → report."),
+    ("prepare", prepare_command, "nuScenes (real or simulated) → Parquet tables with motion subclasses."),
+    ("synth", synth_command, "Write a simulated nuScenes-format LiDAR world (the embedded default dataset)."),
+    ("import", import_command, "nuScenes submission JSON / FutureDet result JSON → prediction table."),
+    ("evaluate", evaluate_command, "Forecasting AP and friends → metrics + per-match tables."),
+    ("export", export_command, "Prediction table → nuScenes detection submission JSON."),
+    ("detect", detect_command, "Detections table; --simulated: noisy ground truth (seeded)."),
+    ("run-baselines", run_baselines_command, "cp / cp-static / cv forecasts from a detections table."),
+    ("report", report_command, "Paper tables (DuckDB SQL over metrics) and PR / BEV plots."),
+    ("query", query_command, "Read-only SQL over every table of a workspace."),
+    ("train", train_command, "Train a detector / FutureDet / FaF* model (resumable)."),
+    ("infer", infer_command,
+     "Run a trained model → detections (detector) or predictions (FutureDet, FaF*)."),
+]
+for _name, _fn, _help in _COMMANDS:
+    app.command(_name, help=_help)(_fn)
+
+
+def _error(message: str) -> None:
+    print(f"fd: error: {' '.join(message.split())}", file=sys.stderr)
+    sys.exit(2)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point: runs `app`; bad input → one line on stderr, exit 2."""
+    try:
+        code = app(args=argv, standalone_mode=False)
+    except FdInputError as exc:
+        _error(str(exc))
+    except typer.TyperException as exc:  # click's usage errors: bad or missing option, …
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        _error(exc.format_message() + hint)
+    except (typer.Abort, KeyboardInterrupt):
+        print("fd: interrupted", file=sys.stderr)
+        sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+if __name__ == "__main__":
+    main()

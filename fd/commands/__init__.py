@@ -1,0 +1,1 @@
+"""One module per command group; `fd.cli` registers their functions as commands."""

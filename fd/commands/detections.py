@@ -1,0 +1,61 @@
+"""`fd detect --simulated` and `fd run-baselines`: detections and the baselines' forecasts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.compute as pc
+import typer
+from rich.console import Console
+
+from baselines.constant import BaselineConfig, parse_baselines, write_baselines
+from pipeline.errors import FdInputError
+from pipeline.simdet import SimDetConfig, write_simdet
+
+_console = Console(stderr=True)
+
+
+def run_baselines_command(
+    data: Path = typer.Option(..., "--data", help="Prepared workspace folder W."),
+    detections: str = typer.Option(..., "--detections",
+                                   help="Detections: a name in W/detections/ or a path."),
+    methods: str = typer.Option("cp,cp-static,cv", "--methods",
+                                help="Comma-separated baselines: cp, cp-static, cv."),
+    split: str = typer.Option(None, "--split", help="Keep detections of this split only."),
+    out: Path = typer.Option(None, "--out",
+                             help="Output predictions file [W/predictions/<det>-baselines.parquet]."),
+    fallback_dt_s: float = typer.Option(0.5, "--fallback-dt-s",
+                                        help="Step offset (s) where the scene ends before t+6."),
+    static_min_iou: float = typer.Option(0.0, "--static-min-iou",
+                                         help="cp-static: IoU(box, box + v·Δt6) must exceed this."),
+) -> None:
+    """Constant-position / stationary-only / constant-velocity forecasts from detections."""
+    chosen = parse_baselines(methods)
+    path, preds = write_baselines(data, detections, chosen, out=out, split=split,
+                                  config=BaselineConfig(fallback_dt_s, static_min_iou))
+    counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
+        .aggregate([("detection_id", "count")]).to_pylist()
+    for r in sorted(counts, key=lambda r: r["method"]):
+        _console.print(f"  {r['method']}: {r['detection_id_count']} forecasts")
+    _console.print(f"[green]wrote[/green] {path} ({preds.num_rows} rows)")
+
+
+def detect_command(
+    data: Path = typer.Option(..., "--data", help="Prepared workspace folder W."),
+    simulated: bool = typer.Option(False, "--simulated",
+                                   help="Use the simulated noisy-ground-truth detector."),
+    split: str = typer.Option(None, "--split", help="Detect on this split only."),
+    seed: int = typer.Option(0, "--seed", help="Random seed of the simulated detector."),
+    method: str = typer.Option("simdet", "--method", help="Method name written to the table."),
+    out: Path = typer.Option(None, "--out", help="Output file [W/detections/<method>.parquet]."),
+) -> None:
+    """Write a `detections` table (the simulated detector, --simulated)."""
+    if not simulated:
+        raise FdInputError("only the simulated detector exists so far: pass --simulated "
+                           "(or use `fd infer` with a trained model)")
+    path, det = write_simdet(data, out=out, split=split,
+                             config=SimDetConfig(method=method, seed=seed))
+    n_fp = det.column("source_instance_token").null_count
+    _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "
+                   f"{det.num_rows} boxes, {n_fp} false positives")
+    _console.print(f"[green]wrote[/green] {path} (+ {path.with_suffix('.json').name})")

@@ -1,0 +1,62 @@
+"""`fd report` and `fd query`: DuckDB SQL over the workspace tables."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from pipeline.errors import FdInputError
+from pipeline.io import write_bytes_atomic
+from reports.plots import PlotKind, plot_bev, plot_pr
+from reports.query import OutputFormat, query_workspace
+from reports.render import ReportFormat, ReportTable, report_table
+
+_console = Console(stderr=True)
+
+
+def report_command(
+    table: ReportTable = typer.Option(None, "--table", help="Report table."),  # noqa: B008
+    plot: PlotKind = typer.Option(None, "--plot", help="Plot instead of a table."),  # noqa: B008
+    eval_dir: Path = typer.Option(None, "--eval", help="Evaluation folder E (metrics.parquet)."),
+    workspace: Path = typer.Option(None, "--workspace", help="Workspace W (reads W/eval/)."),
+    fmt: ReportFormat = typer.Option(ReportFormat.MARKDOWN, "--format", help="Table format."),  # noqa: B008
+    out: Path = typer.Option(None, "--out", help="Write here instead of stdout (PNG for plots)."),
+    k: int = typer.Option(1, "--k", help="Top-K of the forecasts (1 or 5)."),
+    cls: str = typer.Option("car", "--class", help="Object class."),
+    sample: str = typer.Option(None, "--sample", help="bev: the sample token to draw."),
+    method: str = typer.Option(None, "--method", help="Plots: method(s), comma-separated."),
+    threshold: float = typer.Option(None, "--threshold",
+                                    help="pr: one current-frame threshold (m) [average of all]."),
+) -> None:
+    """Paper-style tables (DuckDB SQL over `metrics`) and plots (PR curves, bird's-eye view)."""
+    if (table is None) == (plot is None):
+        raise FdInputError("give exactly one of --table breakdown|results or --plot pr|bev")
+    if table is not None:
+        text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls)
+        if out is None:
+            sys.stdout.write(text)
+        else:
+            write_bytes_atomic(text.encode(), out)
+            _console.print(f"[green]wrote[/green] {out}")
+        return
+    methods = [m.strip() for m in method.split(",") if m.strip()] if method else None
+    if plot is PlotKind.PR:
+        path = plot_pr(eval_dir=eval_dir, workspace=workspace, cls=cls, k=k, methods=methods,
+                       threshold_m=threshold, out=out)
+    else:
+        if sample is None or workspace is None:
+            raise FdInputError("--plot bev needs --workspace W and --sample TOKEN")
+        path = plot_bev(workspace, sample, methods=methods, out=out)
+    _console.print(f"[green]wrote[/green] {path}")
+
+
+def query_command(
+    sql: str = typer.Argument(..., help="One SELECT / WITH query."),
+    workspace: Path = typer.Option(Path("."), "--workspace", "-w", help="Workspace folder W."),
+    fmt: OutputFormat = typer.Option(OutputFormat.MARKDOWN, "--format", help="Output format."),  # noqa: B008
+) -> None:
+    """Read-only DuckDB SQL over every table of a workspace (views by table name)."""
+    sys.stdout.write(query_workspace(workspace, sql, fmt))

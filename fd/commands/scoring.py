@@ -1,0 +1,145 @@
+"""`fd evaluate`, `fd import`, `fd export`: scoring and the submission formats."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from fd.options import csv_list, int_list
+from pipeline.errors import FdInputError
+from pipeline.evaluate import Profile, evaluate_workspace
+from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
+from pipeline.io import read_table, write_parquet_atomic
+from pipeline.schemas import HORIZON_STEPS
+from pipeline.workspace import Workspace
+
+
+def evaluate_command(
+    data: Path = typer.Option(..., "--data", help="Prepared workspace folder."),
+    predictions: Path = typer.Option(..., "--predictions",
+                                     help="predictions or detections Parquet file or folder."),
+    split: str = typer.Option("val", "--split", help="Split of the workspace to evaluate."),
+    classes: str = typer.Option("car,pedestrian", "--classes", help="Comma-separated classes."),
+    k: str = typer.Option("1,5", "--k", help="Comma-separated top-K values."),
+    profile: Profile = typer.Option(Profile.PAPER, "--profile", help="Metric profile."),  # noqa: B008
+    horizon_steps: int = typer.Option(HORIZON_STEPS, "--horizon-steps",
+                                      help="Forecast horizon in keyframes (0 = detection only)."),
+    allow_subset: bool = typer.Option(False, "--allow-subset",
+                                      help="Restrict ground truth to the samples predicted."),
+    out: Path = typer.Option(..., "--out", help="Output folder for metrics/matches/evaluate.json."),
+) -> None:
+    """Forecasting AP, detection AP, ADE/FDE/MR per class, subclass and K."""
+    result = evaluate_workspace(data, predictions, split=split,
+                                classes=csv_list(classes, "--classes"), ks=int_list(k, "--k"),
+                                profile=profile, horizon_steps=horizon_steps,
+                                allow_subset=allow_subset, out=out)
+    console = Console()
+    console.width = max(console.width, 150)
+    if "subset" in result.summary:
+        console.print(f"[yellow]--allow-subset: {result.summary['subset']}[/yellow]")
+    print_summary(result, console)
+    console.print(f"wrote {out}/metrics.parquet ({result.metrics.num_rows} rows), "
+                  f"matches.parquet ({result.num_matches} rows), evaluate.json")
+    times = result.summary.get("timings_s", {})
+    console.print("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items())
+                  + f" (total {sum(times.values()):.2f} s)")
+
+
+def print_summary(result, console: Console) -> None:
+    """One row per (method, class, K): threshold-averaged metrics."""
+    m = result.metrics.filter(pc.is_null(result.metrics["threshold_m"])).to_pylist()
+    val = {(r["method"], r["class"], r["k"], r["subclass"], r["metric"]): r["value"] for r in m}
+    keys = sorted({(r["method"], r["class"], r["k"]) for r in m})
+    forecast = result.config.horizon_steps > 0
+    cfg = result.config
+    table = Table(title=f"fd evaluate — profile {cfg.profile.value}, horizon "
+                        f"{cfg.horizon_steps} steps, {result.summary.get('scope', '')}")
+    cols = ["method", "class", "K", "AP_det"]
+    if forecast:
+        cols += ["mAP_det", "AP_f", "mAP_f", "AP_f stat", "AP_f lin", "AP_f nonlin",
+                 "ADE", "FDE", "MR", "FDE@60"]
+    for c in cols:
+        table.add_column(c, justify="left" if c in ("method", "class") else "right")
+
+    def f(x, pct=True):
+        if x is None or (isinstance(x, float) and np.isnan(x)):
+            return "–"
+        return f"{100 * x:.1f}" if pct else f"{x:.2f}"
+
+    for method, cls, k in keys:
+        def g(sc, metric, key=(method, cls, k)):
+            return val.get((*key, sc, metric))
+
+        row = [method, cls, str(k), f(g("all", "AP_det"))]
+        if forecast:
+            row += [f(g("mean", "AP_det")), f(g("all", "AP_f")), f(g("mean", "AP_f")),
+                    f(g("static", "AP_f")), f(g("linear", "AP_f")), f(g("nonlinear", "AP_f")),
+                    f(g("all", "ADE"), False), f(g("all", "FDE"), False),
+                    f(g("all", "MR")), f(g("all", "FDE@60"), False)]
+        table.add_row(*row)
+    console.print(table)
+    console.print("AP in %, averaged over thresholds; m = mean of static/linear/nonlinear; "
+                  "ADE/FDE in m averaged over recall; MR = FDE > "
+                  f"{cfg.miss_threshold_m:g} m among matches.")
+
+
+def import_command(
+    file: Path = typer.Argument(..., help="JSON file to import."),
+    format: Format = typer.Option(..., "--format", help="Input format."),  # noqa: B008
+    method: str = typer.Option(..., "--method", help="Method name recorded in the table."),
+    data: Path = typer.Option(..., "--data", help="Workspace folder to write the table into."),
+    out: Path = typer.Option(None, "--out", help="Output Parquet file (default: in the workspace)."),
+) -> None:
+    """Read a submission JSON into a `detections` or `predictions` table."""
+    if not method or "/" in method:
+        raise FdInputError(f"bad --method {method!r}")
+    if format is Format.NUSCENES_JSON:
+        table, summary = read_nuscenes_json(file, method)
+        kind = "detections"
+    else:
+        table, summary = read_futuredet_json(file, method)
+        kind = "predictions"
+    _check_tokens(data, table)
+    path = out if out is not None else Path(data) / kind / f"{method}.parquet"
+    write_parquet_atomic(table, path)
+    Console().print(f"imported {summary} → {kind} table {path} ({table.num_rows} rows)")
+
+
+def _check_tokens(data: Path, table) -> None:
+    """Fail early on sample tokens the workspace does not know (when it has samples)."""
+    ws = Workspace(Path(data))
+    if not ws.table_path("samples").exists():
+        raise FdInputError(f"workspace {data} has no samples table; run `fd prepare` first")
+    known = set(ws.read("samples").column("sample_token").to_pylist())
+    toks = set(pc.unique(table.column("sample_token")).to_pylist())
+    bad = sorted(toks - known)
+    if bad:
+        raise FdInputError(f"{len(bad)} sample token(s) not in workspace {data}, e.g. "
+                           f"{', '.join(bad[:3])}")
+
+
+def export_command(
+    format: Format = typer.Option(Format.NUSCENES_JSON, "--format", help="Output format."),  # noqa: B008
+    data: Path = typer.Option(..., "--data", help="Prepared workspace folder."),
+    predictions: Path = typer.Option(..., "--predictions",
+                                     help="predictions or detections Parquet file or folder."),
+    split: str = typer.Option("val", "--split", help="Split whose samples are listed."),
+    method: str = typer.Option(None, "--method", help="Method to export (if several)."),
+    out: Path = typer.Option(..., "--out", help="Output JSON file."),
+) -> None:
+    """Write step-0 boxes as a nuScenes detection submission JSON."""
+    if format is not Format.NUSCENES_JSON:
+        raise FdInputError(f"--format {format.value} cannot be exported; known: nuscenes-json")
+    samples = Workspace(Path(data)).read("samples")
+    tokens = [t for t, s in zip(samples.column("sample_token").to_pylist(),
+                                samples.column("split").to_pylist()) if s == split]
+    if not tokens:
+        raise FdInputError(f"no sample of split {split!r} in {data}")
+    summary = write_nuscenes_json(read_table(predictions, "predictions"), tokens, out,
+                                  method=method)
+    Console().print(f"wrote {out}: {summary['samples']} samples, {summary['boxes']} boxes")
