@@ -13,7 +13,8 @@ import sys
 
 import pytest
 
-from pipeline.demo import DemoConfig, run_demo
+from fd.demo import DemoConfig, run_demo
+from reports.query import connect_workspace
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +32,6 @@ def _metric(con, method, metric, subclass="all", k=1, cls="car"):
 
 
 def test_table1_finding(demo):
-    from reports.query import connect_workspace
-
     con = connect_workspace(demo.out)
     cps, cv = "simdet+cp-static", "simdet+cv"
     for m in ("ADE@60", "FDE@60"):
@@ -49,20 +48,30 @@ def test_table1_finding(demo):
     assert n[0] >= 100 and n[0] < n[1]
 
 
-def test_outputs_and_rerun_reuses_stages(demo):
+def test_outputs(demo):
     for name in ("breakdown.md", "breakdown_car.md", "results_car.md", "pr_car_k1.png", "bev.png"):
         assert (demo.out / "reports" / name).stat().st_size > 0, name
     assert "simdet+cp-static" in (demo.out / "reports" / "breakdown_car.md").read_text()
     record = json.loads((demo.out / "demo.json").read_text())
     assert record["config"]["scenes"] == 20
-    again = run_demo(DemoConfig(out=demo.out))
+    assert demo.skipped == []
+
+
+def test_rerun_reuses_every_stage(tmp_path):
+    """A small world of its own (the module's demo is never written to after it is made)."""
+    small = DemoConfig(out=tmp_path / "ws", scenes=3, duration_s=6.0)
+    first = run_demo(small)
+    assert first.skipped == []
+    metrics = (small.out / "eval" / "metrics.parquet").read_bytes()
+    again = run_demo(small)
     assert set(again.skipped) == {"synth", "prepare", "detect (simulated)", "baselines",
                                   "evaluate", "report"}
+    assert (small.out / "eval" / "metrics.parquet").read_bytes() == metrics
 
 
 def test_cli_bad_output_folder(tmp_path):
     (tmp_path / "file").write_text("x")
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out",
+    proc = subprocess.run([sys.executable, "-m", "fd.cli", "demo", "--out",
                            str(tmp_path / "file" / "ws")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.startswith("fd: error: output folder is not writable")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,9 +11,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.cli import main
+from baselines.constant import Baseline, write_baselines
+from fd.cli import main
 from pipeline.errors import FdInputError
 from pipeline.schemas import MATCHES, METRICS
+from pipeline.simdet import write_simdet
 from reports.plots import interpolated_precision, plot_bev, plot_pr
 from reports.query import OutputFormat, query_workspace, workspace_tables
 from reports.render import (
@@ -24,7 +27,6 @@ from reports.render import (
     report_table,
 )
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"
 
 
 def metric_rows() -> list[dict]:
@@ -265,15 +267,8 @@ def test_plot_pr(tmp_path):
         plot_pr(workspace=w, threshold_m=3.0)
 
 
-@pytest.mark.skipif(not REAL.exists(), reason="shared real nuScenes scene absent")
-def test_plot_bev_real_scene(tmp_path):
-    from baselines.constant import Baseline, write_baselines
-    from pipeline.prepare import prepare_workspace
-    from pipeline.simdet import write_simdet
-
-    w = tmp_path / "real"
-    prepare_workspace(dataroot=REAL, version="v1.0-mini", out=w, allow_missing_sweeps=True,
-                     progress=False)
+def test_plot_bev_real_scene(real_workspace, tmp_path):
+    w = shutil.copytree(real_workspace, tmp_path / "real")  # the session's workspace stays as made
     write_simdet(w)
     write_baselines(w, "simdet", [Baseline.CV, Baseline.CP_STATIC])
     token = query_workspace(w, "SELECT sample_token FROM samples WHERE frame_idx = 10",
