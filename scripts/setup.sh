@@ -22,7 +22,7 @@ fi
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
 stamp="$VENV/.fd-setup-stamp$EXTRA"
 want="$(cat pyproject.toml | sha1sum | cut -c1-12)"
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c "import pipeline, torch" 2>/dev/null; then
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c "import fd.cli, torch" 2>/dev/null; then
   echo "[setup] $VENV is up to date"
   exit 0
 fi
