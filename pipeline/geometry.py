@@ -1,4 +1,5 @@
-"""Box geometry in the bird's-eye view: corners, rotated IoU, and the motion-subclass rule.
+"""Box geometry in the bird's-eye view: corners, rotated IoU, overlap tests, the
+motion-subclass rule and nuscenes-devkit's box velocity; quaternions and rigid transforms.
 
 Boxes follow nuScenes: centre (x, y), size w (across), l (along the heading), yaw about +z.
 """
@@ -12,9 +13,12 @@ import shapely
 
 from pipeline.schemas import SUBCLASSES
 
+VELOCITY_MAX_TIME_DIFF_S = 1.5  # as nuscenes-devkit NuScenes.box_velocity
+
 
 def bev_corners(x, y, w, l, yaw) -> np.ndarray:
-    """(N,) arrays → (N, 4, 2) BEV corners, counter-clockwise, in metres."""
+    """(N,) arrays (or scalars, broadcast) → (N, 4, 2) BEV corners, counter-clockwise, in
+    metres: front-left, rear-left, rear-right, front-right."""
     x, y, w, l, yaw = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (x, y, w, l, yaw))
     c, s = np.cos(yaw), np.sin(yaw)
     # local (along, across) offsets of the 4 corners
@@ -73,9 +77,30 @@ def _overlaps(a: np.ndarray, b: np.ndarray, a_centres: Sequence[np.ndarray]) -> 
     return out
 
 
+def rects_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether rectangles a, b given by their (..., 4, 2) corners (as `bev_corners`) share a
+    point → (...) bool. Separating-axis test on the corners, inclusive: rectangles that only
+    touch intersect.
+
+    Not `boxes_overlap`: that one is strict (touching boxes do not overlap) and works from
+    centres and extents, so the two round differently near contact; the simulated world's
+    collision checks (and so its bytes) rely on this one, the motion subclass on that one.
+    """
+    out = np.ones(a.shape[:-2], bool)
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=-2) - poly
+        axes = np.stack([-edges[..., 1], edges[..., 0]], -1)[..., :2, :]  # 2 normals per rectangle
+        for k in range(2):
+            ax = axes[..., k, :][..., None, :]
+            pa, pb = (a * ax).sum(-1), (b * ax).sum(-1)
+            out &= (pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1))
+    return out
+
+
 def subclass_codes(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.ndarray
                    ) -> np.ndarray:
-    """Motion subclass (BRIEF §2) of N trajectories as int8 codes (index into SUBCLASSES).
+    """Motion subclass (docs/metric.md "Motion subclass") of N trajectories as int8 codes
+    (index into `pipeline.schemas.SUBCLASSES`). The one implementation of the rule.
 
     first/last: (N, 5) x, y, w, l, yaw boxes; v: (N, 2) first-box velocity in m/s (NaN → 0);
     dt_s: (N,) seconds between them. IoU(first, last) > 0 → static; else IoU(first shifted
@@ -91,11 +116,10 @@ def subclass_codes(first: np.ndarray, last: np.ndarray, v: np.ndarray, dt_s: np.
 
 
 def motion_subclass(first: tuple, last: tuple, vx, vy, dt_s) -> np.ndarray:
-    """Motion subclass of N trajectories (paper appendix; BRIEF §2) as Subclass names.
+    """`subclass_codes` as subclass names, for (x, y, w, l, yaw) tuples of (N,) arrays.
 
-    first, last: (x, y, w, l, yaw) tuples of (N,) arrays, the step-0 and final-step boxes;
-    vx, vy: (N,) first-box velocity in m/s (NaN counts as zero); dt_s: (N,) or scalar seconds
-    between them. See `subclass_codes`; returns an (N,) object array.
+    first, last: the step-0 and final-step boxes; vx, vy: (N,) first-box velocity in m/s (NaN
+    counts as zero); dt_s: (N,) or scalar seconds between them. Returns an (N,) object array.
     """
     fb = np.stack([np.asarray(c, dtype=np.float64).reshape(-1) for c in first], axis=1)
     lb = np.stack([np.asarray(c, dtype=np.float64).reshape(-1) for c in last], axis=1)
@@ -103,6 +127,27 @@ def motion_subclass(first: tuple, last: tuple, vx, vy, dt_s) -> np.ndarray:
                   np.asarray(vy, dtype=np.float64).reshape(-1)], axis=1)
     dt = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), fb.shape[:1])
     return np.asarray(SUBCLASSES, dtype=object)[subclass_codes(fb, lb, v, dt)]
+
+
+def box_velocity(xy: np.ndarray, t_s: np.ndarray, prev: np.ndarray, next_: np.ndarray,
+                 max_time_diff_s: float = VELOCITY_MAX_TIME_DIFF_S) -> np.ndarray:
+    """nuscenes-devkit `NuScenes.box_velocity` of N annotations at once → (N, 2) m/s.
+
+    xy: (N, 2) centres in m; t_s: (N,) times in s; prev, next_: (N,) row of each annotation's
+    prev / next annotation, −1 for none. Central difference over prev and next, one-sided at a
+    chain end; NaN without either, or when they lie more than `max_time_diff_s` apart (twice
+    that for a central difference).
+    """
+    n = t_s.shape[0]
+    has_p, has_n = prev >= 0, next_ >= 0
+    first = np.where(has_p, prev, np.arange(n))
+    last = np.where(has_n, next_, np.arange(n))
+    dt = t_s[last] - t_s[first]
+    max_dt = np.where(has_p & has_n, 2 * max_time_diff_s, max_time_diff_s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vel = (xy[last] - xy[first]) / dt[:, None]
+    vel[(~has_p & ~has_n) | (dt > max_dt)] = np.nan
+    return vel
 
 
 def yaw_from_quaternion(qw, qx, qy, qz) -> np.ndarray:

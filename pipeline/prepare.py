@@ -1,4 +1,5 @@
-"""`fd prepare`: a nuScenes dataroot (real or simulated) → the Parquet tables of BRIEF §3.
+"""`fd prepare`: a nuScenes dataroot (real or simulated) → the Parquet tables of the table
+contract (`pipeline/schemas.py`: samples, sweeps, gt_tracks, gt_boxes).
 
 Reading goes through nuscenes-devkit (`NuScenes`, official splits). Table building is vectorised
 over all annotations and sample_data records of the requested scenes; writing is per scene, one
@@ -18,7 +19,9 @@ unless `overwrite`.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
+import os
 import shutil
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -27,12 +30,26 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
+from pipeline import __version__
 from pipeline.errors import FdInputError
-from pipeline.geometry import motion_subclass, quaternion_matrix, rigid, yaw_from_quaternion
+from pipeline.geometry import (
+    box_velocity,
+    motion_subclass,
+    quaternion_matrix,
+    rigid,
+    yaw_from_quaternion,
+)
 from pipeline.io import check_writable_dir, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import (
-    CATEGORY_TO_CLASS, GT_BOXES, GT_TRACKS, NUM_STEPS, SAMPLES, SWEEPS, ObjectClass,
+    CATEGORY_TO_CLASS,
+    GT_BOXES,
+    GT_TRACKS,
+    NUM_STEPS,
+    SAMPLES,
+    SWEEPS,
+    ObjectClass,
 )
 from pipeline.workspace import DATASET_TABLES, PREPARE_CONFIG
 
@@ -45,7 +62,6 @@ OFFICIAL_SPLITS = {
 SPLITS_FILE = "splits.json"
 PROGRESS_FILE = ".prepare-progress.json"
 LIDAR = "LIDAR_TOP"
-VELOCITY_MAX_TIME_DIFF_S = 1.5  # as nuscenes-devkit NuScenes.box_velocity
 
 
 @dataclass(frozen=True)
@@ -107,8 +123,6 @@ def _validate_paths(config: PrepareConfig) -> None:
 
 
 def _writable(path: Path) -> bool:
-    import os
-
     return os.access(path, os.W_OK | os.X_OK)
 
 
@@ -360,16 +374,7 @@ def _build_gt(nusc, samples, sample_pos, s_scene, s_time, frame_idx, ego_t, conf
     yaw = yaw_from_quaternion(quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3])
     t_s = s_time[a_sample] * 1e-6 if n_a else np.zeros(0)
 
-    # velocity exactly as NuScenes.box_velocity (central difference over prev/next)
-    has_p, has_n = a_prev >= 0, a_next >= 0
-    first = np.where(has_p, a_prev, np.arange(n_a))
-    last = np.where(has_n, a_next, np.arange(n_a))
-    dt = t_s[last] - t_s[first] if n_a else np.zeros(0)
-    max_dt = np.where(has_p & has_n, 2 * VELOCITY_MAX_TIME_DIFF_S, VELOCITY_MAX_TIME_DIFF_S)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vel = (xyz[last, :2] - xyz[first, :2]) / dt[:, None]
-    bad = (~has_p & ~has_n) | (dt > max_dt)
-    vel[bad] = np.nan
+    vel = box_velocity(xyz[:, :2], t_s, a_prev, a_next)
 
     sel = np.flatnonzero(np.fromiter((a["category_name"] in wanted for a in anns), bool, n_a)) \
         if n_a else np.zeros(0, dtype=np.int64)
@@ -442,11 +447,11 @@ def _scene_done(out: Path, scene: str) -> bool:
     return all((out / t / f"{scene}.parquet").exists() for t in DATASET_TABLES)
 
 
-def prepare_workspace(dataroot: Path | str, version: str, out: Path | str, *, split: str | None = None,
-            scenes: list[str] | tuple[str, ...] | None = None, nsweeps: int = 10,
-            classes: list[str] | tuple[str, ...] = ("car", "pedestrian"),
-            allow_missing_sweeps: bool = False, workers: int = 1, overwrite: bool = False,
-            progress: bool = True, nusc=None) -> PrepareResult:
+def prepare_workspace(dataroot: Path | str, version: str, out: Path | str, *,
+                      split: str | None = None, scenes: list[str] | tuple[str, ...] | None = None,
+                      nsweeps: int = 10, classes: list[str] | tuple[str, ...] = ("car", "pedestrian"),
+                      allow_missing_sweeps: bool = False, workers: int = 1,
+                      overwrite: bool = False, progress: bool = True, nusc=None) -> PrepareResult:
     """Convert a nuScenes dataroot into the fd tables under `out`. Mirrors `fd prepare`.
 
     Returns the table paths and row counts. Raises FdInputError on bad input (nothing written).
@@ -498,18 +503,12 @@ def prepare_workspace(dataroot: Path | str, version: str, out: Path | str, *, sp
         "split_definition": "nuscenes-devkit create_splits_scenes" if version in OFFICIAL_VERSIONS
         else f"{version}/{SPLITS_FILE}",
         "counts": counts, "missing_sweeps": missing_total, "warnings": list(warnings),
-        "fd_version": _fd_version(),
+        "fd_version": __version__,
     }
     write_json_atomic(record, out_dir / PREPARE_CONFIG)
     (out_dir / PROGRESS_FILE).unlink(missing_ok=True)
     return PrepareResult(out_dir, {t: out_dir / t for t in DATASET_TABLES}, counts, len(names),
                          len(scene_recs) - len(todo), missing_total, tuple(warnings))
-
-
-def _fd_version() -> str:
-    from pipeline import __version__
-
-    return __version__
 
 
 def _prior_fingerprint(out: Path) -> str | None:
@@ -557,7 +556,7 @@ def _scene_slices(scene: np.ndarray) -> dict[str, tuple[int, int]]:
         return {}
     change = np.flatnonzero(np.r_[True, scene[1:] != scene[:-1], True])
     out = {}
-    for a, b in zip(change[:-1], change[1:]):
+    for a, b in itertools.pairwise(change):
         name = scene[a]
         if name in out:
             raise AssertionError(f"rows of scene {name} are not contiguous")
@@ -568,8 +567,6 @@ def _scene_slices(scene: np.ndarray) -> dict[str, tuple[int, int]]:
 def _final_check(out: Path, nusc, scene_recs: list[dict]) -> tuple[dict[str, int], int]:
     """Every sample of every requested scene is present exactly once; returns row counts
     (from the Parquet footers) and the number of missing sweep files."""
-    import pyarrow.parquet as pq
-
     counts: dict[str, int] = {}
     expected: set[str] = set()
     for s in scene_recs:
@@ -599,5 +596,11 @@ def _scene_sample_tokens(nusc, scene: dict) -> list[str]:
     return tokens
 
 
-__all__ = ["PrepareConfig", "PrepareResult", "prepare", "build_tables", "split_definition",
-           "load_nuscenes"]
+__all__ = [
+    "PrepareConfig",
+    "PrepareResult",
+    "build_tables",
+    "load_nuscenes",
+    "prepare_workspace",
+    "split_definition",
+]

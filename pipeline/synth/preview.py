@@ -6,11 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.synth.agents import CAR, EGO, annotated_keyframes
+from pipeline.geometry import bev_corners
+from pipeline.synth.agents import CAR, EGO
 from pipeline.synth.config import KEYFRAME_EVERY, SynthConfig
+from pipeline.synth.labels import annotated_keyframes
 from pipeline.synth.lidar import Lidar, SceneCaster
-from pipeline.synth.world import _rect_corners
-from pipeline.synth.writer import LIDAR_TRANSLATION, _yaw_matrix, scene_rngs, simulate_scene
+from pipeline.synth.world import SIDEWALK_INNER_M, SIDEWALK_OUTER_M
+from pipeline.synth.writer import LIDAR_TRANSLATION, scene_rngs, simulate_scene, yaw_matrix
 
 
 def render_preview(config: SynthConfig, path: Path, scene: int = 0, keyframe: int | None = None,
@@ -27,9 +29,9 @@ def render_preview(config: SynthConfig, path: Path, scene: int = 0, keyframe: in
     t = k * KEYFRAME_EVERY
     _, noise = scene_rngs(config, scene)
     caster = SceneCaster(world, agents, Lidar(config.lidar))
-    r_e = _yaw_matrix(float(agents.yaw[EGO, t]))
+    r_e = yaw_matrix(float(agents.yaw[EGO, t]))
     origin = np.array([agents.x[EGO, t], agents.y[EGO, t], 0.0]) + r_e @ np.asarray(LIDAR_TRANSLATION)
-    rot = r_e @ _yaw_matrix(-np.pi / 2)
+    rot = r_e @ yaw_matrix(-np.pi / 2)
     pts = caster.sweep(t, rot, origin, noise)
     xyz = pts[:, :3].astype(np.float64) @ rot.T + origin
     ann = annotated_keyframes(agents, config)[:, k]
@@ -40,8 +42,6 @@ def render_preview(config: SynthConfig, path: Path, scene: int = 0, keyframe: in
         ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords), color="#c9c9c9", lw=0))
         for hole in poly.interiors:
             ax.add_patch(MplPolygon(np.asarray(hole.coords), color="#e8efe0", lw=0))
-    from pipeline.synth.world import SIDEWALK_INNER_M, SIDEWALK_OUTER_M
-
     for blk in world.blocks:
         walk = blk.buffer(-SIDEWALK_INNER_M).difference(blk.buffer(-SIDEWALK_OUTER_M))
         for poly in getattr(walk, "geoms", [walk]):
@@ -52,7 +52,7 @@ def render_preview(config: SynthConfig, path: Path, scene: int = 0, keyframe: in
         c = np.asarray(line.coords)
         ax.plot(c[:, 0], c[:, 1], color="white", lw=0.8, ls=(0, (4, 4)))
     b = world.buildings
-    for corners in _rect_corners(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4]):
+    for corners in bev_corners(b[:, 0], b[:, 1], b[:, 3], b[:, 2], b[:, 4]):
         ax.add_patch(MplPolygon(corners, color="#8a7f72", alpha=0.6, lw=0))
     z = np.clip(xyz[:, 2], -0.2, 4.0)
     low = z < 0.2  # ground returns small, everything else larger on top
@@ -65,7 +65,7 @@ def render_preview(config: SynthConfig, path: Path, scene: int = 0, keyframe: in
             continue
         w, l = agents.size[n, 0], agents.size[n, 1]
         x, y, yaw = agents.x[n, t], agents.y[n, t], agents.yaw[n, t]
-        corners = _rect_corners(x, y, l, w, yaw)[0]
+        corners = bev_corners(x, y, w, l, yaw)[0]
         color = ("#1a9641" if n == EGO else "#888888" if agents.parked[n]
                  else "#2b6cd6" if agents.kind[n] == CAR else "#d7301f")
         ax.add_patch(MplPolygon(corners, fill=False, ec=color, lw=1.4))

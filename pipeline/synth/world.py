@@ -20,6 +20,8 @@ import shapely
 from shapely.geometry import LineString, Polygon, box
 from shapely.geometry.polygon import orient
 
+from pipeline.geometry import bev_corners
+
 GRID = 4  # junction nodes per side
 MARGIN_M = 60.0  # map border around the road grid
 ROAD_HALF_WIDTH_M = 7.0
@@ -152,7 +154,7 @@ def _lot_slots(lot: Polygon) -> np.ndarray:
     out = np.asarray(out, dtype=np.float64).reshape(-1, 3)
     if len(out) == 0:
         return out
-    rects = shapely.polygons(_rect_corners(out[:, 0], out[:, 1], 5.0, 2.2, out[:, 2]))
+    rects = shapely.polygons(bev_corners(out[:, 0], out[:, 1], 2.2, 5.0, out[:, 2]))
     return out[shapely.contains(lot, rects)]
 
 
@@ -172,24 +174,12 @@ def _buildings_along(zone: Polygon, rng: np.random.Generator) -> np.ndarray:
                       np.interp(s + length / 2, cum, ring[:, 1])])
         centre = p + np.array([-t[1], t[0]]) * (depth / 2 + 0.5)
         yaw = float(np.arctan2(t[1], t[0]))
-        poly = Polygon(_rect_corners(centre[0], centre[1], length, depth, yaw)[0])
+        poly = Polygon(bev_corners(centre[0], centre[1], depth, length, yaw)[0])
         if zone.contains(poly) and not any(poly.buffer(1.0).intersects(q) for q in placed):
             placed.append(poly)
             out.append((centre[0], centre[1], length, depth, yaw, height))
         s += length + rng.uniform(2.0, 9.0)
     return np.asarray(out, dtype=np.float64).reshape(-1, 6)
-
-
-def _rect_corners(x, y, length, width, yaw) -> np.ndarray:
-    """(N, 4, 2) corners of rectangles of `length` along `yaw` and `width` across."""
-    x, y, yaw = (np.atleast_1d(np.asarray(a, dtype=np.float64)) for a in (x, y, yaw))
-    length = np.broadcast_to(np.asarray(length, dtype=np.float64), x.shape)
-    width = np.broadcast_to(np.asarray(width, dtype=np.float64), x.shape)
-    c, s = np.cos(yaw), np.sin(yaw)
-    dl = np.array([0.5, -0.5, -0.5, 0.5])[None] * length[:, None]
-    dw = np.array([0.5, 0.5, -0.5, -0.5])[None] * width[:, None]
-    return np.stack([x[:, None] + dl * c[:, None] - dw * s[:, None],
-                     y[:, None] + dl * s[:, None] + dw * c[:, None]], -1)
 
 
 def _resample(ring: np.ndarray, spacing: float) -> np.ndarray:

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.synth.agents import CAR, EGO, PED, Agents, annotated_keyframes, make_agents
+from pipeline.synth.agents import CAR, EGO, PED, Agents, make_agents
 from pipeline.synth.config import KEYFRAME_EVERY, SWEEP_US, SynthConfig
+from pipeline.synth.labels import annotated_keyframes
 from pipeline.synth.world import World, make_world, map_mask_png
 
 LIDAR = "LIDAR_TOP"
@@ -91,7 +92,7 @@ def _quat_yaw(yaw: float) -> list[float]:
     return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
-def _yaw_matrix(yaw: float) -> np.ndarray:
+def yaw_matrix(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -184,7 +185,7 @@ def generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int = 
 
 def _generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int,
                     tick) -> tuple[dict[str, list[dict]], SceneStats]:
-    from pipeline.synth.lidar import Lidar, SceneCaster, visibility_token
+    from pipeline.synth.lidar import Lidar, SceneCaster, visibility_token  # open3d: slow to load
 
     world, agents = simulate_scene(config, index)
     _, noise_rng = scene_rngs(config, index)
@@ -209,7 +210,7 @@ def _generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int,
     agent_ids = np.flatnonzero(annotated.any(1))
 
     caster = SceneCaster(world, agents, Lidar(config.lidar), nthreads=nthreads)
-    r_cs = _yaw_matrix(-np.pi / 2)
+    r_cs = yaw_matrix(-np.pi / 2)
     t_cs = np.asarray(LIDAR_TRANSLATION)
     ego_pose, sample_data, samples, annotations = [], [], [], []
     n_points = n_bytes = 0
@@ -219,7 +220,7 @@ def _generate_scene(config: SynthConfig, index: int, root: Path, nthreads: int,
         pose = {"token": sd_tok[t], "timestamp": ts, "rotation": _quat_yaw(yaw),
                 "translation": [float(agents.x[EGO, t]), float(agents.y[EGO, t]), 0.0]}
         ego_pose.append(pose)
-        r_e = _yaw_matrix(yaw)
+        r_e = yaw_matrix(yaw)
         origin = np.asarray(pose["translation"]) + r_e @ t_cs
         pts = caster.sweep(t, r_e @ r_cs, origin, noise_rng)
         key = t % KEYFRAME_EVERY == 0
