@@ -4,12 +4,11 @@ from baselines.constant import (
     Baseline,
     BaselineConfig,
     baseline_method_name,
-    keyframe_offsets,
     run_baselines,
     write_baselines,
 )
 
 __all__ = [
-    "Baseline", "BaselineConfig", "baseline_method_name", "keyframe_offsets", "run_baselines",
+    "Baseline", "BaselineConfig", "baseline_method_name", "run_baselines",
     "write_baselines",
 ]

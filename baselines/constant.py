@@ -11,8 +11,9 @@ being the detection itself. Definitions:
   of the paper applied to the CV trajectory. For a 4.5 m car over 3 s this is a speed threshold of
   about 1.5 m/s along its heading (0.25 m/s for a 0.75 m pedestrian). Moving detections are dropped.
 - `cv`: position at step k = (x, y) + (vx, vy) · Δt_k, where Δt_k is the real keyframe offset
-  (timestamp of the k-th next sample of the scene minus the current one, following frame_idx);
-  where the scene ends before t+k, Δt_k = `fallback_dt_s` × k (0.5 s, the nuScenes 2 Hz
+  (timestamp of the k-th next sample of the scene minus the current one, following next_token:
+  `pipeline.keyframes`, the rule the evaluator uses); where the scene ends before t+k,
+  Δt_k = `fallback_dt_s` × k (by default `schemas.KEYFRAME_STEP_S`, 0.5 s, the nuScenes 2 Hz
   keyframe spacing). z, size, yaw and velocity are kept. A NULL/NaN velocity counts as zero.
 
 Scores: every baseline emits one deterministic hypothesis, so `forecast_score` =
@@ -37,7 +38,16 @@ import pyarrow.compute as pc
 from pipeline.errors import FdInputError
 from pipeline.geometry import bev_iou
 from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
-from pipeline.schemas import DETECTIONS, NUM_STEPS, PREDICTIONS, SAMPLES, conform
+from pipeline.keyframes import keyframe_offsets, next_indices
+from pipeline.schemas import (
+    DETECTIONS,
+    HORIZON_STEPS,
+    KEYFRAME_STEP_S,
+    NUM_STEPS,
+    PREDICTIONS,
+    SAMPLES,
+    conform,
+)
 from pipeline.workspace import Workspace
 
 
@@ -51,7 +61,7 @@ class Baseline(str, enum.Enum):
 class BaselineConfig:
     """Resolved options of `run_baselines` (written beside the output)."""
 
-    fallback_dt_s: float = 0.5  # per-step offset where the scene ends before t+6 (2 Hz keyframes)
+    fallback_dt_s: float = KEYFRAME_STEP_S  # per-step offset where the scene ends before t+6
     static_min_iou: float = 0.0  # cp-static keeps a detection iff IoU(box, box + v·Δt₆) > this
 
 
@@ -78,35 +88,6 @@ def parse_baselines(text: str) -> list[Baseline]:
     return out
 
 
-def keyframe_offsets(samples: pa.Table, fallback_dt_s: float = 0.5
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Real time offsets of the next keyframes of every sample.
-
-    Returns (tokens (M,) object, dt_s (M, NUM_STEPS) float64, real (M, NUM_STEPS) bool):
-    dt_s[i, k] = timestamp of the k-th next keyframe of the same scene minus sample i's
-    (seconds), or `fallback_dt_s` · k where that keyframe does not exist (real False).
-    """
-    order = pc.sort_indices(samples, [("scene_token", "ascending"), ("frame_idx", "ascending")])
-    s = samples.take(order)
-    tokens = np.asarray(s.column("sample_token").to_pylist(), dtype=object)
-    scene = np.asarray(s.column("scene_token").to_pylist(), dtype=object)
-    frame = s.column("frame_idx").to_numpy().astype(np.int64)
-    ts = s.column("timestamp_us").to_numpy().astype(np.int64)
-    m = len(tokens)
-    dt = np.zeros((m, NUM_STEPS))
-    real = np.zeros((m, NUM_STEPS), dtype=bool)
-    real[:, 0] = True
-    for k in range(1, NUM_STEPS):
-        ok = np.zeros(m, dtype=bool)
-        if m > k:
-            ok[:-k] = (scene[k:] == scene[:-k]) & (frame[k:] - frame[:-k] == k)
-        dt[:, k] = k * fallback_dt_s
-        idx = np.nonzero(ok)[0]
-        dt[idx, k] = (ts[idx + k] - ts[idx]) / 1e6
-        real[:, k] = ok
-    return tokens, dt, real
-
-
 def _num(table: pa.Table, name: str) -> np.ndarray:
     """Float column → (N,) float64 with NULL/NaN as 0."""
     col = table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
@@ -123,8 +104,11 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
     det = conform(detections, DETECTIONS, "detections")
     det = det.select(DETECTIONS.names)
     samples = conform(samples, SAMPLES, "samples")
-    tokens, dt_all, _ = keyframe_offsets(samples, config.fallback_dt_s)
-    pos = pc.index_in(det.column("sample_token"), value_set=pa.array(tokens.tolist(), pa.string()))
+    tokens = samples.column("sample_token").to_pylist()
+    dt_all, _ = keyframe_offsets(next_indices(tokens, samples.column("next_token").to_pylist()),
+                                 samples.column("timestamp_us").to_numpy(), HORIZON_STEPS,
+                                 config.fallback_dt_s)
+    pos = pc.index_in(det.column("sample_token"), value_set=pa.array(tokens, pa.string()))
     if pos.null_count:
         bad = pc.filter(det.column("sample_token"), pc.is_null(pos)).unique()
         raise FdInputError(f"detections reference {len(bad)} sample(s) not in the samples table, "

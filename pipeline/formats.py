@@ -20,12 +20,17 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.errors import FdInputError
-from pipeline.evaluate import as_predictions
 from pipeline.geometry import yaw_from_quaternion
 from pipeline.io import write_bytes_atomic
-from pipeline.schemas import DETECTIONS, NUM_STEPS, PREDICTIONS, ObjectClass
+from pipeline.schemas import (
+    DETECTIONS,
+    MAX_BOXES_PER_SAMPLE,
+    NUM_STEPS,
+    PREDICTIONS,
+    ObjectClass,
+    as_predictions,
+)
 
-MAX_BOXES_PER_SAMPLE = 500
 _CLASSES = {c.value for c in ObjectClass}
 
 
@@ -218,7 +223,6 @@ def write_nuscenes_json(table: pa.Table, sample_tokens: Sequence[str], path: Pat
 
 
 __all__ = [
-    "MAX_BOXES_PER_SAMPLE",
     "Format",
     "read_futuredet_json",
     "read_nuscenes_json",

@@ -7,6 +7,8 @@ import enum
 import json
 import os
 import tempfile
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -23,29 +25,31 @@ def _tmp_beside(path: Path) -> Path:
     return Path(tmp)
 
 
-def write_parquet_atomic(table: pa.Table, path: Path) -> Path:
-    """Write `table` to `path` via a temp file in the same folder, then rename (atomic)."""
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temp path beside `path` (same folder, dot-named); on success it is renamed to
+    `path` (atomic), on any error it is removed and the error propagates."""
     path = Path(path)
     tmp = _tmp_beside(path)
     try:
-        pq.write_table(table, tmp, compression="zstd")
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return path
+
+
+def write_parquet_atomic(table: pa.Table, path: Path) -> Path:
+    """Write `table` to `path` (zstd) via a temp file in the same folder, then rename."""
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return Path(path)
 
 
 def write_bytes_atomic(data: bytes, path: Path) -> Path:
-    path = Path(path)
-    tmp = _tmp_beside(path)
-    try:
+    with atomic_path(path) as tmp:
         tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -68,18 +72,35 @@ def write_json_atomic(obj: Any, path: Path) -> Path:
     return write_bytes_atomic(text.encode(), path)
 
 
-def read_table(path: Path, name: str = "table") -> pa.Table:
-    """Read a Parquet file or a folder of Parquet files as one table."""
+def read_table(path: Path, name: str = "table", *, columns: Sequence[str] | None = None,
+               read_dictionary: Sequence[str] = ()) -> pa.Table:
+    """Read a Parquet file, or a folder of them (sorted, dot-files skipped), as one table with
+    one chunk per file. Raises FdInputError when missing, empty or unreadable.
+
+    columns: read only these (all if None); read_dictionary: these columns, where present,
+    come back dictionary-encoded (skips hashing millions of repeated strings).
+
+    `pq.ParquetFile` rather than `pq.read_table`: the latter imports pyarrow.dataset (≈ 0.5 s)
+    and splits columns into many chunks. Memory-mapped: compressed pages are read from the
+    page cache instead of being copied into fresh buffers first (several times less system
+    time on VMs where first-touch memory is slow).
+    """
     path = Path(path)
     if not path.exists():
         raise FdInputError(f"{name} not found: {path}")
+    files = sorted(p for p in path.glob("*.parquet") if not p.name.startswith(".")) \
+        if path.is_dir() else [path]
+    if not files:
+        raise FdInputError(f"{name} folder holds no .parquet files: {path}")
     try:
-        if path.is_dir():
-            files = sorted(p for p in path.glob("*.parquet") if not p.name.startswith("."))
-            if not files:
-                raise FdInputError(f"{name} folder holds no .parquet files: {path}")
-            return pa.concat_tables([pq.read_table(f) for f in files], promote_options="default")
-        return pq.read_table(path)
+        parts = []
+        for f in files:
+            names = pq.read_schema(f).names
+            pf = pq.ParquetFile(f, memory_map=True,
+                                read_dictionary=[n for n in read_dictionary if n in names])
+            parts.append(pf.read(columns=None if columns is None else list(columns)))
+        return pa.concat_tables(parts, promote_options="default") if len(parts) > 1 \
+            else parts[0]
     except (pa.ArrowInvalid, OSError) as exc:
         raise FdInputError(f"cannot read {name} {path}: {exc}") from exc
 

@@ -1,4 +1,5 @@
-"""The table contract (BRIEF §3). Every table fd writes or reads is declared here.
+"""The table contract (docs/metric.md "Tables"). Every table fd writes or reads is declared
+here, with the conversions between them that every stage shares.
 
 Units are in column names (`_m`, `_s`, `_us`, `_rad`, `_mps`); coordinates are global
 (nuScenes world frame) unless the name says otherwise.
@@ -39,7 +40,7 @@ class Subclass(str, enum.Enum):
 SUBCLASSES = tuple(s.value for s in Subclass)  # code order of int8 subclass codes
 
 
-# nuScenes category → fd class (BRIEF §2).
+# nuScenes category → fd class (docs/metric.md "Classes").
 CATEGORY_TO_CLASS: dict[str, ObjectClass] = {
     "vehicle.car": ObjectClass.CAR,
     "human.pedestrian.adult": ObjectClass.PEDESTRIAN,
@@ -191,3 +192,43 @@ def mat44(col) -> np.ndarray:
         col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
         return np.asarray(col.flatten().to_numpy(zero_copy_only=False)).reshape(-1, 4, 4)
     return np.asarray(col, dtype=np.float64).reshape(-1, 4, 4)
+
+
+# string key columns of `predictions` / `detections` that readers may keep dictionary-encoded
+PREDICTION_STRING_KEYS = ("method", "sample_token", "class")
+
+
+def detections_to_predictions(table: pa.Table) -> pa.Table:
+    """A `detections` table → a one-step `predictions` table (hypothesis 0, step 0)."""
+    t = conform(table, DETECTIONS, "detections")
+    n = t.num_rows
+    cols = {f.name: t.column(f.name) for f in DETECTIONS if f.name != "score"}
+    cols["hypothesis"] = pa.array(np.zeros(n, np.int16))
+    cols["step"] = pa.array(np.zeros(n, np.int8))
+    cols["detection_score"] = t.column("score")
+    cols["forecast_score"] = t.column("score")
+    return pa.Table.from_pydict({f.name: cols[f.name] for f in PREDICTIONS}, schema=PREDICTIONS)
+
+
+def as_predictions(table: pa.Table) -> pa.Table:
+    """Accept a `predictions` or a `detections` table; return a `predictions` table.
+
+    Dictionary-encoded string key columns (`PREDICTION_STRING_KEYS`, as read with
+    `pipeline.io.read_table(..., read_dictionary=PREDICTION_STRING_KEYS)`) stay encoded.
+    Raises FdInputError.
+    """
+    kept = {}
+    for name in PREDICTION_STRING_KEYS:
+        if name in table.column_names and pa.types.is_dictionary(table.schema.field(name).type):
+            if not pa.types.is_string(table.schema.field(name).type.value_type):
+                raise FdInputError(f"predictions: column {name} must hold strings")
+            kept[name] = table.column(name)
+            table = table.set_column(table.schema.get_field_index(name), name,
+                                     pa.nulls(table.num_rows, pa.string()))
+    if "step" not in table.column_names and "score" in table.column_names:
+        table = detections_to_predictions(table)
+    else:
+        table = conform(table, PREDICTIONS, "predictions")
+    for name, col in kept.items():
+        table = table.set_column(table.schema.get_field_index(name), name, col)
+    return table

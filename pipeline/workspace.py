@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,9 +25,12 @@ class Workspace:
     def table_path(self, name: str) -> Path:
         return Path(self.root) / name
 
-    def read(self, name: str) -> pa.Table:
-        """Read a table by name (`samples`, `gt_tracks`, …) as one Arrow table."""
-        return read_table(self.table_path(name), name)
+    def read(self, name: str, *, columns: Sequence[str] | None = None,
+             read_dictionary: Sequence[str] = ()) -> pa.Table:
+        """Read a table by name (`samples`, `gt_tracks`, …) as one Arrow table (options as
+        `pipeline.io.read_table`)."""
+        return read_table(self.table_path(name), name, columns=columns,
+                          read_dictionary=read_dictionary)
 
     def prepare_config(self) -> dict:
         path = Path(self.root) / PREPARE_CONFIG

@@ -130,5 +130,6 @@ def line(x0: float, y0: float, vx: float = 0.0, vy: float = 0.0, steps: int = 7)
 
 
 def as_prediction(o: Obj, det: int, score: float, **kw) -> Pred:
-    return Pred(o.sample, det, np.asarray(o.xy, float), score, cls=o.cls, size=o.size,
+    """A prediction on object `o`'s own trajectory (a copy: tests may edit it)."""
+    return Pred(o.sample, det, np.array(o.xy, float), score, cls=o.cls, size=o.size,
                 yaw=o.yaw, v=o.v, **kw)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
+import shutil
 
 import numpy as np
 import pyarrow as pa
@@ -15,12 +15,12 @@ from hypothesis import strategies as st
 from baselines.constant import (
     Baseline,
     BaselineConfig,
-    keyframe_offsets,
     parse_baselines,
     run_baselines,
     write_baselines,
 )
 from pipeline.errors import FdInputError
+from pipeline.keyframes import keyframe_offsets, next_indices
 from pipeline.schemas import DETECTIONS, NUM_STEPS, PREDICTIONS, SAMPLES
 
 
@@ -56,8 +56,16 @@ def make_dets(rows: list[dict]) -> pa.Table:
 SCENES = {"A": [10.0, 10.5, 11.02], "B": [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5]}
 
 
+def offsets(samples: pa.Table, step_s: float = 0.5) -> tuple[list, np.ndarray, np.ndarray]:
+    """(tokens, dt_s (M, 7), real (M, 7)) of a SAMPLES table via pipeline.keyframes."""
+    tokens = samples.column("sample_token").to_pylist()
+    nxt = next_indices(tokens, samples.column("next_token").to_pylist())
+    return (tokens, *keyframe_offsets(nxt, samples.column("timestamp_us").to_numpy(), 6,
+                                      step_s))
+
+
 def test_keyframe_offsets_real_and_fallback():
-    tokens, dt, real = keyframe_offsets(make_samples(SCENES), fallback_dt_s=0.5)
+    tokens, dt, real = offsets(make_samples(SCENES))
     i = list(tokens).index("A-0")
     np.testing.assert_allclose(dt[i], [0, 0.5, 1.02, 1.5, 2.0, 2.5, 3.0])
     assert real[i].tolist() == [True, True, True, False, False, False, False]
@@ -67,6 +75,18 @@ def test_keyframe_offsets_real_and_fallback():
     np.testing.assert_allclose(dt[k], 0.5 * np.arange(7))
     assert real[k].all()
     assert not real[list(tokens).index("B-2"), 6]
+    # the fallback is the given step; rows in any order give the same offsets per token
+    samples = make_samples(SCENES)
+    _, dt2, _ = offsets(samples.take(pa.array(np.arange(samples.num_rows)[::-1])), step_s=0.25)
+    assert dt2[len(tokens) - 1 - i].tolist() == [0, 0.5, 1.02, 0.75, 1.0, 1.25, 1.5]
+
+
+def test_cv_fallback_dt_is_configurable():
+    """Scene A ends after 1.02 s: steps 3 … 6 of a 2 m/s CV forecast use fallback_dt_s · k."""
+    det = make_dets([{"sample_token": "A-0", "vx_mps": 2.0}])
+    p = run_baselines(det, make_samples(SCENES), [Baseline.CV], BaselineConfig(fallback_dt_s=0.4))
+    np.testing.assert_allclose(p.column("x_m").to_numpy(),
+                               2.0 * np.array([0, 0.5, 1.02, 1.2, 1.6, 2.0, 2.4]), atol=1e-12)
 
 
 def test_cv_uses_real_time_offsets():
@@ -160,8 +180,7 @@ def test_cv_displacement_is_velocity_times_offset(x, vx, vy, frame):
     samples = make_samples(SCENES)
     det = make_dets([{"sample_token": f"B-{frame}", "x_m": x, "vx_mps": vx, "vy_mps": vy}])
     p = run_baselines(det, samples, [Baseline.CV])
-    _, dt, _ = keyframe_offsets(samples)
-    tokens = keyframe_offsets(samples)[0].tolist()
+    tokens, dt, _ = offsets(samples)
     want = dt[tokens.index(f"B-{frame}")]
     np.testing.assert_allclose(p.column("x_m").to_numpy() - x, vx * want, atol=1e-9)
     np.testing.assert_allclose(p.column("y_m").to_numpy(), vy * want, atol=1e-9)
@@ -189,24 +208,18 @@ def test_write_baselines_workspace(tmp_path):
         write_baselines(ws, "nope", [Baseline.CV])
 
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"
-
-
-@pytest.mark.skipif(not REAL.exists(), reason="shared real nuScenes scene absent")
-def test_table1_finding_real_scene(tmp_path):
+def test_table1_finding_real_scene(real_workspace, tmp_path):
     """simdet → cp-static / cv → evaluate → breakdown on the real scene (a parking lot: its cars
     are static but for one, so the finding is asserted on pedestrians, which do move):
     cp-static wins ADE/FDE yet scores 0 AP_f on moving objects and a lower mAP_f than cv."""
     import csv
 
     from pipeline.evaluate import evaluate_workspace
-    from pipeline.prepare import prepare_workspace
     from pipeline.simdet import write_simdet
     from reports.render import ReportFormat, ReportTable, report_table
 
     w = tmp_path / "real"
-    prepare_workspace(dataroot=REAL, version="v1.0-mini", out=w, allow_missing_sweeps=True,
-                     progress=False)
+    shutil.copytree(real_workspace, w)  # the shared workspace stays as prepared
     write_simdet(w)
     preds, _ = write_baselines(w, "simdet", [Baseline.CP_STATIC, Baseline.CV])
     evaluate_workspace(w, preds, split="mini_val", out=w / "eval")

@@ -25,14 +25,17 @@ from hypothesis import strategies as st
 from pipeline.errors import FdInputError
 from pipeline.evaluate import (
     GroundTruth,
+    Samples,
     average_precision,
-    boxes_overlap,
     evaluate,
     evaluate_workspace,
+    load_hypotheses,
     make_config,
+    write_matches,
 )
-from pipeline.geometry import bev_iou
-from pipeline.io import write_parquet_atomic
+from pipeline.evaluate.matching import greedy_match, padded
+from pipeline.geometry import bev_iou, boxes_overlap
+from pipeline.io import read_table, write_parquet_atomic
 from pipeline.schemas import DETECTIONS, MATCHES, METRICS
 
 
@@ -412,7 +415,6 @@ def test_cli_writes_results_and_fails_cleanly(tmp_path):
     assert r.exit_code == 0, r.output
     assert "mAP_f" in r.output
     doc = json.loads((out / "evaluate.json").read_text())
-    from pipeline.io import read_table
     back = read_table(out / "matches.parquet")
     assert back.schema.equals(MATCHES) and back.num_rows > 0
     assert doc["config"]["profile"] == "paper"
@@ -484,16 +486,55 @@ def test_adding_a_lowest_scored_false_positive_never_raises_ap(seed, x, y):
             assert after[key] <= v + 1e-12, key
 
 
-@settings(max_examples=50, deadline=None)
-@given(st.lists(st.floats(-3, 3), min_size=10, max_size=10),
+def _grazes(a: np.ndarray, b: np.ndarray, eps: float = 1e-6) -> bool:
+    """Whether boxes a, b (1, 5) are within eps of touching: shapely's verdict on overlap
+    changes when both are grown or shrunk by eps (float rounding decides such cases)."""
+    d = np.array([0.0, 0.0, eps, eps, 0.0])
+    grown = bev_iou(tuple((a + d).T), tuple((b + d).T))[0] > 0
+    shrunk = bev_iou(tuple((a - d).T), tuple((b - d).T))[0] > 0
+    return grown != shrunk
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(-3, 3), min_size=6, max_size=6),
        st.lists(st.floats(0.2, 4), min_size=4, max_size=4))
 def test_boxes_overlap_equals_shapely_iou_positive(c, size):
     a = np.array([[c[0], c[1], size[0], size[1], c[2]]])
     b = np.array([[c[3], c[4], size[2], size[3], c[5]]])
+    assume(not _grazes(a, b))
     iou = bev_iou(tuple(a.T), tuple(b.T))[0]
-    if 1e-9 < iou or iou == 0.0:  # skip boundary grazes where float rounding decides
-        ov = boxes_overlap(a, b)[0]
-        assert ov == (iou > 0) or math.isclose(iou, 0.0, abs_tol=1e-9)
+    assert bool(boxes_overlap(a, b)[0]) == bool(iou > 0), iou
+
+
+def test_boxes_overlap_hand_cases():
+    """A 2 × 4 car along +x at the origin spans x ∈ [−2, 2], y ∈ [−1, 1]."""
+    car = np.array([0.0, 0.0, 2.0, 4.0, 0.0])
+    cases = [
+        ((4.0, 0.0, 2.0, 4.0, 0.0), False),  # end to end at x = 2: touching is no overlap
+        ((3.9, 0.0, 2.0, 4.0, 0.0), True),  # 0.1 m nose to tail
+        ((0.0, 2.0, 2.0, 4.0, 0.0), False),  # side by side at y = 1
+        # a 1 m square turned 45°: its corner reaches x = centre − √½
+        ((2.6, 0.0, 1.0, 1.0, np.pi / 4), True),  # 1.893 < 2
+        ((2.8, 0.0, 1.0, 1.0, np.pi / 4), False),  # 2.093 > 2
+    ]
+    b = np.array([box for box, _ in cases])
+    a = np.tile(car, (len(cases), 1))
+    assert boxes_overlap(a, b).tolist() == [want for _, want in cases]
+    iou = bev_iou(tuple(a.T), tuple(b.T))
+    assert iou[1] == pytest.approx(0.2 / (8 + 8 - 0.2), abs=1e-12)
+    assert iou[0] == iou[2] == iou[4] == 0.0
+
+
+def test_prediction_subclass_uses_the_real_keyframe_offset():
+    """Keyframes at 0, 0.5 and 1.02 s: 2 steps from the first are 1.02 s, from the others the
+    scene ends first and the nominal 0.5 s per step (1.0 s) stands in."""
+    samples = pa.table({"sample_token": ["a", "b", "c"], "split": ["val"] * 3,
+                        "timestamp_us": pa.array([0, 500_000, 1_020_000], pa.int64()),
+                        "next_token": ["b", "c", ""], "ego_x_m": [0.0] * 3,
+                        "ego_y_m": [0.0] * 3})
+    s = Samples.from_table(samples)
+    assert s.horizon_dt_s(np.array([0, 1, 2]), 2).tolist() == [1.02, 1.0, 1.0]
+    assert s.horizon_dt_s(np.array([0, 2]), 1).tolist() == [0.5, 0.5]
 
 
 # ----------------------------------------------------------------------------- speed paths
@@ -523,14 +564,12 @@ def _naive_greedy(group, rank, xy, gt_pad, gt_xy, thresholds, gate=None):
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 10_000), use_gate=st.booleans())
 def test_greedy_match_equals_plain_loops(seed, use_gate):
-    from pipeline.evaluate import _padded, greedy_match
-
     rng = np.random.default_rng(seed)
     n_groups = int(rng.integers(1, 6))
     gt_group = rng.integers(0, n_groups, int(rng.integers(0, 15)))
     gt_xy = rng.uniform(-6, 6, (gt_group.size, 2))  # continuous: no exact distance ties, whose
     # order floating-point rounding decides differently in the two implementations
-    gt_pad, _ = _padded(gt_group, n_groups)
+    gt_pad, _ = padded(gt_group, n_groups)
     n_d = int(rng.integers(1, 30))
     group = rng.integers(0, n_groups, n_d)
     # many detections far from every GT (skipped by the pre-filter), some close to one
@@ -551,8 +590,6 @@ def test_greedy_match_equals_plain_loops(seed, use_gate):
 
 
 def test_hypotheses_are_views_of_ordered_input_and_equal_for_shuffled_input():
-    from pipeline.evaluate import load_hypotheses
-
     objs, preds = _random_case(3, n_samples=4)
     gt = world(objs, 4)
     table = predictions_table(preds)  # in (sample, detection, hypothesis, step) order
@@ -569,8 +606,6 @@ def test_hypotheses_are_views_of_ordered_input_and_equal_for_shuffled_input():
 
 
 def test_matches_file_equals_the_in_memory_table_and_timings_are_reported(tmp_path):
-    from pipeline.io import read_table
-
     objs, preds = _random_case(7, n_samples=3)
     ws = _workspace(tmp_path, objs, preds, 3)
     out = tmp_path / "eval"
@@ -582,3 +617,45 @@ def test_matches_file_equals_the_in_memory_table_and_timings_are_reported(tmp_pa
     doc = json.loads((out / "evaluate.json").read_text())
     assert list(doc["summary"]["timings_s"]) == ["load", "match", "metrics", "write"]
     assert all(v >= 0 for v in doc["summary"]["timings_s"].values())
+
+
+def test_failed_matches_write_leaves_nothing_behind(tmp_path):
+    """write_matches writes through pipeline.io.atomic_path: an error while streaming leaves
+    neither the target nor a temp file, and an earlier file of that name untouched."""
+    objs, preds = _random_case(7, n_samples=3)
+    res = run(objs, preds, ks=(1, 5))
+    path = tmp_path / "m" / "matches.parquet"
+    write_matches(res.match_parts.tables(), path)
+    before = path.read_bytes()
+
+    def broken():
+        yield from list(res.match_parts.tables())[:2]
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_matches(broken(), path)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["matches.parquet"]
+    assert path.read_bytes() == before
+
+
+def test_read_table_options(tmp_path):
+    """One reader for every table: a folder of files in name order, dot-files skipped,
+    `columns` and `read_dictionary` options, clear errors."""
+    _, preds = _random_case(7, n_samples=2)
+    table = predictions_table(preds)
+    write_parquet_atomic(table.slice(0, 7), tmp_path / "p" / "b.parquet")
+    write_parquet_atomic(table.slice(7), tmp_path / "p" / "a.parquet")
+    write_parquet_atomic(table, tmp_path / "p" / ".hidden.parquet")
+    back = read_table(tmp_path / "p", "predictions", columns=["sample_token", "x_m"],
+                      read_dictionary=["sample_token", "method"])
+    assert back.column_names == ["sample_token", "x_m"]
+    assert pa.types.is_dictionary(back.schema.field("sample_token").type)
+    want = pa.concat_tables([table.slice(7), table.slice(0, 7)])
+    assert back.column("x_m").to_pylist() == want.column("x_m").to_pylist()
+    assert back.column("sample_token").to_pylist() == want.column("sample_token").to_pylist()
+    assert read_table(tmp_path / "p" / "b.parquet").equals(table.slice(0, 7))
+    with pytest.raises(FdInputError, match="predictions not found"):
+        read_table(tmp_path / "nope", "predictions")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FdInputError, match="holds no .parquet files"):
+        read_table(tmp_path / "empty", "predictions")

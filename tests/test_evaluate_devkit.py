@@ -8,26 +8,9 @@ dropped, false positives added (also far ones, outside the 50 m range).
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-DATAROOT = Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"
-pytestmark = pytest.mark.skipif(not DATAROOT.exists(), reason="shared nuscenes-real data absent")
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    from nuscenes import NuScenes
-
-    from pipeline.prepare import prepare_workspace
-
-    tmp = tmp_path_factory.mktemp("devkit")
-    nusc = NuScenes(version="v1.0-mini", dataroot=str(DATAROOT), verbose=False)
-    prepare_workspace(dataroot=DATAROOT, version="v1.0-mini", out=tmp / "ws",
-                     allow_missing_sweeps=True, progress=False, nusc=nusc)
-    return nusc, tmp
 
 
 def _results(nusc, seed: int) -> dict:
@@ -62,24 +45,23 @@ def _results(nusc, seed: int) -> dict:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_ap_det_equals_devkit(scene, seed):
+def test_ap_det_equals_devkit(real_nusc, real_workspace, tmp_path, seed):
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.detection.evaluate import DetectionEval
 
     from pipeline.evaluate import evaluate_workspace
     from pipeline.formats import read_nuscenes_json
 
-    nusc, tmp = scene
-    doc = _results(nusc, seed)
-    path = tmp / f"results_{seed}.json"
+    doc = _results(real_nusc, seed)
+    path = tmp_path / f"results_{seed}.json"
     path.write_text(json.dumps(doc))
-    ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(path), "mini_val",
-                       output_dir=str(tmp / f"devkit_{seed}"), verbose=False)
+    ev = DetectionEval(real_nusc, config_factory("detection_cvpr_2019"), str(path), "mini_val",
+                       output_dir=str(tmp_path / "devkit"), verbose=False)
     metrics, _ = ev.evaluate()
 
     table, _ = read_nuscenes_json(path, "derived")
-    res = evaluate_workspace(tmp / "ws", table, split="mini_val", classes=("car",), ks=(1,),
-                             horizon_steps=0)
+    res = evaluate_workspace(real_workspace, table, split="mini_val", classes=("car",),
+                             ks=(1,), horizon_steps=0)
     for th in (0.5, 1.0, 2.0, 4.0):
         devkit = metrics.get_label_ap("car", th)
         assert 0.01 < devkit < 0.99  # a non-trivial case
@@ -88,7 +70,7 @@ def test_ap_det_equals_devkit(scene, seed):
     assert res.value("AP_det") == pytest.approx(mean, abs=1e-6)
 
 
-def test_forecasting_on_the_real_scene_identity(scene):
+def test_forecasting_on_the_real_scene_identity(real_workspace):
     """Ground-truth trajectories as predictions → AP_f 1 for the counted GT, ADE = FDE = 0."""
     import pyarrow as pa
 
@@ -96,8 +78,7 @@ def test_forecasting_on_the_real_scene_identity(scene):
     from pipeline.schemas import PREDICTIONS
     from pipeline.workspace import Workspace
 
-    _, tmp = scene
-    ws = Workspace(tmp / "ws")
+    ws = Workspace(real_workspace)
     tracks, boxes = ws.read("gt_tracks"), ws.read("gt_boxes")
     full = {(r["sample_token"], r["instance_token"]): r["class"]
             for r in tracks.to_pylist()
@@ -115,7 +96,7 @@ def test_forecasting_on_the_real_scene_identity(scene):
                          vy_mps=b["vy_mps"], detection_score=0.5 + 0.4 * np.sin(ids[key]),
                          forecast_score=0.5))
     table = pa.Table.from_pylist(rows, schema=PREDICTIONS)
-    res = evaluate_workspace(tmp / "ws", table, split="mini_val", ks=(1,), allow_subset=True)
+    res = evaluate_workspace(real_workspace, table, split="mini_val", ks=(1,), allow_subset=True)
     for cls in ("car", "pedestrian"):
         assert res.value("AP_f", cls=cls) == pytest.approx(1.0, abs=1e-12)
         assert res.value("ADE", cls=cls) == 0.0

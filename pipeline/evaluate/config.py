@@ -1,0 +1,118 @@
+"""Evaluation settings: profiles, per-class thresholds, the frozen config of one evaluation."""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from pipeline.errors import FdInputError
+from pipeline.schemas import HORIZON_STEPS, MAX_BOXES_PER_SAMPLE, ObjectClass
+
+ALL, MEAN = "all", "mean"  # subclass values of metrics rows besides the motion subclasses
+
+
+class Profile(str, enum.Enum):
+    """`paper`: the paper's protocol. `reference`: the public reference code's deviations
+    (docs/metric.md "Profiles")."""
+
+    PAPER = "paper"
+    REFERENCE = "reference"
+
+
+class IncompleteFuture(str, enum.Enum):
+    """What happens to GT whose future is shorter than the horizon."""
+
+    IGNORE = "ignore"  # matchable, but a prediction matched to it is neither TP nor FP
+    DROP = "drop"  # removed before matching (a prediction on it becomes a false positive)
+
+
+class TopKRule(str, enum.Enum):
+    """How K hypotheses of one detection are reduced to the one that is evaluated."""
+
+    BEST_FDE_AFTER_MATCH = "best_fde_after_match"  # paper: match at t, then min FDE of top K
+    # reference: choose before matching, gated (docs/metric.md "Reference top-K")
+    REFERENCE_GATED = "reference_gated"
+
+
+@dataclass(frozen=True)
+class ClassConfig:
+    """Thresholds of one class. Current threshold i is paired with final threshold i."""
+
+    name: ObjectClass
+    current_thresholds_m: tuple[float, ...]
+    final_thresholds_m: tuple[float, ...]
+    range_m: float  # GT / predictions at ≥ this BEV distance from the ego are dropped
+    topk_gate_current_m: float  # reference profile's K > 1 gate (current frame)
+    topk_gate_final_m: float  # reference profile's K > 1 gate (final step)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Resolved evaluation settings (saved beside every result)."""
+
+    profile: Profile
+    classes: tuple[ClassConfig, ...]
+    ks: tuple[int, ...] = (1, 5)
+    horizon_steps: int = HORIZON_STEPS
+    incomplete_future: IncompleteFuture = IncompleteFuture.IGNORE
+    # reference: a GT counts only with this many later annotations (t + horizon + 1)
+    min_annotations_after: int = 0
+    topk_rule: TopKRule = TopKRule.BEST_FDE_AFTER_MATCH
+    max_boxes_per_sample: int = MAX_BOXES_PER_SAMPLE
+    min_recall: float = 0.1
+    min_precision: float = 0.1
+    recall_points: int = 101
+    miss_threshold_m: float = 2.0
+    displacement_recalls: tuple[float, ...] = (0.6, 0.9)
+    min_points: int = 1  # GT with fewer lidar + radar points is dropped
+
+    def class_config(self, name: str) -> ClassConfig:
+        for c in self.classes:
+            if c.name.value == name:
+                return c
+        raise KeyError(name)
+
+
+_CAR = {"current": (0.5, 1.0, 2.0, 4.0), "final": (1.0, 2.0, 4.0, 8.0), "range": 50.0}
+_PED_PAPER = {"current": (0.125, 0.25, 0.5, 1.0), "final": (0.25, 0.5, 1.0, 2.0), "range": 40.0}
+_PED_REFERENCE = {"current": (0.5, 1.0, 2.0, 4.0), "final": (0.25, 0.5, 1.0, 2.0), "range": 40.0}
+
+
+def make_config(profile: Profile | str = Profile.PAPER,
+                classes: Sequence[str] = ("car", "pedestrian"),
+                ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS) -> EvalConfig:
+    """The frozen config of a profile. Raises FdInputError for unknown names or bad values."""
+    try:
+        profile = Profile(profile)
+    except ValueError as exc:
+        raise FdInputError(f"unknown profile {profile!r}; known: paper, reference") from exc
+    if not 0 <= horizon_steps <= HORIZON_STEPS:
+        raise FdInputError(f"--horizon-steps must be in 0..{HORIZON_STEPS}, got {horizon_steps}")
+    ks = tuple(sorted({int(k) for k in ks}))
+    if not ks or ks[0] < 1:
+        raise FdInputError(f"--k values must be ≥ 1, got {list(ks)}")
+    names = []
+    for c in classes:
+        try:
+            names.append(ObjectClass(c))
+        except ValueError as exc:
+            raise FdInputError(f"unknown class {c!r}; known: "
+                               f"{', '.join(o.value for o in ObjectClass)}") from exc
+    if not names:
+        raise FdInputError("no class to evaluate")
+    out = []
+    for name in dict.fromkeys(names):
+        if name is ObjectClass.CAR:
+            spec = _CAR
+        else:
+            spec = _PED_PAPER if profile is Profile.PAPER else _PED_REFERENCE
+        out.append(ClassConfig(name, spec["current"], spec["final"], spec["range"],
+                               topk_gate_current_m=spec["current"][0],
+                               topk_gate_final_m=spec["final"][0]))
+    if profile is Profile.PAPER:
+        return EvalConfig(profile, tuple(out), ks, horizon_steps)
+    return EvalConfig(profile, tuple(out), ks, horizon_steps,
+                      incomplete_future=IncompleteFuture.DROP,
+                      min_annotations_after=horizon_steps + 1 if horizon_steps > 0 else 0,
+                      topk_rule=TopKRule.REFERENCE_GATED)
