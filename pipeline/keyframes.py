@@ -2,8 +2,8 @@
 
 One rule for the evaluator (subclass of predicted trajectories) and the baselines (where a
 constant-velocity forecast is at step k): follow `next_token` k times; where the scene ends
-first, the nominal spacing `KEYFRAME_STEP_S` × k stands in (docs/metric.md "Forecast ground
-truth").
+first, the nominal spacing `KEYFRAME_STEP_S` × k stands in (docs/metric.md "Keyframe
+offsets").
 """
 
 from __future__ import annotations

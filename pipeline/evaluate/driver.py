@@ -79,7 +79,8 @@ class ClassResult:
 def class_truth(gt: GroundTruth, config: EvalConfig, in_eval: np.ndarray,
                 cc: ClassConfig) -> ClassTruth:
     """GT of class `cc` in the evaluated samples, in range, with enough points; complete
-    futures count, incomplete ones are ignored or dropped (docs/metric.md "Filters")."""
+    futures count, incomplete ones are ignored or dropped (docs/metric.md "Filters",
+    "Incomplete futures")."""
     h = config.horizon_steps
     base = in_eval[gt.sample_idx] & (gt.cls == cc.name.value) \
         & (gt.num_points >= config.min_points) & (gt.ego_dist_m < cc.range_m)
