@@ -21,12 +21,14 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from futuredet.association import ranks_within
 from futuredet.config import CvHypothesis, Method, RankMode
-from futuredet.data import load_frames
+from futuredet.frames import load_frames, transform_boxes
 from futuredet.infer import load_run, predict, predictions_table
 from pipeline.evaluate import MEAN, GroundTruth, evaluate, make_config
+from pipeline.io import write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
 
@@ -52,8 +54,6 @@ def filter_peaks(res: list[dict], threshold: float, max_per_class: int) -> list[
 
 def multi_hypothesis_share(table: pa.Table, cls: str) -> float:
     """Share of the current detections of `cls` with more than one hypothesis."""
-    import pyarrow.compute as pc
-
     t = table.filter(pc.and_(pc.equal(table["class"], cls), pc.equal(table["step"], 0)))
     counts = t.group_by(["sample_token", "detection_id"]).aggregate([("hypothesis", "count")])
     n = counts["hypothesis_count"].to_numpy()
@@ -66,8 +66,6 @@ def peak_coverage(frames, results, gt: GroundTruth, cls_index: int = 0, cls: str
     nearest last-step peak comes to the true final centre (whatever its score, down to the
     lowest swept threshold), and the share with a peak within 1 / 2 / 4 m: whether the model
     places a future there at all, before association and ranking."""
-    from futuredet.data import transform_boxes
-
     pos = {t: i for i, t in enumerate(gt.samples.tokens)}
     sub = gt.subclass(HORIZON_STEPS)
     subs, dists, scores = [], [], []
@@ -161,7 +159,6 @@ def main() -> None:
     res = evaluate(gt, pa.concat_tables(tables), make_config(),
                    sample_tokens=[f.sample_token for f in frames])
     if args.out:
-        from pipeline.io import write_parquet_atomic
         write_parquet_atomic(res.metrics, args.out)
 
     cols = [("car", "static"), ("car", "linear"), ("car", "nonlinear"), ("car", MEAN),

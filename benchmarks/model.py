@@ -1,8 +1,11 @@
 """Training-step and inference latency of the learned models, and the data-loading share.
 
-    python benchmarks/model.py [--presets cpu nuscenes] [--methods detector futuredet]
+    python -m benchmarks.model [--presets cpu nuscenes] [--methods detector futuredet]
                                [--steps 3] [--nsweeps 10] [--device cpu]
-    python benchmarks/model.py --run RUN --data W [--frames 20]   # a trained FutureDet run
+    python -m benchmarks.model --run RUN --data W [--frames 20]   # a trained FutureDet run
+
+Run from the repository root: the toy world is the test fixture `tests/toyworld.py`, imported
+as `tests.toyworld` (`tests` and `benchmarks` are namespace packages there).
 
 With --run, a trained FutureDet run is timed per frame on the first val frames of W: the
 network, the decoding (per-step peaks), and the backcast association, which is also run by a
@@ -18,6 +21,7 @@ association; detector: detections rows).
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -25,19 +29,22 @@ from pathlib import Path
 import torch
 
 from futuredet.config import Method, Preset, apply_overrides, make_config
-from futuredet.data import FrameDataset, collate, load_frames
+from futuredet.data import FrameDataset, collate
+from futuredet.frames import load_frames
 from futuredet.infer import (
     associate_steps,
     autocast_dtype,
     class_gates,
     detections_table,
+    load_run,
     predict,
     predictions_table,
     prepare_model,
 )
-from futuredet.model import build_model, detection_loss
-from futuredet.toyworld import make_toy_workspace
+from futuredet.losses import detection_loss
+from futuredet.model import build_model
 from pipeline.workspace import Workspace
+from tests.toyworld import make_toy_workspace
 
 
 def bench(method: Method, preset: Preset, ws: Path, steps: int, nsweeps: int,
@@ -121,8 +128,6 @@ def naive_associate(res: list[dict], cfg) -> list[tuple[int, ...]]:
 def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dict:
     """Per-frame latency of a trained FutureDet run: network, decoding, association (ours and
     the naive loop)."""
-    from futuredet.infer import load_run
-
     cfg, model = load_run(run, device)
     if cfg.method is not Method.FUTUREDET:
         raise SystemExit(f"{run} is a {cfg.method.value} run; --run needs a FutureDet run")
@@ -169,8 +174,6 @@ def main() -> None:
     if args.run:
         if not args.data:
             raise SystemExit("--run needs --data")
-        import json
-
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v
                           for k, v in bench_run(args.run, args.data, args.frames,
                                                 device).items()}))

@@ -2,20 +2,24 @@
 
 One `Config` per method (`make_config(method, preset)`); command-line overrides
 `section.field=value` (or a bare `field=value` when the name is unique) are parsed into the
-dataclass field's own type by `apply_overrides`.
+dataclass field's own type by `apply_overrides` (`pipeline.settings`). A run records its
+config as `config_to_json` (with `CONFIG_VERSION`); `config_from_json` reads any recorded
+version through `migrate_config` and rejects unknown keys. After training only
+`INFERENCE_KEYS` may change (`apply_inference_overrides`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
-import types
-import typing
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
+from typing import Any
 
+from pipeline import settings
 from pipeline.errors import FdInputError
-from pipeline.schemas import NUM_STEPS, ObjectClass
+from pipeline.io import to_jsonable
+from pipeline.schemas import KEYFRAME_STEP_S, NUM_STEPS, ObjectClass
 
 
 class Method(str, enum.Enum):
@@ -56,7 +60,7 @@ class WarpCarry(str, enum.Enum):
     """What a cell carries on to the next step of FutureDet's warped recurrence."""
 
     STRONGEST = "strongest"  # the displacement of the arrival with the highest objectness
-    MEAN = "mean"  # the objectness-weighted mean of the arrivals (runs before 2026-12-16)
+    MEAN = "mean"  # the objectness-weighted mean of the arrivals (older runs: `migrate_config`)
 
 
 @dataclass(frozen=True)
@@ -126,7 +130,7 @@ class DataConfig:
     rot_range_rad: float = math.pi / 8
     scale_min: float = 0.95
     scale_max: float = 1.05
-    step_dt_s: float = 0.5  # time between keyframes (2 Hz)
+    step_dt_s: float = KEYFRAME_STEP_S  # time between the steps (keyframes, 2 Hz)
     copy_paste: bool = True  # trajectory copy-paste (only when augment is on)
     paste_static: int = 2  # per-frame caps by motion subclass (the reference's values)
     paste_linear: int = 4
@@ -290,99 +294,88 @@ def make_config(method: Method = Method.DETECTOR, preset: Preset = Preset.CPU) -
 
 # --- overrides ------------------------------------------------------------------------------
 
-_SECTIONS = ("grid", "model", "data", "target", "train", "decode")
+_FIXED = ("method", "preset")  # chosen by make_config, not by key=value overrides
+
+# Settings that `fd infer --set` may change on a trained run: the network's weights do not
+# depend on them. decode.*: peak decoding, association and ranking; data.nsweeps,
+# data.allow_missing_sweeps, data.remove_close_m: which LiDAR returns are read (sweep files the
+# data has, returns off its own ego vehicle); train.precision: autocast at inference.
+INFERENCE_KEYS = ("decode.*", "data.nsweeps", "data.allow_missing_sweeps", "data.remove_close_m",
+                  "train.precision")
 
 
-def _parse_value(text: str, tp: typing.Any, key: str) -> typing.Any:
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        parts = [p.strip() for p in text.strip("()[] ").split(",") if p.strip()]
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_parse_value(p, args[0], key) for p in parts)
-        if len(parts) != len(args):
-            raise FdInputError(f"--set {key}: expected {len(args)} comma-separated values")
-        return tuple(_parse_value(p, a, key) for p, a in zip(parts, args))
-    if origin in (typing.Union, types.UnionType):
-        raise FdInputError(f"--set {key}: unsupported field type")
-    try:
-        if tp is bool:
-            low = text.lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(text)
-        if isinstance(tp, type) and issubclass(tp, enum.Enum):
-            return tp(text)
-        if tp in (int, float, str):
-            return tp(text)
-    except ValueError:
-        choices = ""
-        if isinstance(tp, type) and issubclass(tp, enum.Enum):
-            choices = " (choices: " + ", ".join(e.value for e in tp) + ")"
-        raise FdInputError(f"--set {key}: cannot parse {text!r} as "
-                           f"{getattr(tp, '__name__', tp)}{choices}") from None
-    raise FdInputError(f"--set {key}: unsupported field type {tp}")
-
-
-def _section_hints(section: str) -> dict[str, typing.Any]:
-    cls = typing.get_type_hints(Config)[section]
-    return typing.get_type_hints(cls)
-
-
-def apply_overrides(cfg: Config, overrides: typing.Iterable[str]) -> Config:
+def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     """Apply `key=value` overrides; key is `section.field` or a field name unique across
     sections (`lr_max=3e-4`). Raises FdInputError on unknown keys or unparsable values."""
+    return settings.apply_overrides(cfg, overrides, fixed=_FIXED).validate()
+
+
+def is_inference_key(path: str) -> bool:
+    """Whether the dotted config path `path` is one of `INFERENCE_KEYS`."""
+    return any(path == k or (k.endswith(".*") and path.startswith(k[:-1])) for k in INFERENCE_KEYS)
+
+
+def apply_inference_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
+    """`apply_overrides` on a trained run's config, for `INFERENCE_KEYS` only: any other key
+    is an FdInputError naming it (the trained network depends on it)."""
+    overrides = list(overrides)
     for item in overrides:
-        if "=" not in item:
-            raise FdInputError(f"--set expects key=value, got {item!r}")
-        key, value = (s.strip() for s in item.split("=", 1))
-        if "." in key:
-            section, name = key.split(".", 1)
-            if section not in _SECTIONS or name not in _section_hints(section):
-                raise FdInputError(f"--set: unknown config key {key!r}")
-        else:
-            owners = [s for s in _SECTIONS if key in _section_hints(s)]
-            if len(owners) != 1:
-                known = ", ".join(f"{s}.{f.name}" for s in _SECTIONS
-                                  for f in fields(getattr(cfg, s)))
-                raise FdInputError(f"--set: unknown or ambiguous config key {key!r}; known: {known}"
-                                   if not owners else f"--set: key {key!r} is ambiguous "
-                                   f"({', '.join(owners)}); use section.{key}")
-            section, name = owners[0], key
-        parsed = _parse_value(value, _section_hints(section)[name], key)
-        cfg = replace(cfg, **{section: replace(getattr(cfg, section), **{name: parsed})})
-    return cfg.validate()
+        key, _ = settings.split_override(item)
+        path = settings.resolve_key(Config, key, fixed=_FIXED)
+        if not is_inference_key(path):
+            raise FdInputError(f"fd infer --set {key}: the trained network depends on {path}; "
+                               f"after training only {', '.join(INFERENCE_KEYS)} may be set")
+    return apply_overrides(cfg, overrides)
 
 
-def _from_json_value(value: typing.Any, tp: typing.Any) -> typing.Any:
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_from_json_value(v, args[0]) for v in value)
-        return tuple(_from_json_value(v, a) for v, a in zip(value, args))
-    if dataclasses.is_dataclass(tp):
-        hints = typing.get_type_hints(tp)
-        known = {f.name for f in fields(tp)}
-        return tp(**{k: _from_json_value(v, hints[k]) for k, v in value.items() if k in known})
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        return tp(value)
-    if tp is float:
-        return float(value)
-    return value
+# --- run records ----------------------------------------------------------------------------
+
+# Version of the config.json record a run writes. Adding, removing or renaming a field bumps
+# it, with a step in `migrate_config` that turns older records into the new layout (giving
+# an added field the value older runs were trained with).
+CONFIG_VERSION = 1
+
+# Version 0 (no config_version; runs before 2026-12-17): keys those runs may lack, with the
+# values they were trained with (they predate the field, whose default differs)
+_V0_MISSING = {("model", "warp_modes"): 0,  # before the warped recurrence
+               ("target", "step0_weight"): 1.0,  # before the step-0 loss weight
+               ("model", "warp_carry"): WarpCarry.MEAN.value}  # before the strongest arrival
 
 
-# keys added after runs were recorded without them → the value those runs were trained with
-_LEGACY_VALUES = {("model", "warp_modes"): 0, ("target", "step0_weight"): 1.0,
-                  ("model", "warp_carry"): WarpCarry.MEAN.value}
+def config_to_json(cfg: Config) -> dict[str, Any]:
+    """The run record of `cfg`: `to_jsonable(cfg)` with its `config_version`."""
+    return {"config_version": CONFIG_VERSION, **to_jsonable(cfg)}
 
 
-def config_from_json(obj: dict) -> Config:
-    """Inverse of `pipeline.io.to_jsonable(config)` (unknown keys are ignored; runs recorded
-    before the warped recurrence and the step-0 weight existed load as they were trained)."""
-    for (section, key), value in _LEGACY_VALUES.items():
-        if section in obj and key not in obj[section]:
-            obj = {**obj, section: {**obj[section], key: value}}
-    return _from_json_value(obj, Config).validate()
+def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
+    """A run's config record of any version → the current layout, without config_version.
+
+    Version 0 (unversioned): the keys of `_V0_MISSING` it lacks (in the sections it has) get
+    the values those runs were trained with; every other key it lacks gets its dataclass
+    default, as the unversioned reader did. Raises FdInputError for an unknown version."""
+    version = record.get("config_version", 0)
+    if not isinstance(version, int) or isinstance(version, bool) \
+            or not 0 <= version <= CONFIG_VERSION:
+        raise FdInputError(f"config_version {version!r} is not one this fd reads "
+                           f"(0 … {CONFIG_VERSION}); a newer fd wrote this run")
+    out = {k: v for k, v in record.items() if k != "config_version"}
+    if version == 0:
+        for (section, key), value in _V0_MISSING.items():
+            if isinstance(out.get(section), dict) and key not in out[section]:
+                out[section] = {**out[section], key: value}
+        out = _with_defaults(out, to_jsonable(Config()))
+    return out
+
+
+def _with_defaults(record: Any, defaults: Any) -> Any:
+    """`record` with the keys of `defaults` (nested dicts) it lacks taken from there."""
+    if not isinstance(record, dict) or not isinstance(defaults, dict):
+        return record
+    out = {k: _with_defaults(v, defaults.get(k)) for k, v in record.items()}
+    return {**{k: v for k, v in defaults.items() if k not in out}, **out}
+
+
+def config_from_json(record: dict[str, Any], where: str = "config") -> Config:
+    """Inverse of `config_to_json`, for records of any version (`migrate_config`). An unknown
+    key is an FdInputError naming it (`where`: the record's name, e.g. its path)."""
+    return settings.from_jsonable(Config, migrate_config(record), where).validate()

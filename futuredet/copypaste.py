@@ -18,15 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from futuredet.augment import GlobalAug
 from futuredet.config import Config
-from futuredet.data import Frame, GlobalAug, load_points
-from pipeline.io import write_parquet_atomic
-from pipeline.schemas import NUM_STEPS, Subclass
+from futuredet.frames import Frame, load_points
+from pipeline.io import read_table, write_parquet_atomic
+from pipeline.schemas import NUM_STEPS, SUBCLASSES
 
-SUBCLASSES = (Subclass.STATIC.value, Subclass.LINEAR.value, Subclass.NONLINEAR.value)
 DB_FILE = "gt_database.parquet"
 DB_POINTS_FILE = "gt_database_points.parquet"
 
@@ -106,8 +105,8 @@ def load_database(folder: Path) -> TrajectoryDB | None:
     folder = Path(folder)
     if not (folder / DB_FILE).exists() or not (folder / DB_POINTS_FILE).exists():
         return None
-    o = pq.read_table(folder / DB_FILE)
-    p = pq.read_table(folder / DB_POINTS_FILE)
+    o = read_table(folder / DB_FILE, "copy-paste database")
+    p = read_table(folder / DB_POINTS_FILE, "copy-paste database points")
     n = o.num_rows
     boxes = np.asarray(o.column("boxes").combine_chunks().flatten().to_numpy(),
                        dtype=np.float64).reshape(n, NUM_STEPS, 9)

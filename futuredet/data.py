@@ -1,300 +1,33 @@
-"""Frames for the learned models: accumulated LiDAR sweeps in the keyframe LiDAR frame, the
-ground-truth boxes of steps 0 … 6 in that frame, and consistent global augmentation.
-
-Box arrays are (…, 9) float: x, y, z (centre, m), w, l, h (m), yaw (rad), vx, vy (m/s); NaN
-marks a missing box (step beyond the annotation chain) or a missing velocity.
-Point arrays are (N, 5) float32: x, y, z (m), intensity, time lag (s, ≥ 0).
-"""
+"""The torch Dataset of the learned models: frames (`futuredet.frames`) → points and, for
+training, copy-paste and global augmentation and the CenterPoint targets; and the collate
+function that batches them."""
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
-import pyarrow as pa
-import pyarrow.compute as pc
 import torch
 
+from futuredet.augment import GlobalAug
 from futuredet.config import Config
-from pipeline.errors import FdInputError
-from pipeline.schemas import NUM_STEPS, mat44
-from pipeline.workspace import Workspace
+from futuredet.copypaste import TrajectoryDB, paste
+from futuredet.frames import Frame, load_points
+from futuredet.targets import build_targets
 
-BOX_DIM = 9
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One keyframe: its sweeps (keyframe first) and its ground truth in the keyframe frame."""
-
-    sample_token: str
-    lidar_to_global: np.ndarray  # (4, 4) keyframe LiDAR frame → global
-    paths: tuple[Path, ...]  # point files, keyframe first
-    sweep_to_keyframe: np.ndarray  # (n, 4, 4)
-    dt_s: np.ndarray  # (n,) time lag of each file, 0 for the keyframe
-    boxes: np.ndarray  # (M, NUM_STEPS, 9) float64 in the keyframe LiDAR frame
-    labels: np.ndarray  # (M,) int64 index into cfg.data.classes
-    num_lidar_pts: np.ndarray  # (M,) int64 at step 0
-    instance_tokens: tuple[str, ...]
-    subclass: tuple[str | None, ...] = ()  # prepared motion subclass (None: incomplete future)
-
-
-# --- geometry -------------------------------------------------------------------------------
-
-def _yaw_of(rot: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotations → (N,) yaw of their x axis projected on the ground plane."""
-    return np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
-
-
-def transform_boxes(boxes: np.ndarray, mat: np.ndarray) -> np.ndarray:
-    """Apply rigid (N, 4, 4) transforms (or one (4, 4)) to (N, 9) boxes: centres by the full
-    transform, yaw by the rotation's heading change, velocities by the rotation."""
-    boxes = np.asarray(boxes, dtype=np.float64)
-    mat = np.broadcast_to(np.asarray(mat, dtype=np.float64), (len(boxes), 4, 4))
-    rot, t = mat[:, :3, :3], mat[:, :3, 3]
-    out = boxes.copy()
-    out[:, 0:3] = np.einsum("nij,nj->ni", rot, boxes[:, 0:3]) + t
-    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], -1)
-    h = np.einsum("nij,nj->ni", rot, heading)
-    out[:, 6] = np.arctan2(h[:, 1], h[:, 0])
-    vel = np.stack([boxes[:, 7], boxes[:, 8], np.zeros(len(boxes))], -1)
-    out[:, 7:9] = np.einsum("nij,nj->ni", rot, vel)[:, :2]
-    return out
-
-
-def invert_rigid(mat: np.ndarray) -> np.ndarray:
-    """Inverse of (…, 4, 4) rigid transforms."""
-    mat = np.asarray(mat, dtype=np.float64)
-    out = np.zeros_like(mat)
-    rt = np.swapaxes(mat[..., :3, :3], -1, -2)
-    out[..., :3, :3] = rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, mat[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-# --- loading --------------------------------------------------------------------------------
-
-def _col(table: pa.Table, name: str) -> np.ndarray:
-    return table.column(name).to_numpy(zero_copy_only=False)
-
-
-def load_frames(ws: Workspace, cfg: Config, split: str | None) -> list[Frame]:
-    """Frames of `split` (all samples when None), ordered by scene and frame index.
-
-    Raises FdInputError for an empty split or missing point files (sweeps: unless
-    `cfg.data.allow_missing_sweeps`)."""
-    ws.require_dataset()
-    dataroot = ws.dataroot
-    samples = ws.read("samples")
-    if split is not None:
-        splits = sorted(set(_col(samples, "split").tolist()))
-        samples = samples.filter(pc.equal(samples.column("split"), split))
-        if samples.num_rows == 0:
-            raise FdInputError(f"split {split!r} has no samples in {ws.root} "
-                               f"(splits: {', '.join(map(str, splits))})")
-    order = np.lexsort((_col(samples, "frame_idx"), _col(samples, "scene_name").astype(str)))
-    samples = samples.take(pa.array(order))
-    tokens = _col(samples, "sample_token").astype(str)
-    index = {t: i for i, t in enumerate(tokens)}
-    l2g = mat44(samples.column("lidar_to_global"))
-
-    # sweeps 1 … nsweeps-1 per sample (the keyframe file comes from samples.lidar_path)
-    n = len(tokens)
-    paths: list[list[Path]] = [[dataroot / p] for p in _col(samples, "lidar_path").astype(str)]
-    mats: list[list[np.ndarray]] = [[np.eye(4)] for _ in range(n)]
-    dts: list[list[float]] = [[0.0] for _ in range(n)]
-    nsweeps = cfg.data.nsweeps
-    if nsweeps > 1:
-        sw = ws.read("sweeps")
-        sw = sw.filter(pc.and_(pc.greater(sw.column("sweep_idx"), 0),
-                               pc.less(sw.column("sweep_idx"), nsweeps)))
-        sw_tok = _col(sw, "sample_token").astype(str)
-        keep = np.array([t in index for t in sw_tok], dtype=bool)
-        sw = sw.filter(pa.array(keep))
-        sw_tok = sw_tok[keep]
-        sw_idx = _col(sw, "sweep_idx").astype(np.int64)
-        sw_mat = mat44(sw.column("sweep_to_keyframe"))
-        sw_dt = _col(sw, "dt_s").astype(np.float64)
-        sw_path = _col(sw, "lidar_path").astype(str)
-        missing = []
-        for j in np.lexsort((sw_idx, [index[t] for t in sw_tok])):
-            p = dataroot / sw_path[j]
-            if not os.path.exists(p):
-                missing.append(p)
-                continue
-            i = index[sw_tok[j]]
-            paths[i].append(p)
-            mats[i].append(sw_mat[j])
-            dts[i].append(float(sw_dt[j]))
-        found = sum(len(p) - 1 for p in paths)
-        if missing and not cfg.data.allow_missing_sweeps:
-            raise FdInputError(
-                f"{len(missing)} of {len(missing) + found} sweep files are missing "
-                f"(e.g. {missing[0]}); pass --set allow_missing_sweeps=true to proceed with fewer "
-                "sweeps, or --set nsweeps=1")
-    for i, p in enumerate(paths):
-        if not os.path.exists(p[0]):
-            raise FdInputError(f"keyframe point file missing: {p[0]} (sample {tokens[i]})")
-
-    boxes, labels, npts, inst, sub = _load_boxes(ws, cfg, index, l2g)
-    return [
-        Frame(sample_token=tokens[i], lidar_to_global=l2g[i], paths=tuple(paths[i]),
-              sweep_to_keyframe=np.stack(mats[i]), dt_s=np.asarray(dts[i]),
-              boxes=boxes[i], labels=labels[i], num_lidar_pts=npts[i],
-              instance_tokens=inst[i], subclass=sub[i])
-        for i in range(n)
-    ]
-
-
-def _load_boxes(ws: Workspace, cfg: Config, index: dict[str, int], l2g: np.ndarray):
-    """Per sample: (M, NUM_STEPS, 9) boxes in its keyframe LiDAR frame, labels, points, ids."""
-    n = len(index)
-    class_names = [c.value for c in cfg.data.classes]
-    tracks = ws.read("gt_tracks")
-    tracks = tracks.filter(pc.is_in(tracks.column("class"), pa.array(class_names)))
-    t_tok = _col(tracks, "sample_token").astype(str)
-    keep = np.array([t in index for t in t_tok], dtype=bool)
-    tracks = tracks.filter(pa.array(keep))
-    t_sample = np.array([index[t] for t in t_tok[keep]], dtype=np.int64)
-    t_inst = _col(tracks, "instance_token").astype(str)
-    t_label = np.array([class_names.index(c) for c in _col(tracks, "class").astype(str)],
-                       dtype=np.int64)
-    t_pts = np.nan_to_num(_col(tracks, "num_lidar_pts").astype(np.float64)).astype(np.int64)
-    t_key = np.char.add(np.char.add(t_tok[keep].astype(str), "/"), t_inst)
-    t_sub = np.asarray(tracks.column("subclass").to_pylist(), dtype=object)
-
-    gb = ws.read("gt_boxes")
-    b_key = np.char.add(np.char.add(_col(gb, "sample_token").astype(str), "/"),
-                        _col(gb, "instance_token").astype(str))
-    order = np.argsort(t_key)
-    pos = np.searchsorted(t_key[order], b_key)
-    if len(order):
-        pos = np.clip(pos, 0, len(order) - 1)
-        ok = t_key[order][pos] == b_key
-    else:
-        ok = np.zeros(len(b_key), dtype=bool)
-    b_track = order[pos[ok]]
-    step = _col(gb, "step").astype(np.int64)[ok]
-    in_range = (step >= 0) & (step < NUM_STEPS)
-    b_track, step = b_track[in_range], step[in_range]
-    cols = ["x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad", "vx_mps", "vy_mps"]
-    raw = np.stack([np.asarray(gb.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
-                    for c in cols], -1)[ok][in_range]
-    g2l = invert_rigid(l2g)
-    local = transform_boxes(raw, g2l[t_sample[b_track]])
-    all_boxes = np.full((len(t_key), NUM_STEPS, 9), np.nan)
-    all_boxes[b_track, step] = local
-    all_boxes[~np.isfinite(all_boxes[:, 0, 0])] = np.nan  # a track needs its step-0 box
-
-    by_sample = np.argsort(t_sample, kind="stable")
-    bounds = np.searchsorted(t_sample[by_sample], np.arange(n + 1))
-    out_b, out_l, out_p, out_i, out_s = [], [], [], [], []
-    for i in range(n):
-        sel = by_sample[bounds[i]:bounds[i + 1]]
-        sel = sel[np.isfinite(all_boxes[sel, 0, 0])]
-        out_b.append(all_boxes[sel])
-        out_l.append(t_label[sel])
-        out_p.append(t_pts[sel])
-        out_i.append(tuple(t_inst[sel].tolist()))
-        out_s.append(tuple(t_sub[sel].tolist()))
-    return out_b, out_l, out_p, out_i, out_s
-
-
-def load_points(frame: Frame, cfg: Config) -> np.ndarray:
-    """The frame's sweeps accumulated in the keyframe LiDAR frame: (N, 5) float32
-    x, y, z, intensity, lag (s)."""
-    chunks = []
-    for path, mat, dt in zip(frame.paths, frame.sweep_to_keyframe, frame.dt_s):
-        raw = np.fromfile(path, dtype=np.float32)
-        if raw.size % 5:
-            raise FdInputError(f"point file {path} is not float32 × 5")
-        pts = raw.reshape(-1, 5)
-        if cfg.data.remove_close_m > 0:
-            far = (np.abs(pts[:, 0]) >= cfg.data.remove_close_m) | (
-                np.abs(pts[:, 1]) >= cfg.data.remove_close_m)
-            pts = pts[far]
-        out = np.empty((len(pts), 5), dtype=np.float32)
-        m = mat.astype(np.float32)
-        out[:, :3] = pts[:, :3] @ m[:3, :3].T + m[:3, 3]
-        out[:, 3] = pts[:, 3]
-        out[:, 4] = dt
-        chunks.append(out)
-    return np.concatenate(chunks) if chunks else np.zeros((0, 5), np.float32)
-
-
-# --- augmentation ---------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class GlobalAug:
-    """A global BEV similarity: flip y (x axis mirror), flip x, rotate about z, scale."""
-
-    flip_y: bool = False  # y → −y
-    flip_x: bool = False  # x → −x
-    rot_rad: float = 0.0
-    scale: float = 1.0
-
-    @staticmethod
-    def sample(rng: np.random.Generator, cfg: Config) -> GlobalAug:
-        d = cfg.data
-        return GlobalAug(
-            flip_y=bool(d.flip and rng.random() < 0.5),
-            flip_x=bool(d.flip and rng.random() < 0.5),
-            rot_rad=float(rng.uniform(-d.rot_range_rad, d.rot_range_rad)),
-            scale=float(rng.uniform(d.scale_min, d.scale_max)),
-        )
-
-    def matrix(self) -> np.ndarray:
-        """(2, 2) linear map of BEV coordinates (flips first, then rotation, then scale)."""
-        f = np.diag([-1.0 if self.flip_x else 1.0, -1.0 if self.flip_y else 1.0])
-        c, s = np.cos(self.rot_rad), np.sin(self.rot_rad)
-        return self.scale * np.array([[c, -s], [s, c]]) @ f
-
-    def points(self, pts: np.ndarray) -> np.ndarray:
-        m = self.matrix().astype(np.float32)
-        out = pts.copy()
-        out[:, :2] = pts[:, :2] @ m.T
-        out[:, 2] = pts[:, 2] * np.float32(self.scale)
-        return out
-
-    def boxes(self, boxes: np.ndarray) -> np.ndarray:
-        """(…, 9) boxes; NaN entries stay NaN."""
-        m = self.matrix()
-        out = boxes.copy()
-        out[..., 0:2] = boxes[..., 0:2] @ m.T
-        out[..., 2] = boxes[..., 2] * self.scale
-        out[..., 3:6] = boxes[..., 3:6] * self.scale
-        yaw = boxes[..., 6]
-        if self.flip_x:
-            yaw = np.pi - yaw
-        if self.flip_y:
-            yaw = -yaw
-        yaw = yaw + self.rot_rad
-        out[..., 6] = np.arctan2(np.sin(yaw), np.cos(yaw))
-        out[..., 7:9] = boxes[..., 7:9] @ m.T
-        return out
-
-
-# --- torch dataset --------------------------------------------------------------------------
 
 class FrameDataset(torch.utils.data.Dataset):
     """Frames → model inputs and targets. Augmentation is seeded by (seed, epoch, index), so
     a resumed run sees the same samples as an uninterrupted one."""
 
     def __init__(self, frames: list[Frame], cfg: Config, train: bool, seed: int = 0,
-                 database=None):
+                 database: TrajectoryDB | None = None):
         self.frames, self.cfg, self.train, self.seed = frames, cfg, train, seed
-        self.database = database  # futuredet.copypaste.TrajectoryDB or None
+        self.database = database
         self.epoch = 0
 
     def __len__(self) -> int:
         return len(self.frames)
 
     def __getitem__(self, i: int) -> dict:
-        from futuredet.targets import build_targets
-
         frame = self.frames[i]
         pts = load_points(frame, self.cfg)
         boxes, labels = frame.boxes, frame.labels
@@ -302,8 +35,6 @@ class FrameDataset(torch.utils.data.Dataset):
             keep = frame.num_lidar_pts >= self.cfg.data.min_lidar_pts
             boxes, labels = boxes[keep], labels[keep]
             if self.cfg.data.augment and self.cfg.data.copy_paste and self.database is not None:
-                from futuredet.copypaste import paste
-
                 rng = np.random.default_rng([self.seed, self.epoch, i, 1])
                 pts, boxes, labels, _ = paste(pts, boxes, labels, self.database, rng, self.cfg,
                                               occupied=frame.boxes)

@@ -15,8 +15,16 @@ import torch
 from tqdm import tqdm
 
 from futuredet.association import Trajectories, associate, integrate_faf
-from futuredet.config import Config, CvHypothesis, Method, Precision, config_from_json
-from futuredet.data import Frame, FrameDataset, collate, load_frames, transform_boxes
+from futuredet.config import (
+    Config,
+    CvHypothesis,
+    Method,
+    Precision,
+    apply_inference_overrides,
+    config_from_json,
+)
+from futuredet.data import FrameDataset, collate
+from futuredet.frames import Frame, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
 from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
@@ -65,7 +73,7 @@ def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Det
     if not cfg_path.exists() or not ckpt.exists():
         raise FdInputError(f"{run} is not a training run folder (needs {CONFIG_FILE} and "
                            f"{CHECKPOINT}); run `fd train --out {run}` first")
-    cfg = config_from_json(json.loads(cfg_path.read_text()))
+    cfg = config_from_json(json.loads(cfg_path.read_text()), str(cfg_path))
     device = device or default_device()
     state = torch.load(ckpt, map_location=device, weights_only=True)
     model = build_model(cfg)
@@ -255,20 +263,13 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
     """Run a trained model on the samples of `split` (all when None) and write its table
     (detector: detections; FutureDet / FaF*: predictions) to `out` (a .parquet file, or a
     folder → out/<method>.parquet; default data/<table>/<method>.parquet). Raises
-    FdInputError on bad input, nothing written."""
-    from futuredet.config import apply_overrides
-
+    FdInputError on bad input, nothing written. `overrides`: `key=value` settings of
+    `futuredet.config.INFERENCE_KEYS` only (the trained network depends on the others)."""
     dev = torch.device(device) if device else default_device()
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
     cfg, model = load_run(Path(run), dev)
-    # inference-time settings (sweeps, decoding) may be overridden; the architecture may not
-    new = apply_overrides(cfg, overrides)
-    if (new.grid, new.model, new.target, new.train) != (cfg.grid, cfg.model, cfg.target, cfg.train) \
-            or new.method is not cfg.method:
-        raise FdInputError("fd infer --set may change data.* and decode.* keys only "
-                           "(the architecture comes from the run)")
-    cfg = new
+    cfg = apply_inference_overrides(cfg, overrides)
     model.cfg = cfg
     method = method or Path(run).resolve().name
     kind = "detections" if cfg.method is Method.DETECTOR else "predictions"

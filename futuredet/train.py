@@ -30,8 +30,10 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from futuredet.config import Config, Method, config_from_json
-from futuredet.data import FrameDataset, collate, load_frames
+from futuredet.config import Config, Method, config_from_json, config_to_json
+from futuredet.copypaste import build_database, load_database, save_database
+from futuredet.data import FrameDataset, collate
+from futuredet.frames import load_frames
 from futuredet.infer import (
     CHECKPOINT,
     CONFIG_FILE,
@@ -42,10 +44,13 @@ from futuredet.infer import (
     predictions_table,
     prepare_model,
 )
-from futuredet.model import build_model, detection_loss
+from futuredet.losses import detection_loss
+from futuredet.model import build_model
 from pipeline.errors import FdInputError
+from pipeline.evaluate import GroundTruth, evaluate_workspace
 from pipeline.io import (
     check_writable_dir,
+    read_table,
     to_jsonable,
     write_bytes_atomic,
     write_json_atomic,
@@ -95,7 +100,7 @@ def save_checkpoint(path: Path, model, optimizer, scheduler, position: dict, cfg
     buf = io.BytesIO()
     torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "position": position,
-                "config": json.dumps(to_jsonable(cfg), sort_keys=True)}, buf)
+                "config": json.dumps(config_to_json(cfg), sort_keys=True)}, buf)
     write_bytes_atomic(buf.getvalue(), path)
 
 
@@ -107,8 +112,6 @@ def validate(model, cfg: Config, data: Path, frames, gt=None) -> dict[str, float
     """Metrics on `frames` via the evaluator's API (paper profile, thresholds averaged):
     AP_det/<class> (all subclasses, K=1) and mAP_det over classes; for FutureDet / FaF*
     also mAP_f/<class>/K1 and /K5 (mean over motion subclasses)."""
-    from pipeline.evaluate import evaluate_workspace
-
     results, _ = predict(model, frames, cfg, batch_size=cfg.train.batch_size)
     forecasting = cfg.method is not Method.DETECTOR
     table = (predictions_table if forecasting else detections_table)(frames, results, cfg, "val")
@@ -148,7 +151,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     if resume:
         if not ckpt_path.exists():
             raise FdInputError(f"--resume: no checkpoint at {ckpt_path}")
-        saved = config_from_json(json.loads(cfg_path.read_text()))
+        saved = config_from_json(json.loads(cfg_path.read_text()), str(cfg_path))
         if cfg is not None and to_jsonable(cfg) != to_jsonable(saved):
             raise FdInputError(f"--resume: the given config differs from {cfg_path}; resume "
                                "without --config/--set or start a new run folder")
@@ -179,7 +182,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     if main:
         check_writable_dir(out / "checkpoints")
         if not resume:
-            write_json_atomic(cfg, cfg_path)
+            write_json_atomic(config_to_json(cfg), cfg_path)
 
     tc = cfg.train
     torch.manual_seed(tc.seed)
@@ -201,8 +204,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         scheduler.load_state_dict(state["scheduler"])
         position = {k: int(v) for k, v in state["position"].items()}
         if (out / TRAIN_LOG_FILE).exists():
-            import pyarrow.parquet as pq
-            log_rows = pq.read_table(out / TRAIN_LOG_FILE).to_pylist()
+            log_rows = read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
     net = model
     if world > 1:
         if dev.type == "cuda":  # batch statistics over all GPUs (same state-dict keys)
@@ -212,8 +214,6 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     dtype = autocast_dtype(cfg, dev)
     database = None
     if cfg.data.augment and cfg.data.copy_paste:
-        from futuredet.copypaste import build_database, load_database, save_database
-
         if main and load_database(out) is None:
             save_database(build_database(train_frames, cfg, progress=progress), out)
         if world > 1:
@@ -222,7 +222,6 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     dataset = FrameDataset(train_frames, cfg, train=True, seed=tc.seed, database=database)
     gt = None
     if main and val_frames:
-        from pipeline.evaluate import GroundTruth
         gt = GroundTruth.from_workspace(Path(data))
 
     t_start = time.perf_counter()

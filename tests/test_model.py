@@ -3,8 +3,10 @@ losses, heads (fast; tiny grids)."""
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from futuredet.augment import GlobalAug
 from futuredet.config import (
+    CONFIG_VERSION,
     Config,
     GridConfig,
     Method,
@@ -21,20 +25,19 @@ from futuredet.config import (
     WarpCarry,
     apply_overrides,
     config_from_json,
+    config_to_json,
     make_config,
+    migrate_config,
 )
-from futuredet.data import GlobalAug, invert_rigid, transform_boxes
-from futuredet.model import (
-    Detector,
-    StepHeads,
+from futuredet.frames import invert_rigid, transform_boxes
+from futuredet.losses import (
     dense_velocity_loss,
     detection_loss,
     focal_loss,
-    forward_splat,
     regression_loss,
-    strongest_arrival,
     warp_loss,
 )
+from futuredet.model import Detector, StepHeads
 from futuredet.pillars import (
     PillarEncoder,
     motion_correlation,
@@ -53,10 +56,12 @@ from futuredet.targets import (
     encode_boxes,
     gaussian_radius,
 )
+from futuredet.warp import forward_splat, strongest_arrival, warp_step
 from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable
 from pipeline.schemas import NUM_STEPS, ObjectClass
 
+V0_CONFIG = Path(__file__).parent / "data" / "futuredet_config_v0.json"
 TINY = ["x_min_m=-6.4", "x_max_m=6.4", "y_min_m=-6.4", "y_max_m=6.4", "pillar_m=0.2",
         "pfn_channels=8", "layer_nums=0,1", "layer_strides=2,2", "layer_channels=8,16",
         "up_channels=8,8", "out_stride=2", "head_channels=8", "head_conv_channels=8",
@@ -97,7 +102,30 @@ def test_overrides_are_typed():
 
 def test_config_json_round_trip():
     cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
-    assert config_from_json(to_jsonable(cfg)) == cfg
+    record = config_to_json(cfg)
+    assert record["config_version"] == CONFIG_VERSION == 1
+    assert config_from_json(record) == cfg
+
+
+def test_unknown_or_missing_config_keys_are_errors_naming_them():
+    record = config_to_json(make_config(Method.FUTUREDET))
+    record["model"]["warp_mode"] = 3  # misspelt: was silently dropped, the default used
+    with pytest.raises(FdInputError, match=r"run/config.json: unknown key 'model.warp_mode'"):
+        config_from_json(record, "run/config.json")
+    record = config_to_json(make_config(Method.FUTUREDET))
+    record["extra"] = {}
+    with pytest.raises(FdInputError, match="unknown key 'extra'"):
+        config_from_json(record)
+    record = config_to_json(make_config(Method.FUTUREDET))
+    del record["decode"]["mode_beam"]  # a current record is complete: no silent default
+    with pytest.raises(FdInputError, match="missing key 'decode.mode_beam'"):
+        config_from_json(record)
+    record = config_to_json(make_config(Method.FUTUREDET))
+    record["model"]["warp_carry"] = "median"
+    with pytest.raises(FdInputError, match="model.warp_carry = 'median' is not one of"):
+        config_from_json(record)
+    with pytest.raises(FdInputError, match="config_version 2 is not one this fd reads"):
+        config_from_json({**config_to_json(make_config()), "config_version": 2})
 
 
 # --- geometry / augmentation ----------------------------------------------------------------
@@ -597,7 +625,8 @@ def test_step0_weight_mixes_the_step_losses():
     boxes = np.full((1, NUM_STEPS, 9), np.nan)
     for s in range(NUM_STEPS):
         boxes[0, s] = [0.5 * s, 0.0, 0.0, 2.0, 4.5, 1.6, 0.0, 1.0, 0.0]
-    batch = {k: torch.from_numpy(v)[None] for k, v in build_targets(boxes, np.array([0]), cfg).items()}
+    targets = build_targets(boxes, np.array([0]), cfg)
+    batch = {k: torch.from_numpy(v)[None] for k, v in targets.items()}
     hm = torch.randn(1, NUM_STEPS, 2, h, w)
     code = torch.randn(1, NUM_STEPS, 2, code_dim(cfg), h, w)
     per_step = (focal_loss(hm, batch["hm"], batch["ind"], batch["mask"])
@@ -607,16 +636,40 @@ def test_step0_weight_mixes_the_step_losses():
     assert total.item() == pytest.approx(expect.item(), rel=1e-5)
 
 
-def test_runs_recorded_before_the_warp_load_as_trained():
-    old = to_jsonable(make_config(Method.FUTUREDET))
-    del old["model"]["warp_modes"], old["target"]["step0_weight"]
+def test_old_run_config_loads_to_the_values_it_loaded_to_before():
+    """tests/data/futuredet_config_v0.json is the config.json the code before config_version
+    wrote for `fd train --config futuredet --max-steps 3` on a toy world (small grid); it
+    loaded to exactly its own values."""
+    old = json.loads(V0_CONFIG.read_text())
+    assert "config_version" not in old
     cfg = config_from_json(old)
-    assert cfg.model.warp_modes == 0 and cfg.target.step0_weight == 1.0
-    assert config_from_json(to_jsonable(make_config(Method.FUTUREDET))).model.warp_modes == 2
-    del old["model"]["warp_carry"]  # warped runs recorded before the strongest-arrival carry
-    old["model"]["warp_modes"] = 2
-    assert config_from_json(old).model.warp_carry is WarpCarry.MEAN
+    assert to_jsonable(cfg) == old
+    assert cfg.method is Method.FUTUREDET and cfg.grid.pillar_m == 0.2
+    assert (cfg.model.warp_modes, cfg.model.warp_carry) == (2, WarpCarry.STRONGEST)
+
+
+def test_old_run_configs_lacking_later_keys_load_as_trained():
+    """Unversioned records from before a field existed: warp_modes, step0_weight and
+    warp_carry take the values those runs were trained with (as before: 0, 1, mean); any other
+    missing key its default (as before); an unknown key is now an error."""
+    old = json.loads(V0_CONFIG.read_text())
+    del old["model"]["warp_modes"], old["target"]["step0_weight"], old["model"]["warp_carry"]
+    del old["decode"]["mode_beam"], old["model"]["time_bins"]
+    cfg = config_from_json(old)
+    assert (cfg.model.warp_modes, cfg.target.step0_weight) == (0, 1.0)
+    assert cfg.model.warp_carry is WarpCarry.MEAN
+    assert (cfg.decode.mode_beam, cfg.model.time_bins) == (5, 5)
+    warped = json.loads(V0_CONFIG.read_text())
+    del warped["model"]["warp_carry"]  # warped runs recorded before the strongest-arrival carry
+    cfg = config_from_json(warped)
+    assert cfg.model.warp_modes == 2 and cfg.model.warp_carry is WarpCarry.MEAN
     assert make_config(Method.FUTUREDET).model.warp_carry is WarpCarry.STRONGEST
+    # the migration fills only unversioned records
+    current = config_to_json(make_config(Method.FUTUREDET))
+    assert migrate_config(current) == to_jsonable(make_config(Method.FUTUREDET))
+    warped["model"]["warp_modez"] = 2
+    with pytest.raises(FdInputError, match="unknown key 'model.warp_modez'"):
+        config_from_json(warped)
 
 
 def test_strongest_arrival_hand_case():
@@ -650,7 +703,8 @@ def test_carried_velocity_of_a_car_whose_velocity_fades_ahead_of_it(carry):
     cells lands on the centre's destination. With zero residuals (pure constant velocity) the
     strongest arrival carries the centre's velocity for all six steps; the weighted mean of the
     arrivals slows the car to 0.69 of its speed at the first step, so its chain falls behind —
-    the decay `benchmarks/chain_probe.py --zero-residuals` measured on a run with that carry."""
+    the decay `scripts/research/chain_probe.py --zero-residuals` measured on a run with that
+    carry."""
     cfg = tiny(Method.FUTUREDET, "warp_modes=2", f"warp_carry={carry.value}")
     heads = StepHeads(16, cfg)
     v_cells, h, w = 4.0, 9, 48
@@ -665,7 +719,10 @@ def test_carried_velocity_of_a_car_whose_velocity_fades_ahead_of_it(carry):
     for _ in range(NUM_STEPS - 1):
         x += round(base[0, 0, 4, x].item() * heads.code_to_cells)
         flow = torch.cat([base[:, None].expand(-1, 2, -1, -1, -1), torch.zeros(1, 2, 1, h, w)], 2)
-        moved, objectness, base = heads.warp(features, flow, objectness)
+        moved, objectness, base = warp_step(features, flow, objectness,
+                                            max_code=heads.warp_max_code,
+                                            code_to_cells=heads.code_to_cells,
+                                            carry=heads.warp_carry)
         assert moved.shape == (1, 4 + 3, h, w)
         speeds.append(base[0, 0, 4, x].item() * heads.code_to_cells)
     if carry is WarpCarry.STRONGEST:

@@ -4,34 +4,49 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from toyworld import make_toy_workspace
 
+from futuredet.augment import GlobalAug
 from futuredet.config import apply_overrides, make_config
 from futuredet.copypaste import (
-    SUBCLASSES,
     build_database,
     load_database,
     paste,
     points_in_moving_box,
     save_database,
 )
-from futuredet.data import FrameDataset, GlobalAug, load_frames, load_points
-from futuredet.toyworld import make_toy_workspace
+from futuredet.data import FrameDataset
+from futuredet.frames import load_frames, load_points
 from pipeline.geometry import bev_iou
+from pipeline.schemas import SUBCLASSES
 from pipeline.workspace import Workspace
+
+
+def _read_only(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.setflags(write=False)
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
+    """3 scenes × 3 frames of 5 cars and 3 pedestrians; its arrays are read-only, so no test
+    can change what the others see."""
     root = make_toy_workspace(tmp_path_factory.mktemp("cp"), scenes=3, frames=3, nsweeps=3,
                               cars=5, pedestrians=3, extent_m=30, ground_points=500)
     cfg = apply_overrides(make_config(), ["nsweeps=3", "paste_min_pts=1"])
     frames = load_frames(Workspace(root), cfg, "train")
-    return cfg, frames, build_database(frames, cfg)
+    db = build_database(frames, cfg)
+    for f in frames:
+        _read_only(f.boxes, f.labels, f.num_lidar_pts, f.sweep_to_keyframe, f.dt_s)
+    _read_only(db.boxes, db.labels, db.subclass, db.points, db.offsets)
+    return cfg, frames, db
 
 
 def test_database_entries(world, tmp_path):
     _cfg, frames, db = world
-    assert len(db) == sum(len(f.labels) for f in frames)  # toy futures are all complete
+    # every toy future is complete: 9 frames × 8 objects, in the three subclasses' code order
+    assert len(db) == sum(len(f.labels) for f in frames) == 72
+    assert SUBCLASSES == ("static", "linear", "nonlinear")
     assert set(db.subclass.tolist()) <= {0, 1, 2} and np.isfinite(db.boxes).all()
     for e in range(0, len(db), 7):
         p = db.entry_points(e)
@@ -61,7 +76,7 @@ def test_paste_consistent_and_collision_free(world, seed):
     out_pts, boxes, labels, entries = paste(pts, frame.boxes, frame.labels, db, rng, cfg)
     m = len(frame.boxes)
     pasted = boxes[m:]
-    assert len(pasted) == len(entries) == len(labels) - m
+    assert len(pasted) == len(entries) == len(labels) - m > 0
     counts = np.bincount(db.subclass[entries], minlength=3)
     assert counts[0] <= 2 and counts[1] <= 3 and counts[2] <= 6
     np.testing.assert_array_equal(labels[m:], db.labels[entries])
@@ -92,7 +107,6 @@ def test_dataset_applies_copy_paste_deterministically(world):
     plain = FrameDataset(frames, apply_overrides(cfg, ["copy_paste=false"]), train=True, seed=3)[1]
     assert a["mask"].sum() == b["mask"].sum() and (a["points"] == b["points"]).all()
     assert a["mask"].sum() > plain["mask"].sum()
-    assert len(SUBCLASSES) == 3
 
 
 def test_empty_database_round_trip(tmp_path, world):

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
 import socket
 from pathlib import Path
@@ -12,16 +14,18 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import torch
+from toyworld import make_toy_workspace
 from typer.testing import CliRunner
 
 import futuredet.train as train_mod
-from futuredet.config import Method, apply_overrides, make_config
+from fd.cli import app, main
+from futuredet.config import INFERENCE_KEYS, Method, apply_overrides, make_config
+from futuredet.frames import load_frames
 from futuredet.infer import infer, load_run
-from futuredet.toyworld import make_toy_workspace
 from futuredet.train import epoch_order, train
-from pipeline.cli import app
 from pipeline.errors import FdInputError
-from pipeline.schemas import DETECTIONS, TRAIN_LOG
+from pipeline.schemas import DETECTIONS, PREDICTIONS, TRAIN_LOG
+from pipeline.workspace import Workspace
 
 SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
          "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
@@ -29,10 +33,15 @@ SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pill
          "num_workers=0", "val_split=train"]
 
 
+TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
+       "car_speed_max_mps": 2.0}
+
+
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory) -> Path:
-    return make_toy_workspace(tmp_path_factory.mktemp("toy"), frames=4, nsweeps=2, cars=3,
-                              pedestrians=1, extent_m=8, car_speed_max_mps=2.0)
+    """A toy workspace shared by the module's tests: never written after it is made (a test
+    that writes into a workspace makes its own)."""
+    return make_toy_workspace(tmp_path_factory.mktemp("toy"), **TOY)
 
 
 def small(*extra: str, method: Method = Method.DETECTOR):
@@ -56,7 +65,7 @@ def test_overfit_reaches_ap_det(toy, tmp_path):
     r = train(cfg, toy, tmp_path / "run", progress=False)
     assert r.global_step == 120 and not r.interrupted
     cfg, model = load_run(tmp_path / "run")
-    frames = train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
+    frames = load_frames(Workspace(toy), cfg, "train")
     val = train_mod.validate(model, cfg, toy, frames)
     assert val["AP_det/car"] >= 0.9
     log = pq.read_table(tmp_path / "run" / "train_log.parquet")
@@ -142,27 +151,21 @@ def test_cli_train_infer_and_errors(toy, tmp_path):
                               "--split", "train", "--out", str(tmp_path / "d.parquet")])
     assert res.exit_code == 0, res.output
     assert "frames/s" in res.output and (tmp_path / "d.parquet").exists()
-    from pipeline.cli import main
     with pytest.raises(SystemExit) as exc:
         main(["train", "--data", str(toy), "--out", str(tmp_path / "r2"), "--set", "nope=1"])
     assert exc.value.code == 2
 
 
-def test_missing_sweeps_message(toy, tmp_path):
+def test_missing_sweeps_message(tmp_path):
+    ws = Workspace(make_toy_workspace(tmp_path / "toy", **TOY))  # its own: a file is deleted
     cfg = small("nsweeps=5")  # the toy world has 2 per keyframe: fine (fewer rows, no files)
-    frames = train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
-    assert all(len(f.paths) == 2 for f in frames)
-    victim = frames[0].paths[1]
-    moved = victim.with_suffix(".bak")
-    victim.rename(moved)
-    try:
-        with pytest.raises(FdInputError, match="allow_missing_sweeps"):
-            train_mod.load_frames(train_mod.Workspace(toy), cfg, "train")
-        ok = train_mod.load_frames(train_mod.Workspace(toy), small("allow_missing_sweeps=true"),
-                                   "train")
-        assert len(ok[0].paths) == 1
-    finally:
-        moved.rename(victim)
+    frames = load_frames(ws, cfg, "train")
+    assert [len(f.paths) for f in frames] == [2] * 4
+    frames[0].paths[1].unlink()
+    with pytest.raises(FdInputError, match="allow_missing_sweeps"):
+        load_frames(ws, cfg, "train")
+    ok = load_frames(ws, small("allow_missing_sweeps=true"), "train")
+    assert [len(f.paths) for f in ok] == [1, 2, 2, 2]
 
 
 def test_infer_on_real_scene(real_workspace, toy, tmp_path):
@@ -175,7 +178,7 @@ def test_infer_on_real_scene(real_workspace, toy, tmp_path):
     t = pq.read_table(r.out)
     assert r.frames == 41 and t.num_rows == 41 * 2 * 5
     # global coordinates: near the ego poses of the scene, far from the LiDAR origin
-    s = train_mod.Workspace(real_workspace).read("samples")
+    s = Workspace(real_workspace).read("samples")
     ego = np.stack([s.column("ego_x_m").to_numpy(), s.column("ego_y_m").to_numpy()], 1)
     xy = np.stack([t.column("x_m").to_numpy(), t.column("y_m").to_numpy()], 1)
     assert np.min(np.linalg.norm(xy[:, None] - ego[None], axis=-1), axis=1).max() < 25
@@ -211,10 +214,11 @@ def test_forecasting_runs_write_predictions(toy, tmp_path, method):
                 method=method)
     r = train(cfg, toy, tmp_path / "run", max_steps=2, progress=False)
     assert r.global_step == 2
-    r = infer(tmp_path / "run", toy, None, split="train", progress=False, num_workers=0)
-    assert r.kind == "predictions" and r.out == toy / "predictions" / "run.parquet"
+    ws = tmp_path / "ws"  # a copy: the default output goes into the workspace
+    shutil.copytree(toy, ws)
+    r = infer(tmp_path / "run", ws, None, split="train", progress=False, num_workers=0)
+    assert r.kind == "predictions" and r.out == ws / "predictions" / "run.parquet"
     t = pq.read_table(r.out)
-    from pipeline.schemas import PREDICTIONS
     assert t.schema.equals(PREDICTIONS) and t.num_rows > 0
     step = t.column("step").to_numpy()
     assert np.bincount(step).tolist() == [t.num_rows // 7] * 7  # every hypothesis has 7 steps
@@ -240,11 +244,44 @@ def test_forecasting_runs_write_predictions(toy, tmp_path, method):
         assert t.num_rows == t0.num_rows + 5 * n_det * 7
         top = [x.filter(pc.equal(x["hypothesis"], 0)).column("x_m").to_pylist() for x in (t0, t2)]
         assert top[0] == top[1]
-    r.out.unlink()
 
 
-def test_infer_rejects_architecture_overrides(toy, tmp_path):
+def test_infer_accepts_only_inference_keys(toy, tmp_path):
+    """After training, `fd infer --set` may change the decoding and which returns are read;
+    a key the trained network depends on is an error naming it and what may be set."""
     train(small("epochs=1", "validate=false"), toy, tmp_path / "run", max_steps=1, progress=False)
-    with pytest.raises(FdInputError, match="data"):
-        infer(tmp_path / "run", toy, tmp_path / "d.parquet", split="train", progress=False,
-              overrides=("head_channels=8",))
+    assert INFERENCE_KEYS == ("decode.*", "data.nsweeps", "data.allow_missing_sweeps",
+                              "data.remove_close_m", "train.precision")
+    for key in ["head_channels=8", "model.warp_modes=0", "classes=car", "data.step_dt_s=0.25",
+                "target.vel_scale_mps=2", "train.lr_max=1", "grid.pillar_m=0.4",
+                "augment=false", "data.train_split=val"]:
+        name = key.split("=")[0]
+        with pytest.raises(FdInputError, match=rf"fd infer --set {name}: the trained network "
+                           r"depends on \w+\.\w+; after training only decode\.\*, "
+                           r"data\.nsweeps, .* may be set"):
+            infer(tmp_path / "run", toy, tmp_path / "d.parquet", split="train", progress=False,
+                  overrides=(key,))
+    assert not (tmp_path / "d.parquet").exists()
+    with pytest.raises(FdInputError, match="unknown or ambiguous config key 'nope'"):
+        infer(tmp_path / "run", toy, tmp_path / "d.parquet", overrides=("nope=1",),
+              progress=False)
+    r = infer(tmp_path / "run", toy, tmp_path / "d.parquet", split="train", progress=False,
+              num_workers=0, overrides=("decode.score_threshold=0.0", "max_per_class=3",
+                                        "nsweeps=1", "data.allow_missing_sweeps=true",
+                                        "remove_close_m=0.5", "train.precision=fp32"))
+    assert r.rows == 4 * 2 * 3  # every frame: 3 peaks per class above a zero threshold
+    # the run's own record is unchanged
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["config_version"] == 1 and saved["decode"]["max_per_class"] == 100
+
+
+def test_cli_infer_rejects_a_network_key(toy, tmp_path, capsys):
+    train(small("epochs=1", "validate=false"), toy, tmp_path / "run", max_steps=1, progress=False)
+    with pytest.raises(SystemExit) as exc:
+        main(["infer", "--run", str(tmp_path / "run"), "--data", str(toy), "--out",
+              str(tmp_path / "d.parquet"), "--set", "model.head_channels=8"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fd: error: fd infer --set model.head_channels: the trained network "
+                          "depends on model.head_channels; after training only decode.*, ")
+    assert err.count("\n") == 1

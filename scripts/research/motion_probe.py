@@ -7,7 +7,7 @@ their centre cell and its mean predicted speed — on the training frames and on
 frames of the same split. A configuration that cannot perceive motion keeps |v_pred| near 0
 (the static majority's answer) however low the training loss goes.
 
-    python benchmarks/motion_probe.py --data ws/demo --frames 64 --epochs 6 \
+    python scripts/research/motion_probe.py --data ws/demo --frames 64 --epochs 6 \
         --set vel_code_weight=2.0 --set time_bins=5 --set corr_step=4
 """
 
@@ -22,9 +22,11 @@ import numpy as np
 import torch
 
 from futuredet.config import Method, apply_overrides, make_config
-from futuredet.data import FrameDataset, collate, load_frames
+from futuredet.data import FrameDataset, collate
+from futuredet.frames import load_frames
 from futuredet.infer import autocast_dtype, prepare_model
-from futuredet.model import build_model, detection_loss
+from futuredet.losses import detection_loss
+from futuredet.model import build_model
 from pipeline.workspace import Workspace
 
 

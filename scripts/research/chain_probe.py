@@ -5,7 +5,7 @@ mode of every step (the path the splatted features take) and compare the positio
 truth and with the same model's step-0 velocity held constant. `--zero-residuals` removes
 the learnt residuals, so the chain moves by the carried constant-velocity base alone.
 
-    python benchmarks/chain_probe.py --run RUN --data WORKSPACE [--class-index 0]
+    python scripts/research/chain_probe.py --run RUN --data WORKSPACE [--class-index 0]
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from futuredet.data import FrameDataset, collate, load_frames
+from futuredet.data import FrameDataset, collate
+from futuredet.frames import load_frames
 from futuredet.infer import load_run
 from pipeline.workspace import Workspace
 
