@@ -335,8 +335,8 @@ def apply_inference_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 # an added field the value older runs were trained with).
 CONFIG_VERSION = 1
 
-# Version 0 (no config_version; runs before 2026-12-17): keys those runs may lack, with the
-# values they were trained with (they predate the field, whose default differs)
+# Version 0 (no config_version: runs written before it existed): keys those runs may lack, with
+# the values they were trained with (they predate the field, whose default differs)
 _V0_MISSING = {("model", "warp_modes"): 0,  # before the warped recurrence
                ("target", "step0_weight"): 1.0,  # before the step-0 loss weight
                ("model", "warp_carry"): WarpCarry.MEAN.value}  # before the strongest arrival
@@ -356,8 +356,8 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     version = record.get("config_version", 0)
     if not isinstance(version, int) or isinstance(version, bool) \
             or not 0 <= version <= CONFIG_VERSION:
-        raise FdInputError(f"config_version {version!r} is not one this fd reads "
-                           f"(0 … {CONFIG_VERSION}); a newer fd wrote this run")
+        raise FdInputError(f"config_version {version!r}: this fd reads run configs of version "
+                           f"0 … {CONFIG_VERSION} only")
     out = {k: v for k, v in record.items() if k != "config_version"}
     if version == 0:
         for (section, key), value in _V0_MISSING.items():

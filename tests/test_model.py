@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +57,7 @@ from futuredet.targets import (
     gaussian_radius,
 )
 from futuredet.warp import forward_splat, strongest_arrival, warp_step
+from pipeline import settings as pipeline_settings
 from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable
 from pipeline.schemas import NUM_STEPS, ObjectClass
@@ -100,6 +101,53 @@ def test_overrides_are_typed():
             apply_overrides(make_config(), [bad])
 
 
+@dataclass(frozen=True)
+class _Section:
+    k: int = 1
+    name: str = "a"
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """A settings class like the evaluator's or simdet's: values at the top and a section."""
+
+    seed: int = 0
+    scale: float = 1.0
+    on: bool = False
+    precision: Precision = Precision.FP32
+    sizes: tuple[int, ...] = (1,)
+    inner: _Section = field(default_factory=_Section)
+
+
+def test_generic_settings_overrides_and_strict_records():
+    got = pipeline_settings.apply_overrides(
+        _Settings(), ["seed=3", "on=yes", "inner.k=4", "name=b", "sizes=(2, 3)", "scale=2",
+                      "precision=bf16"])
+    assert got == _Settings(3, 2.0, True, Precision.BF16, (2, 3), _Section(4, "b"))
+    assert isinstance(got.scale, float)
+    assert pipeline_settings.value_paths(_Settings, fixed=("seed",)) == {
+        "scale": float, "on": bool, "precision": Precision, "sizes": tuple[int, ...],
+        "inner.k": int, "inner.name": str}
+    for bad, msg in [("inner.nope=1", "unknown config key 'inner.nope'"),
+                     ("nope=1", "unknown or ambiguous config key 'nope'; known: seed, scale"),
+                     ("seed=x", "cannot parse 'x' as int"), ("on=2", "cannot parse '2' as bool"),
+                     ("precision=fp8", r"choices: auto, fp32, bf16"), ("seed", "key=value")]:
+        with pytest.raises(FdInputError, match=msg):
+            pipeline_settings.apply_overrides(_Settings(), [bad])
+    with pytest.raises(FdInputError, match="unknown or ambiguous config key 'seed'; known: scale"):
+        pipeline_settings.apply_overrides(_Settings(), ["seed=1"], fixed=("seed",))
+    record = to_jsonable(got)
+    assert pipeline_settings.from_jsonable(_Settings, record) == got
+    for change, msg in [({"extra": 1}, "s.json: unknown key 'extra'"),
+                        ({"inner": {"k": 4}}, "s.json: missing key 'inner.name'"),
+                        ({"seed": "3"}, "s.json: seed = '3' is not a int"),
+                        ({"on": 1}, "s.json: on = 1 is not a bool"),
+                        ({"seed": True}, "s.json: seed = True is not a int"),
+                        ({"sizes": 2}, "s.json: sizes must be a list")]:
+        with pytest.raises(FdInputError, match=msg):
+            pipeline_settings.from_jsonable(_Settings, {**record, **change}, "s.json")
+
+
 def test_config_json_round_trip():
     cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
     record = config_to_json(cfg)
@@ -124,7 +172,8 @@ def test_unknown_or_missing_config_keys_are_errors_naming_them():
     record["model"]["warp_carry"] = "median"
     with pytest.raises(FdInputError, match="model.warp_carry = 'median' is not one of"):
         config_from_json(record)
-    with pytest.raises(FdInputError, match="config_version 2 is not one this fd reads"):
+    with pytest.raises(FdInputError, match="config_version 2: this fd reads run configs of "
+                       "version 0 … 1 only"):
         config_from_json({**config_to_json(make_config()), "config_version": 2})
 
 
