@@ -19,7 +19,8 @@ VELOCITY_MAX_TIME_DIFF_S = 1.5  # as nuscenes-devkit NuScenes.box_velocity
 def bev_corners(x, y, w, l, yaw) -> np.ndarray:
     """(N,) arrays (or scalars, broadcast) → (N, 4, 2) BEV corners, counter-clockwise, in
     metres: front-left, rear-left, rear-right, front-right."""
-    x, y, w, l, yaw = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (x, y, w, l, yaw))
+    x, y, w, l, yaw = np.broadcast_arrays(
+        *(np.asarray(a, dtype=np.float64).reshape(-1) for a in (x, y, w, l, yaw)))
     c, s = np.cos(yaw), np.sin(yaw)
     # local (along, across) offsets of the 4 corners
     dl = np.array([0.5, -0.5, -0.5, 0.5])[None, :] * l[:, None]

@@ -195,7 +195,7 @@ def test_cli_exit_code_and_stderr(real_root, tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "prepare", "--dataroot",
+    proc = subprocess.run([sys.executable, "-m", "fd.cli", "prepare", "--dataroot",
                            str(real_root), "--version", "v9.9", "--out", str(tmp_path / "w")],
                           capture_output=True, text=True)
     assert proc.returncode == 2

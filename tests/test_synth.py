@@ -6,12 +6,16 @@ import collections
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.errors import FdInputError
+from pipeline.geometry import bev_corners
+from pipeline.io import read_table
+from pipeline.prepare import prepare_workspace
 from pipeline.synth import (
     LidarParams,
     MotionMix,
@@ -20,16 +24,17 @@ from pipeline.synth import (
     splits_for,
     synthesize,
 )
-from pipeline.synth.agents import CAR, EGO, PED, annotated_keyframes, keyframe_subclasses
+from pipeline.synth.agents import CAR, EGO, PED, _Candidate, _Roster
+from pipeline.synth.collisions import Footprints
 from pipeline.synth.config import KEYFRAME_EVERY, SWEEP_HZ
+from pipeline.synth.labels import annotated_keyframes, annotation_velocity, keyframe_subclasses
 from pipeline.synth.lidar import Lidar, SceneCaster
-from pipeline.synth.world import _rect_corners
 from pipeline.synth.writer import (
     LIDAR_TRANSLATION,
-    _yaw_matrix,
     dump_table,
     join_chunks,
     table_chunk,
+    yaw_matrix,
 )
 
 TINY = SynthConfig(scenes=2, duration_s=4.0, seed=3, lidar=LidarParams(azimuth_steps=500))
@@ -187,11 +192,79 @@ def test_kinematic_bounds_and_no_collisions(mix):
         assert a.speed.min() >= 0.0
         # footprints never overlap (checked at every keyframe)
         for t in range(0, a.x.shape[1], KEYFRAME_EVERY):
-            polys = shapely.polygons(_rect_corners(a.x[:, t], a.y[:, t], a.size[:, 1], a.size[:, 0],
-                                                   a.yaw[:, t]))
+            polys = shapely.polygons(bev_corners(a.x[:, t], a.y[:, t], a.size[:, 0], a.size[:, 1],
+                                                 a.yaw[:, t]))
             tree = shapely.STRtree(polys)
             pairs = tree.query(polys, predicate="intersects")
             assert np.all(pairs[0] == pairs[1]), (i, t)
+
+
+def _still(x0, y0, yaw0=0.0, w=2.0, l=4.0, n_sweeps=5, kind=CAR, useful=True):
+    t = n_sweeps
+    return _Candidate(kind, False, np.array([w, l, 1.5]), np.full(t, x0), np.full(t, y0),
+                      np.full(t, yaw0), np.zeros(t), -1, useful)
+
+
+def test_footprints_inflated_touching_collides():
+    """2 × 4 m cars side by side, inflated by 0.3 m each side: 2.6 m wide footprints touch at
+    a centre distance of 2.6 m (a collision: the test is inclusive) and are apart at 2.7 m;
+    nose to tail they touch at 4.6 m."""
+    fp = Footprints(5)
+    a = _still(0.0, 0.0)
+    assert not fp.collides(a.x, a.y, a.yaw, 2.0, 4.0)  # nothing accepted yet
+    fp.add(a.x, a.y, a.yaw, 2.0, 4.0)
+    for (x0, y0), hit in (((0.0, 2.6), True), ((0.0, 2.7), False), ((4.6, 0.0), True),
+                          ((4.7, 0.0), False), ((0.0, -2.6), True), ((30.0, 0.0), False)):
+        b = _still(x0, y0)
+        assert fp.collides(b.x, b.y, b.yaw, 2.0, 4.0) == hit, (x0, y0)
+
+
+def test_footprints_checked_at_10hz():
+    """Only every second sweep (10 Hz) is checked: an agent on top of the accepted one at
+    sweep 1 only does not collide, at sweep 2 it does."""
+    fp = Footprints(5)
+    a = _still(0.0, 0.0)
+    fp.add(a.x, a.y, a.yaw, 2.0, 4.0)
+    far, zero = np.full(5, 100.0), np.zeros(5)
+    odd, even = far.copy(), far.copy()
+    odd[1], even[2] = 0.0, 0.0
+    assert not fp.collides(odd, zero, zero, 2.0, 4.0)
+    assert fp.collides(even, zero, zero, 2.0, 4.0)
+
+
+def test_roster_accepts_in_order_and_draws_only_while_short():
+    """Candidates: 0 ok, 1 collides with 0, 2 useless, 3 ok, 4 ok, 5 never drawn. A quota of 3
+    accepts 0, 3, 4 and draws 5 candidates; the sixth is never drawn."""
+    cands = [_still(0.0, 0.0), _still(1.0, 0.0), _still(50.0, 0.0, useful=False),
+             _still(20.0, 0.0), _still(40.0, 0.0), _still(60.0, 0.0)]
+    drawn = []
+
+    def gen():
+        for i, c in enumerate(cands):
+            drawn.append(i)
+            yield c
+
+    roster = _Roster(5)
+    roster.fill(gen(), 3)
+    assert [c.x[0] for c in roster.agents] == [0.0, 20.0, 40.0]
+    assert drawn == [0, 1, 2, 3, 4]
+    # running out of candidates ends the fill short of its quota
+    roster.fill(iter([_still(80.0, 0.0)]), 5)
+    assert [c.x[0] for c in roster.agents] == [0.0, 20.0, 40.0, 80.0]
+
+
+def test_annotation_velocity_central_and_one_sided():
+    """x = k² m at keyframe k (0.5 s apart), annotated at keyframes 1 … 3: one-sided at the
+    chain ends, (4 − 1) / 0.5 = 6 and (9 − 4) / 0.5 = 10 m/s; central at k = 2: (9 − 1) / 1 =
+    8 m/s; a lone annotation has no velocity (NaN)."""
+    k = np.arange(5.0)
+    x = np.stack([k * k, np.zeros(5)])
+    y = np.zeros((2, 5))
+    annotated = np.array([[False, True, True, True, False], [False, False, True, False, False]])
+    v = annotation_velocity(x, y, annotated)
+    assert v.shape == (2, 5, 2)
+    assert v[0, 1:4, 0].tolist() == [6.0, 8.0, 10.0] and v[0, 1:4, 1].tolist() == [0.0] * 3
+    assert np.isnan(v[1, 2]).all()
 
 
 def _mix(mix: MotionMix, scenes: int):
@@ -258,12 +331,7 @@ def test_bad_input(tmp_path, kwargs):
 
 def test_prepare_reads_synth(tiny, tmp_path):
     """fd prepare's subclasses equal the ones computed from the simulation itself."""
-    prepare = pytest.importorskip("pipeline.prepare")
-    import pyarrow.compute as pc
-
-    from pipeline.io import read_table
-
-    prepare.prepare_workspace(dataroot=tiny, version=TINY.version, out=tmp_path / "ws")
+    prepare_workspace(dataroot=tiny, version=TINY.version, out=tmp_path / "ws", progress=False)
     tracks = read_table(tmp_path / "ws" / "gt_tracks")
     cars = tracks.filter(pc.equal(tracks["class"], "car"))
     got = collections.Counter(v for v in cars["subclass"].to_pylist() if v is not None)
@@ -277,7 +345,7 @@ def test_prepare_reads_synth(tiny, tmp_path):
 def test_cli_preview_and_errors(tmp_path):
     from typer.testing import CliRunner
 
-    from pipeline.cli import app
+    from fd.cli import app
 
     runner = CliRunner()
     png = tmp_path / "p.png"
@@ -338,9 +406,9 @@ def test_agent_ray_prefilter_keeps_every_agent_hit():
 
     n_hit = n_sel = n_rays = 0
     for t in range(0, config.n_sweeps, 8):
-        r_e = _yaw_matrix(float(agents.yaw[EGO, t]))
+        r_e = yaw_matrix(float(agents.yaw[EGO, t]))
         origin = np.array([agents.x[EGO, t], agents.y[EGO, t], 0.0]) + r_e @ np.asarray(LIDAR_TRANSLATION)
-        rot = r_e @ _yaw_matrix(-np.pi / 2)
+        rot = r_e @ yaw_matrix(-np.pi / 2)
         d = np.hypot(agents.x[:, t] - origin[0], agents.y[:, t] - origin[1])
         near = np.flatnonzero((d < 90.0) & (agents.kind != EGO))
         caster._build(t, near)
