@@ -222,7 +222,7 @@ def main() -> None:
         for name, t in (("samples", samples), ("gt_tracks", tracks), ("gt_boxes", boxes)):
             write_parquet_atomic(t, ws / name / "bench.parquet")
         write_parquet_atomic(preds, ws / "predictions" / "bench.parquet")
-        cmd = [sys.executable, "-m", "pipeline.cli", "evaluate", "--data", str(ws),
+        cmd = [sys.executable, "-m", "fd.cli", "evaluate", "--data", str(ws),
                "--predictions", str(ws / "predictions"), "--classes", "car", "--k", "1,5",
                "--out", str(Path(tmp) / "eval")]
         rc, output, fd_s, rss_mb, cpu_s = run_measured(cmd, Path(tmp) / "fd.log")

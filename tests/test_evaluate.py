@@ -404,7 +404,7 @@ def _workspace(tmp_path, objs, preds, n_samples):
 def test_cli_writes_results_and_fails_cleanly(tmp_path):
     from typer.testing import CliRunner
 
-    from pipeline.cli import app
+    from fd.cli import app, main
 
     objs = _mixed_world()
     preds = [as_prediction(o, i, 1.0 - 0.1 * i) for i, o in enumerate(objs)]
@@ -424,7 +424,6 @@ def test_cli_writes_results_and_fails_cleanly(tmp_path):
     # bad input: exit 2 via main(), nothing written
     out2 = tmp_path / "eval2"
     with pytest.raises(SystemExit) as e:
-        from pipeline.cli import main
         main(["evaluate", "--data", str(ws), "--predictions", str(ws / "predictions"),
               "--split", "test", "--out", str(out2)])
     assert e.value.code == 2

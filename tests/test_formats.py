@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pyarrow as pa
 import pytest
 from evaluate_fixtures import Pred, line, predictions_table, samples_table
 
@@ -97,7 +96,7 @@ def test_export_then_import_round_trip_and_cap():
 def test_cli_import_export(tmp_path):
     from typer.testing import CliRunner
 
-    from pipeline.cli import app
+    from fd.cli import app, main
 
     ws = tmp_path / "ws"
     write_parquet_atomic(samples_table(2), ws / "samples" / "x.parquet")
@@ -122,10 +121,8 @@ def test_cli_import_export(tmp_path):
     doc["results"]["zzz"] = []
     doc["results"]["zzz"].append(_box("zzz", 0, 0, 0))
     path.write_text(json.dumps(doc))
-    from pipeline.cli import main
     with pytest.raises(SystemExit) as e:
         main(["import", str(path), "--format", "nuscenes-json", "--method", "x", "--data",
               str(ws)])
     assert e.value.code == 2
     assert not (ws / "detections" / "x.parquet").exists()
-    assert pa is not None
