@@ -29,7 +29,7 @@ from futuredet.frames import load_frames, transform_boxes
 from futuredet.infer import load_run, predict, predictions_table
 from pipeline.evaluate import MEAN, GroundTruth, evaluate, make_config
 from pipeline.io import write_parquet_atomic
-from pipeline.schemas import HORIZON_STEPS
+from pipeline.schemas import HORIZON_STEPS, SUBCLASSES
 from pipeline.workspace import Workspace
 
 
@@ -92,7 +92,7 @@ def peak_coverage(frames, results, gt: GroundTruth, cls_index: int = 0, cls: str
     print(f"\n{cls}: nearest last-step peak to the true final centre (swept keyframes)")
     print(f"{'subclass':<10} {'n':>5} {'median m':>9} {'≤1 m':>6} {'≤2 m':>6} {'≤4 m':>6} "
           f"{'score of the ≤2 m ones (median)':>32}")
-    for name in ("static", "linear", "nonlinear"):
+    for name in SUBCLASSES:
         d, s = dists[subs == name], scores[subs == name]
         if not len(d):
             continue

@@ -21,6 +21,9 @@ from pipeline.errors import FdInputError
 from pipeline.schemas import NUM_STEPS, mat44
 from pipeline.workspace import Workspace
 
+# the table columns of the 9 box entries, in array order
+BOX_COLUMNS = ("x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad", "vx_mps", "vy_mps")
+
 
 @dataclass(frozen=True)
 class Frame:
@@ -172,9 +175,8 @@ def _load_boxes(ws: Workspace, cfg: Config, index: dict[str, int], l2g: np.ndarr
     step = _col(gb, "step").astype(np.int64)[ok]
     in_range = (step >= 0) & (step < NUM_STEPS)
     b_track, step = b_track[in_range], step[in_range]
-    cols = ["x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad", "vx_mps", "vy_mps"]
     raw = np.stack([np.asarray(gb.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
-                    for c in cols], -1)[ok][in_range]
+                    for c in BOX_COLUMNS], -1)[ok][in_range]
     g2l = invert_rigid(l2g)
     local = transform_boxes(raw, g2l[t_sample[b_track]])
     all_boxes = np.full((len(t_key), NUM_STEPS, 9), np.nan)

@@ -24,7 +24,7 @@ from futuredet.config import (
     config_from_json,
 )
 from futuredet.data import FrameDataset, collate
-from futuredet.frames import Frame, load_frames, transform_boxes
+from futuredet.frames import BOX_COLUMNS, Frame, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
 from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
@@ -157,8 +157,7 @@ def detections_table(frames: list[Frame], results: list[list[dict]], cfg: Config
     cols = {"method": pa.array([method] * n), "sample_token": pa.array(np.concatenate(tokens)),
             "detection_id": pa.array(np.arange(n, dtype=np.int64)),
             "class": pa.array(names[np.concatenate(labels)])}
-    for j, c in enumerate(["x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad",
-                           "vx_mps", "vy_mps"]):
+    for j, c in enumerate(BOX_COLUMNS):
         cols[c] = pa.array(b[:, j])
     cols["score"] = pa.array(np.concatenate(scores))
     return conform(pa.table(cols), DETECTIONS, "detections")
@@ -238,8 +237,7 @@ def predictions_table(frames: list[Frame], results: list[list[dict]], cfg: Confi
             "detection_id": pa.array(c["det"].astype(np.int64)),
             "hypothesis": pa.array(c["hyp"].astype(np.int16)),
             "step": pa.array(c["step"].astype(np.int8)), "class": pa.array(c["cls"])}
-    for j, name in enumerate(["x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad",
-                              "vx_mps", "vy_mps"]):
+    for j, name in enumerate(BOX_COLUMNS):
         cols[name] = pa.array(c["box"][:, j])
     cols["detection_score"] = pa.array(c["ds"])
     cols["forecast_score"] = pa.array(c["fs"])

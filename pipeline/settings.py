@@ -1,7 +1,8 @@
 """Typed settings: frozen (nested) dataclasses set from `key=value` text and from JSON records.
 
-A settings class is a frozen dataclass whose fields are values (bool, int, float, str, an
-enum, or tuples of them) or nested settings dataclasses ("sections"). A key names a value by
+A settings class is a frozen dataclass whose fields are values (bool, int, float, str, Path,
+an enum, or tuples of them; records also `X | None`) or nested settings dataclasses
+("sections"). A key names a value by
 its dotted path (`train.lr_max`) or, where that name is unique among all values, by the bare
 field name (`lr_max`). JSON records are `pipeline.io.to_jsonable(obj)`; reading one back is
 strict: every key must be known and every field present, so a misspelt or stale key is an
@@ -16,6 +17,7 @@ import types
 import typing
 from collections.abc import Collection, Iterable
 from dataclasses import fields, replace
+from pathlib import Path
 from typing import Any, TypeVar
 
 from pipeline.errors import FdInputError
@@ -91,7 +93,7 @@ def parse_value(text: str, tp: Any, key: str) -> Any:
             raise ValueError(text)
         if _is_enum(tp):
             return tp(text)
-        if tp in (int, float, str):
+        if tp in (int, float, str, Path):
             return tp(text)
     except ValueError:
         choices = " (choices: " + ", ".join(e.value for e in tp) + ")" if _is_enum(tp) else ""
@@ -157,6 +159,15 @@ def _from_json(value: Any, tp: Any, where: str, path: str) -> Any:
         if len(value) != len(args):
             raise FdInputError(f"{where}: {name} must have {len(args)} values, got {value!r}")
         return tuple(_from_json(v, a, where, path) for v, a in zip(value, args))
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None and len(args) < len(typing.get_args(tp)):
+            return None
+        if len(args) != 1:
+            raise FdInputError(f"{where}: {name}: unsupported field type {tp}")
+        return _from_json(value, args[0], where, path)
+    if tp is Path and isinstance(value, str):
+        return Path(value)
     if _is_enum(tp):
         try:
             return tp(value)

@@ -117,33 +117,38 @@ class _Settings:
     precision: Precision = Precision.FP32
     sizes: tuple[int, ...] = (1,)
     inner: _Section = field(default_factory=_Section)
+    out: Path = Path("runs")
+    split: str | None = None
 
 
 def test_generic_settings_overrides_and_strict_records():
     got = pipeline_settings.apply_overrides(
         _Settings(), ["seed=3", "on=yes", "inner.k=4", "name=b", "sizes=(2, 3)", "scale=2",
-                      "precision=bf16"])
-    assert got == _Settings(3, 2.0, True, Precision.BF16, (2, 3), _Section(4, "b"))
+                      "precision=bf16", "out=/tmp/r"])
+    assert got == _Settings(3, 2.0, True, Precision.BF16, (2, 3), _Section(4, "b"), Path("/tmp/r"))
     assert isinstance(got.scale, float)
     assert pipeline_settings.value_paths(_Settings, fixed=("seed",)) == {
         "scale": float, "on": bool, "precision": Precision, "sizes": tuple[int, ...],
-        "inner.k": int, "inner.name": str}
+        "inner.k": int, "inner.name": str, "out": Path, "split": str | None}
     for bad, msg in [("inner.nope=1", "unknown config key 'inner.nope'"),
                      ("nope=1", "unknown or ambiguous config key 'nope'; known: seed, scale"),
                      ("seed=x", "cannot parse 'x' as int"), ("on=2", "cannot parse '2' as bool"),
-                     ("precision=fp8", r"choices: auto, fp32, bf16"), ("seed", "key=value")]:
+                     ("precision=fp8", r"choices: auto, fp32, bf16"), ("seed", "key=value"),
+                     ("split=val", "--set split: unsupported field type")]:
         with pytest.raises(FdInputError, match=msg):
             pipeline_settings.apply_overrides(_Settings(), [bad])
     with pytest.raises(FdInputError, match="unknown or ambiguous config key 'seed'; known: scale"):
         pipeline_settings.apply_overrides(_Settings(), ["seed=1"], fixed=("seed",))
     record = to_jsonable(got)
     assert pipeline_settings.from_jsonable(_Settings, record) == got
+    assert pipeline_settings.from_jsonable(_Settings, {**record, "split": "val"}).split == "val"
     for change, msg in [({"extra": 1}, "s.json: unknown key 'extra'"),
                         ({"inner": {"k": 4}}, "s.json: missing key 'inner.name'"),
                         ({"seed": "3"}, "s.json: seed = '3' is not a int"),
                         ({"on": 1}, "s.json: on = 1 is not a bool"),
                         ({"seed": True}, "s.json: seed = True is not a int"),
-                        ({"sizes": 2}, "s.json: sizes must be a list")]:
+                        ({"sizes": 2}, "s.json: sizes must be a list"),
+                        ({"split": 3}, "s.json: split = 3 is not a str")]:
         with pytest.raises(FdInputError, match=msg):
             pipeline_settings.from_jsonable(_Settings, {**record, **change}, "s.json")
 

@@ -14,6 +14,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import torch
+import torch.distributed as dist
 from toyworld import make_toy_workspace
 from typer.testing import CliRunner
 
@@ -192,7 +193,6 @@ def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     cfg = small("epochs=1", "batch_size=1", "validate=false")
     r = train(cfg, Path(data), Path(out), max_steps=2, progress=False)
     assert r.global_step == 2
-    import torch.distributed as dist
     dist.destroy_process_group()
 
 
