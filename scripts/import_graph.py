@@ -5,7 +5,8 @@
 
 Rules (imports anywhere in a module, at module level or inside a function):
 - `pipeline` (ground and stages) imports none of `baselines`, `futuredet`, `reports`, `fd`;
-- `reports` imports only the ground: `pipeline.{errors, io, geometry, schemas, workspace}`;
+- the ground (`pipeline.{errors, io, geometry, schemas, workspace, settings, keyframes}`)
+  imports only the ground; `reports` imports only the ground;
 - `baselines` and `futuredet` import neither `reports` nor `fd`, nor each other;
 - no import cycle between modules.
 Reads the source with `ast`; imports nothing of fd.
@@ -21,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "baselines", "futuredet", "reports", "fd")
 GROUND = {"pipeline", "pipeline.errors", "pipeline.io", "pipeline.geometry", "pipeline.schemas",
-          "pipeline.workspace"}
+          "pipeline.workspace", "pipeline.settings", "pipeline.keyframes"}
 FORBIDDEN = {"pipeline": {"baselines", "futuredet", "reports", "fd"},
              "reports": {"baselines", "futuredet", "fd"},
              "baselines": {"futuredet", "reports", "fd"},
@@ -104,6 +105,8 @@ def violations(graph: dict[str, set[str]]) -> list[str]:
                 bad.append(f"{src} imports {t}")
             elif pkg == "reports" and t.startswith("pipeline") and t not in GROUND:
                 bad.append(f"{src} imports {t} (reports may import only the ground)")
+            elif src in GROUND and t not in GROUND:
+                bad.append(f"{src} imports {t} (the ground may import only the ground)")
     bad += ["import cycle: " + " ↔ ".join(c) for c in cycles(graph)]
     return bad
 

@@ -24,9 +24,11 @@ def test_checker_sees_an_upward_import_and_a_cycle(tmp_path):
     ig = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ig)
     graph = {"pipeline.io": {"futuredet.model"}, "futuredet.model": {"futuredet.data"},
-             "futuredet.data": {"futuredet.model"}, "reports.render": {"pipeline.prepare"}}
+             "futuredet.data": {"futuredet.model"}, "reports.render": {"pipeline.prepare"},
+             "pipeline.schemas": {"pipeline.evaluate"}}
     bad = ig.violations(graph)
     assert "pipeline.io imports futuredet.model" in bad
     assert "reports.render imports pipeline.prepare (reports may import only the ground)" in bad
     assert "import cycle: futuredet.data ↔ futuredet.model" in bad
-    assert len(bad) == 3
+    assert "pipeline.schemas imports pipeline.evaluate (the ground may import only the ground)" in bad
+    assert len(bad) == 4
