@@ -18,6 +18,7 @@ import pyarrow.compute as pc
 
 from futuredet.config import Config
 from pipeline.errors import FdInputError
+from pipeline.geometry import invert_rigid
 from pipeline.schemas import NUM_STEPS, mat44
 from pipeline.workspace import Workspace
 
@@ -56,17 +57,6 @@ def transform_boxes(boxes: np.ndarray, mat: np.ndarray) -> np.ndarray:
     out[:, 6] = np.arctan2(h[:, 1], h[:, 0])
     vel = np.stack([boxes[:, 7], boxes[:, 8], np.zeros(len(boxes))], -1)
     out[:, 7:9] = np.einsum("nij,nj->ni", rot, vel)[:, :2]
-    return out
-
-
-def invert_rigid(mat: np.ndarray) -> np.ndarray:
-    """Inverse of (…, 4, 4) rigid transforms."""
-    mat = np.asarray(mat, dtype=np.float64)
-    out = np.zeros_like(mat)
-    rt = np.swapaxes(mat[..., :3, :3], -1, -2)
-    out[..., :3, :3] = rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, mat[..., :3, 3])
-    out[..., 3, 3] = 1.0
     return out
 
 

@@ -169,6 +169,17 @@ def quaternion_matrix(qw, qx, qy, qz) -> np.ndarray:
     ], axis=-2)
 
 
+def invert_rigid(mat: np.ndarray) -> np.ndarray:
+    """Inverse of (…, 4, 4) rigid transforms: [R | t]⁻¹ = [Rᵀ | −Rᵀt]."""
+    mat = np.asarray(mat, dtype=np.float64)
+    out = np.zeros_like(mat)
+    rt = np.swapaxes(mat[..., :3, :3], -1, -2)
+    out[..., :3, :3] = rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, mat[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def rigid(rotation: np.ndarray, translation) -> np.ndarray:
     """(N, 3, 3) rotations and (N, 3) translations → (N, 4, 4) homogeneous transforms."""
     rotation = np.asarray(rotation, dtype=np.float64).reshape(-1, 3, 3)

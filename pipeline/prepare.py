@@ -36,12 +36,13 @@ from pipeline import __version__
 from pipeline.errors import FdInputError
 from pipeline.geometry import (
     box_velocity,
+    invert_rigid,
     motion_subclass,
     quaternion_matrix,
     rigid,
     yaw_from_quaternion,
 )
-from pipeline.io import check_writable_dir, write_json_atomic, write_parquet_atomic
+from pipeline.io import check_writable_dir, read_table, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import (
     CATEGORY_TO_CLASS,
     GT_BOXES,
@@ -299,7 +300,7 @@ def build_tables(nusc, scenes: list[dict], split_label: dict[str, str], config: 
             f"(use --allow-missing-sweeps to record the sweeps that exist, or --nsweeps 1)")
     keep = exists
     rows_s, rows_k, sd_rows = rows_s[keep], rows_k[keep], sd_rows[keep]
-    global_to_key = _rigid_inverse(sensor_to_global[key_sd])  # (n_s, 4, 4)
+    global_to_key = invert_rigid(sensor_to_global[key_sd])  # (n_s, 4, 4)
     sweep_to_key = global_to_key[rows_s] @ sensor_to_global[sd_rows]
     missing_per_sample = np.bincount(
         np.nonzero(chain >= 0)[0][missing], minlength=n_s).astype(np.int16)
@@ -341,16 +342,6 @@ def build_tables(nusc, scenes: list[dict], split_label: dict[str, str], config: 
                                                 frame_idx, e_t, config)
     return _Tables(samples_tbl, sweeps, tracks, boxes, s_scene, s_scene[rows_s], t_scene, b_scene,
                    n_missing, first_missing)
-
-
-def _rigid_inverse(m: np.ndarray) -> np.ndarray:
-    """Inverse of (N, 4, 4) rigid transforms: [R | t]⁻¹ = [Rᵀ | −Rᵀt]."""
-    out = np.zeros_like(m)
-    rt = np.transpose(m[:, :3, :3], (0, 2, 1))
-    out[:, :3, :3] = rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", rt, m[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 def _mat_array(mats: np.ndarray) -> pa.Array:
@@ -579,7 +570,7 @@ def _final_check(out: Path, nusc, scene_recs: list[dict]) -> tuple[dict[str, int
         counts[t] = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     got, missing = [], 0
     for f in (out / "samples" / f"{s['name']}.parquet" for s in scene_recs):
-        tbl = pq.read_table(f, columns=["sample_token", "num_missing_sweeps"])
+        tbl = read_table(f, "samples", columns=["sample_token", "num_missing_sweeps"])
         got.extend(tbl.column("sample_token").to_pylist())
         missing += int(np.asarray(tbl.column("num_missing_sweeps")).sum())
     if len(got) != len(set(got)) or set(got) != expected:

@@ -29,7 +29,7 @@ from futuredet.config import (
     make_config,
     migrate_config,
 )
-from futuredet.frames import invert_rigid, transform_boxes
+from futuredet.frames import transform_boxes
 from futuredet.losses import (
     dense_velocity_loss,
     detection_loss,
@@ -59,6 +59,7 @@ from futuredet.targets import (
 from futuredet.warp import forward_splat, strongest_arrival, warp_step
 from pipeline import settings as pipeline_settings
 from pipeline.errors import FdInputError
+from pipeline.geometry import invert_rigid
 from pipeline.io import to_jsonable
 from pipeline.schemas import NUM_STEPS, ObjectClass
 

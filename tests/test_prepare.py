@@ -12,12 +12,11 @@ Golden values (history; change only with a reason):
 from __future__ import annotations
 
 import json
+from unittest import mock
 
 import duckdb
 import numpy as np
 import pyarrow.parquet as pq
-from unittest import mock
-
 import pytest
 from pyquaternion import Quaternion
 from shapely.geometry import Polygon

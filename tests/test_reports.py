@@ -28,7 +28,6 @@ from reports.render import (
 )
 
 
-
 def metric_rows() -> list[dict]:
     """Two methods, car K=1 (Table 1 numbers of the paper for CP and FaF*) + noise rows that
     the report must ignore (per-threshold values, another K, another class)."""

@@ -13,7 +13,6 @@ from pipeline.errors import FdInputError
 from pipeline.prepare import prepare_workspace
 from pipeline.synth import synthesize
 from pipeline.synth.config import LidarParams, MotionMix, SynthConfig
-from pipeline.synth.preview import render_preview
 
 
 def synth_command(
@@ -35,6 +34,8 @@ def synth_command(
                          lidar=LidarParams(beams=beams, azimuth_steps=azimuth_steps))
     console = Console()
     if preview is not None:
+        from pipeline.synth.preview import render_preview  # loads open3d: only when drawing
+
         if preview.suffix.lower() != ".png":
             raise FdInputError(f"--preview must name a .png file, got {preview}")
         render_preview(config, preview)
