@@ -3,12 +3,14 @@ subclass assignment, profiles, input validation, CLI, property tests."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
 from evaluate_fixtures import (
     Obj,
@@ -616,6 +618,27 @@ def test_matches_file_equals_the_in_memory_table_and_timings_are_reported(tmp_pa
     doc = json.loads((out / "evaluate.json").read_text())
     assert list(doc["summary"]["timings_s"]) == ["load", "match", "metrics", "write"]
     assert all(v >= 0 for v in doc["summary"]["timings_s"].values())
+
+
+def test_matches_file_is_byte_reproducible_and_dictionary_encoded(tmp_path):
+    """Two evaluations write the same bytes. The instance_token dictionary holds unique tokens:
+    one entry per ground-truth row (tokens repeat across keyframes) made the Parquet writer fall
+    back to plain encoding and leave an unread page of arbitrary bytes in the file."""
+    objs, preds = _random_case(7, n_samples=3)
+    # object j of every sample is one instance seen again (as in a real scene)
+    objs = [dataclasses.replace(o, instance="i" + o.instance.split("-")[1]) for o in objs]
+    ws = _workspace(tmp_path, objs, preds, 3)
+    files = []
+    for name in ("a", "b"):
+        evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=(1, 5), out=tmp_path / name)
+        files.append(tmp_path / name / "matches.parquet")
+    assert files[0].read_bytes() == files[1].read_bytes()
+    meta = pq.ParquetFile(files[0]).metadata
+    col = [meta.row_group(0).column(c).path_in_schema for c in range(meta.num_columns)]
+    chunk = meta.row_group(0).column(col.index("instance_token"))
+    assert "RLE_DICTIONARY" in chunk.encodings
+    gt_tokens = pq.read_table(ws / "gt_tracks").column("instance_token").to_pylist()
+    assert len(set(gt_tokens)) < len(gt_tokens)  # the case has repeated tokens
 
 
 def test_failed_matches_write_leaves_nothing_behind(tmp_path):

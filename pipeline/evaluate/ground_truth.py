@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +125,13 @@ class GroundTruth:
             if not ws.table_path(name).exists():
                 raise FdInputError(f"workspace {data} lacks table {name}; run `fd prepare` first")
         return cls.from_tables(*(ws.read(name) for name in GT_TABLES))
+
+    @cached_property
+    def instance_codes(self) -> tuple[np.ndarray, np.ndarray]:
+        """((N,) int32 index of each track's instance into the unique tokens, (I,) the unique
+        instance tokens, sorted)."""
+        names, inverse = np.unique(self.instance_token.astype(str), return_inverse=True)
+        return inverse.astype(np.int32), names
 
     def subclass_codes(self, horizon: int) -> np.ndarray:
         """(N,) int8 motion subclass code (index into SUBCLASSES) of each trajectory at

@@ -45,13 +45,19 @@ class MatchPart:
 
 
 def _dict_strings(codes: np.ndarray, names: Sequence[str]) -> pa.Array:
-    """int codes (−1 = NULL) → string array, through a dictionary (fast for many rows) with
-    the narrowest index type that holds len(names)."""
+    """int codes (−1 = NULL) into `names` → string array through a dictionary (fast for many
+    rows) of only the names used; the index type is the narrowest that holds len(names), so
+    every part of one evaluation has the same schema. `names` must be unique: with repeated
+    values (or past Parquet's dictionary page limit) the writer falls back to plain encoding
+    and leaves an unread page of arbitrary bytes in the file (equal tables, unequal files)."""
     codes = np.asarray(codes)
     null = codes < 0
-    idx = pa.array(codes.astype(narrow_int(len(names)), copy=False),
-                   mask=null if null.any() else None)
-    return pa.DictionaryArray.from_arrays(idx, pa.array(list(names), pa.string()))
+    used = np.bincount(codes[~null], minlength=len(names)) > 0
+    remap = np.cumsum(used) - 1  # old code → index among the used names
+    idx = pa.array(np.where(null, 0, remap[np.maximum(codes, 0)]).astype(
+        narrow_int(len(names)), copy=False), mask=null if null.any() else None)
+    kept = np.asarray(names, dtype=object)[used]
+    return pa.DictionaryArray.from_arrays(idx, pa.array(kept.tolist(), pa.string()))
 
 
 def _masked(values: np.ndarray) -> pa.Array:
@@ -109,6 +115,8 @@ def matches_table(parts: Sequence[MatchPart], hyps: Hypotheses, s: Samples, gt: 
         return np.repeat(np.array([getattr(p, key) for p in parts], dtype), sizes)
 
     hyp_id = hyps.hyp_id.astype(np.int16)
+    gt_row = cat("gt", np.int32)
+    inst, inst_names = gt.instance_codes  # a dictionary of unique tokens, not one per GT row
     cols = {
         "method": _dict_strings(gather(hyps.method, "det"), hyps.methods),
         "sample_token": _dict_strings(gather(hyps.sample_idx, "det"), s.tokens.tolist()),
@@ -120,7 +128,8 @@ def matches_table(parts: Sequence[MatchPart], hyps: Hypotheses, s: Samples, gt: 
         "hypothesis": pa.array(gather(hyp_id, "hyp")),
         "detection_score": pa.array(gather(hyps.score, "det")),
         "forecast_score": pa.array(gather(hyps.hyp_forecast_score, "hyp")),
-        "instance_token": _dict_strings(cat("gt", np.int32), gt.instance_token.tolist()),
+        "instance_token": _dict_strings(np.where(gt_row >= 0, inst[np.maximum(gt_row, 0)], -1),
+                                        inst_names),
         "tp_det": pa.array(cat("tp_det", bool)),
         "tp_f": pa.array(cat("tp_f", bool)),
         "ignored": pa.array(cat("ignored", bool)),
