@@ -22,6 +22,10 @@ stationarity filter itself; a monotone rescaling of scores would not change any 
 
 Method naming rule: the `method` column is `<detections method>+<baseline>`, e.g. `simdet+cv`,
 so results of the same baseline on different detectors never collide.
+
+The detections read are validated against the table contract (`pipeline.schemas.validate`), so
+are the predictions written; the predictions cover (`schemas.COVERED_KEY`) every sample the
+detections cover, whether or not a baseline keeps a detection there.
 """
 
 from __future__ import annotations
@@ -46,7 +50,11 @@ from pipeline.schemas import (
     NUM_STEPS,
     PREDICTIONS,
     SAMPLES,
+    check_method_name,
     conform,
+    listed_sample_tokens,
+    validate,
+    with_covered_samples,
 )
 from pipeline.workspace import Workspace
 
@@ -66,8 +74,9 @@ class BaselineConfig:
 
 
 def baseline_method_name(detections_method: str, baseline: Baseline) -> str:
-    """The `method` value of a baseline's predictions: `<detections method>+<baseline>`."""
-    return f"{detections_method}+{Baseline(baseline).value}"
+    """The `method` value of a baseline's predictions: `<detections method>+<baseline>`.
+    Raises FdInputError when that is not a valid method name."""
+    return check_method_name(f"{detections_method}+{Baseline(baseline).value}")
 
 
 def parse_baselines(text: str) -> list[Baseline]:
@@ -99,10 +108,14 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
     """Detections (DETECTIONS schema) + their samples → one PREDICTIONS table, all methods.
 
     Rows are sorted by (method, sample_token, detection_id, step); every detection of a method
-    yields NUM_STEPS rows. Raises FdInputError when a detection's sample is not in `samples`.
+    yields NUM_STEPS rows. Raises FdInputError when a detection's sample is not in `samples` or
+    the detections break the table contract (`schemas.validate`).
     """
-    det = conform(detections, DETECTIONS, "detections")
+    det = validate(detections, DETECTIONS, "detections")
     det = det.select(DETECTIONS.names)
+    for m in det.column("method").unique().to_pylist():
+        for baseline in methods:
+            baseline_method_name(m, baseline)
     samples = conform(samples, SAMPLES, "samples")
     tokens = samples.column("sample_token").to_pylist()
     dt_all, _ = keyframe_offsets(next_indices(tokens, samples.column("next_token").to_pylist()),
@@ -180,7 +193,7 @@ def write_baselines(workspace: Path, detections: str, methods: Sequence[Baseline
     ws = Workspace(Path(workspace))
     samples = ws.read("samples")
     det_path = resolve_detections(ws.root, detections)
-    det = read_table(det_path, "detections")
+    det = validate(read_table(det_path, "detections"), DETECTIONS, f"detections {det_path}")
     if split is not None:
         splits = set(samples.column("split").to_pylist())
         if split not in splits:
@@ -188,7 +201,11 @@ def write_baselines(workspace: Path, detections: str, methods: Sequence[Baseline
                                + ", ".join(sorted(map(str, splits))) + ")")
         in_split = pc.filter(samples.column("sample_token"), pc.equal(samples.column("split"), split))
         det = det.filter(pc.is_in(det.column("sample_token"), value_set=in_split.combine_chunks()))
+    covered = set(listed_sample_tokens(det)) | set(det.column("sample_token").unique().to_pylist())
+    if split is not None:
+        covered &= set(in_split.to_pylist())
     preds = run_baselines(det, samples, methods, config)
+    preds = with_covered_samples(validate(preds, PREDICTIONS, "predictions"), covered)
     if out is None:
         out = ws.root / "predictions" / f"{det_path.stem}-baselines.parquet"
     out = Path(out)

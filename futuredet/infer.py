@@ -30,7 +30,15 @@ from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir, write_parquet_atomic
-from pipeline.schemas import DETECTIONS, HORIZON_STEPS, PREDICTIONS, conform
+from pipeline.schemas import (
+    DETECTIONS,
+    HORIZON_STEPS,
+    PREDICTIONS,
+    check_method_name,
+    conform,
+    validate,
+    with_covered_samples,
+)
 from pipeline.workspace import Workspace
 
 CONFIG_FILE = "config.json"
@@ -262,7 +270,17 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
     (detector: detections; FutureDet / FaF*: predictions) to `out` (a .parquet file, or a
     folder → out/<method>.parquet; default data/<table>/<method>.parquet). Raises
     FdInputError on bad input, nothing written. `overrides`: `key=value` settings of
-    `futuredet.config.INFERENCE_KEYS` only (the trained network depends on the others)."""
+    `futuredet.config.INFERENCE_KEYS` only (the trained network depends on the others).
+    The method name (`--method`, else the run folder's name) must pass
+    `schemas.check_method_name`; the table is validated (`schemas.validate`) and covers every
+    inferred sample (`schemas.COVERED_KEY`), detections there or not."""
+    if method is not None:
+        check_method_name(method)
+    elif Path(run).is_dir():
+        try:
+            check_method_name(Path(run).resolve().name)
+        except FdInputError as exc:
+            raise FdInputError(f"{exc} (the run folder's name; pass --method)") from None
     dev = torch.device(device) if device else default_device()
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
@@ -284,6 +302,8 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
         frames, results, cfg, method)
     timings["assoc_s"] = time.perf_counter() - t0
     timings["total_s"] += timings["assoc_s"]
+    schema = DETECTIONS if kind == "detections" else PREDICTIONS
+    table = with_covered_samples(validate(table, schema, kind), [f.sample_token for f in frames])
     write_parquet_atomic(table, out)
     fps = len(frames) / max(timings["total_s"], 1e-9)
     return InferResult(out=out, kind=kind, method=method, frames=len(frames), rows=table.num_rows,

@@ -7,6 +7,10 @@
 - futuredet-json: the reference implementation's forecast results: the same layout, each box
   with `forecast_boxes` (one box per step t … t+6), `forecast_score` and `forecast_id` (boxes
   sharing a forecast_id in a sample are hypotheses of one detection). Imported as `predictions`.
+
+Both readers validate what they read (`pipeline.schemas.validate`: finite coordinates, sizes > 0,
+a `detection_score` on every box, a rotation quaternion of non-zero finite norm) and record every
+sample token of `results` as covered (`schemas.with_covered_samples`), boxes or not.
 """
 
 from __future__ import annotations
@@ -29,6 +33,9 @@ from pipeline.schemas import (
     PREDICTIONS,
     ObjectClass,
     as_predictions,
+    check_method_name,
+    validate,
+    with_covered_samples,
 )
 
 _CLASSES = {c.value for c in ObjectClass}
@@ -47,13 +54,39 @@ def _load(path: Path) -> dict:
         doc = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise FdInputError(f"{path}: not valid JSON ({exc})") from exc
+    except RecursionError:
+        raise FdInputError(f"{path}: JSON nested too deeply") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("results"), dict):
         raise FdInputError(f"{path}: expected an object with a 'results' mapping "
                            "sample_token → list of boxes")
     return doc
 
 
-def _box_fields(box: dict, where: str) -> tuple:
+class _Problems:
+    """Per-box problems the table contract cannot see (a missing score, a zero quaternion),
+    counted over the whole file and reported once with the first offending box."""
+
+    def __init__(self):
+        self.seen: dict[str, tuple[int, str]] = {}
+
+    def add(self, what: str, where: str) -> None:
+        n, first = self.seen.get(what, (0, where))
+        self.seen[what] = (n + 1, first)
+
+    def raise_any(self) -> None:
+        for what, (n, first) in self.seen.items():
+            raise FdInputError(f"{n} box(es) with {what}, e.g. {first}")
+
+
+def _box(box, where: str) -> dict:
+    if not isinstance(box, dict):
+        raise FdInputError(f"{where}: a box must be an object, got {type(box).__name__}")
+    return box
+
+
+def _box_fields(box: dict, where: str, problems: _Problems | None = None) -> tuple:
+    """One box → (x, y, z, w, l, h, yaw, vx, vy); NaN velocity where absent. A rotation of
+    zero or non-finite norm is counted in `problems` (yaw NaN then)."""
     try:
         x, y, z = (float(v) for v in box["translation"])
         w, l, h = (float(v) for v in box["size"])
@@ -62,25 +95,37 @@ def _box_fields(box: dict, where: str) -> tuple:
         vx, vy = float(vel[0]), float(vel[1])
     except (KeyError, TypeError, ValueError) as exc:
         raise FdInputError(f"{where}: bad box ({exc!r})") from exc
-    yaw = float(yaw_from_quaternion(qw, qx, qy, qz))
+    norm = float(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz))
+    if not (np.isfinite(norm) and norm > 1e-6):
+        if problems is not None:
+            problems.add("a rotation quaternion of zero or non-finite norm", where)
+        yaw = np.nan
+    else:
+        yaw = float(yaw_from_quaternion(qw, qx, qy, qz))
     return x, y, z, w, l, h, yaw, vx, vy
 
 
 def read_nuscenes_json(path: Path, method: str) -> tuple[pa.Table, dict]:
     """nuScenes detection submission → (`detections` table, summary). Boxes of classes other
-    than car / pedestrian are skipped (counted in the summary)."""
+    than car / pedestrian are skipped (counted in the summary); every sample token of `results`
+    is recorded as covered. Raises FdInputError for invalid boxes (module docstring)."""
+    check_method_name(method)
     doc = _load(path)
     cols: dict[str, list] = {f.name: [] for f in DETECTIONS}
     skipped: dict[str, int] = {}
+    problems = _Problems()
     for token, boxes in doc["results"].items():
         if not isinstance(boxes, list):
             raise FdInputError(f"{path}: results[{token}] is not a list")
         for i, box in enumerate(boxes):
-            name = box.get("detection_name")
+            where = f"{path}: results[{token}][{i}]"
+            name = _box(box, where).get("detection_name")
             if name not in _CLASSES:
                 skipped[str(name)] = skipped.get(str(name), 0) + 1
                 continue
-            vals = _box_fields(box, f"{path}: results[{token}][{i}]")
+            vals = _box_fields(box, where, problems)
+            if "detection_score" not in box:
+                problems.add("no detection_score", where)
             cols["method"].append(method)
             cols["sample_token"].append(token)
             cols["detection_id"].append(i)
@@ -88,10 +133,19 @@ def read_nuscenes_json(path: Path, method: str) -> tuple[pa.Table, dict]:
             for key, v in zip(("x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad", "vx_mps",
                                "vy_mps"), vals):
                 cols[key].append(None if key.startswith("v") and np.isnan(v) else v)
-            cols["score"].append(float(box.get("detection_score", np.nan)))
-    table = pa.Table.from_pydict(cols, schema=DETECTIONS)
+            cols["score"].append(_score(box.get("detection_score", np.nan), where))
+    problems.raise_any()
+    table = validate(pa.Table.from_pydict(cols, schema=DETECTIONS), DETECTIONS, str(path))
+    table = with_covered_samples(table, doc["results"])
     return table, {"samples": len(doc["results"]), "boxes": table.num_rows,
                    "skipped_classes": skipped}
+
+
+def _score(v, where: str) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise FdInputError(f"{where}: bad score {v!r}") from None
 
 
 def read_futuredet_json(path: Path, method: str) -> tuple[pa.Table, dict]:
@@ -100,31 +154,38 @@ def read_futuredet_json(path: Path, method: str) -> tuple[pa.Table, dict]:
     Each box is one hypothesis; boxes with the same `forecast_id` in a sample form one
     detection (without forecast_id every box is its own detection). Hypotheses are numbered
     by forecast_score, highest first. Steps come from `forecast_boxes` (all must have the same
-    length, at most 7).
+    length, at most 7). Every sample token of `results` is recorded as covered. Raises
+    FdInputError for invalid boxes (module docstring).
     """
+    check_method_name(method)
     doc = _load(path)
     cols: dict[str, list] = {f.name: [] for f in PREDICTIONS}
     skipped: dict[str, int] = {}
+    problems = _Problems()
     n_steps = None
     for token, boxes in doc["results"].items():
         if not isinstance(boxes, list):
             raise FdInputError(f"{path}: results[{token}] is not a list")
         groups: dict = {}
         for i, box in enumerate(boxes):
-            name = box.get("detection_name")
+            name = _box(box, f"{path}: results[{token}][{i}]").get("detection_name")
             if name not in _CLASSES:
                 skipped[str(name)] = skipped.get(str(name), 0) + 1
                 continue
             gid = box.get("forecast_id", f"#{i}")
             groups.setdefault(gid, []).append(i)
         for det_id, (gid, members) in enumerate(groups.items()):
-            fs = [float(boxes[i].get("forecast_score", boxes[i].get("detection_score", 0.0)))
-                  for i in members]
+            fs = [_score(boxes[i].get("forecast_score", boxes[i].get("detection_score", 0.0)),
+                         f"{path}: results[{token}][{i}]") for i in members]
             ranked = [m for _, m in sorted(zip((-f for f in fs), members))]
             for hyp, i in enumerate(ranked):
                 box = boxes[i]
                 where = f"{path}: results[{token}][{i}]"
+                if "detection_score" not in box:
+                    problems.add("no detection_score", where)
                 steps = box.get("forecast_boxes") or [box]
+                if not isinstance(steps, list):
+                    raise FdInputError(f"{where}.forecast_boxes is not a list")
                 if n_steps is None:
                     n_steps = len(steps)
                     if n_steps > NUM_STEPS:
@@ -134,7 +195,8 @@ def read_futuredet_json(path: Path, method: str) -> tuple[pa.Table, dict]:
                     raise FdInputError(f"{where}: {len(steps)} forecast_boxes, expected "
                                        f"{n_steps} like the first box")
                 for k, sb in enumerate(steps):
-                    vals = _box_fields(sb, f"{where}.forecast_boxes[{k}]")
+                    vals = _box_fields(_box(sb, f"{where}.forecast_boxes[{k}]"),
+                                       f"{where}.forecast_boxes[{k}]", problems)
                     cols["method"].append(method)
                     cols["sample_token"].append(token)
                     cols["detection_id"].append(det_id)
@@ -144,11 +206,13 @@ def read_futuredet_json(path: Path, method: str) -> tuple[pa.Table, dict]:
                     for key, v in zip(("x_m", "y_m", "z_m", "w_m", "l_m", "h_m", "yaw_rad",
                                        "vx_mps", "vy_mps"), vals):
                         cols[key].append(None if key.startswith("v") and np.isnan(v) else v)
-                    cols["detection_score"].append(float(box.get("detection_score", np.nan)))
-                    cols["forecast_score"].append(float(box.get("forecast_score",
-                                                                box.get("detection_score",
-                                                                        np.nan))))
-    table = pa.Table.from_pydict(cols, schema=PREDICTIONS)
+                    cols["detection_score"].append(
+                        _score(box.get("detection_score", np.nan), where))
+                    cols["forecast_score"].append(_score(
+                        box.get("forecast_score", box.get("detection_score", np.nan)), where))
+    problems.raise_any()
+    table = validate(pa.Table.from_pydict(cols, schema=PREDICTIONS), PREDICTIONS, str(path))
+    table = with_covered_samples(table, doc["results"])
     return table, {"samples": len(doc["results"]), "rows": table.num_rows,
                    "steps": n_steps or 0, "skipped_classes": skipped}
 

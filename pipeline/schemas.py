@@ -9,11 +9,30 @@ Workspace layout (one folder per workspace):
     prepare.json                                                          (resolved config)
     detections/<method>.parquet, predictions/<method>.parquet
     eval/metrics.parquet, eval/matches.parquet, eval/evaluate.json        (fd evaluate)
+
+Value rules (`validate`, checked by every writer of `detections` / `predictions` and by every
+reader of them and of submission JSON):
+- every column is non-NULL except `vx_mps`, `vy_mps` (NULL = velocity unknown, as the devkit's
+  NaN velocity); float values are finite (no NaN / ±inf) wherever they are not NULL;
+- `w_m`, `l_m`, `h_m` > 0; `detection_id` ≥ 0; `hypothesis` ≥ 0; `step` in 0 … HORIZON_STEPS;
+- `score`, `detection_score`, `forecast_score`: finite, any range (only their order matters to
+  AP; nuscenes-devkit likewise checks only that a score is not NaN);
+- `method`: `check_method_name`.
+
+Coverage: a `detections` / `predictions` table covers every sample it has a row for, and every
+sample token listed in its Parquet schema metadata under `COVERED_KEY` (a JSON list of
+strings): the samples a method ran on, found nothing on or nothing fd evaluates there (a
+submission sample with only `bus` boxes). `fd import`, `fd detect --simulated`, `fd infer`
+write that list; `fd run-baselines` carries it from detections to predictions. Read it with
+`listed_sample_tokens`. A folder of tables carries the list of its first file only.
 """
 
 from __future__ import annotations
 
 import enum
+import json
+import re
+from collections.abc import Iterable
 
 import numpy as np
 import pyarrow as pa
@@ -137,6 +156,130 @@ TABLES: dict[str, pa.Schema] = {
     "detections": DETECTIONS, "predictions": PREDICTIONS,
     "metrics": METRICS, "matches": MATCHES, "train_log": TRAIN_LOG,
 }
+
+
+METHOD_NAME_MAX = 100
+_METHOD_NAME = re.compile(r"[A-Za-z0-9_+\-][A-Za-z0-9._+\-]*")
+
+
+def check_method_name(name: str) -> str:
+    """Return `name` if it is a valid method name, else raise FdInputError.
+
+    A method name becomes a file name (W/detections/<method>.parquet) and a `method` value:
+    letters, digits and `._+-`, not starting with a dot, 1 … METHOD_NAME_MAX characters
+    (no `/`, no spaces: it can never name a path outside its folder).
+    """
+    if not isinstance(name, str) or not name:
+        raise FdInputError("method name is empty")
+    if len(name) > METHOD_NAME_MAX:
+        raise FdInputError(f"method name has {len(name)} characters, at most "
+                           f"{METHOD_NAME_MAX} allowed: {name[:40]!r}…")
+    if not _METHOD_NAME.fullmatch(name):
+        raise FdInputError(f"bad method name {name!r}: use letters, digits and ._+- "
+                           "(not starting with a dot)")
+    return name
+
+
+COVERED_KEY = b"fd.covered_sample_tokens"
+
+
+def with_covered_samples(table: pa.Table, tokens: Iterable[str]) -> pa.Table:
+    """`table` with `tokens` (sorted, unique) recorded as its covered samples (`COVERED_KEY`
+    in the schema metadata; other metadata kept)."""
+    meta = dict(table.schema.metadata or {})
+    meta[COVERED_KEY] = json.dumps(sorted(set(map(str, tokens)))).encode()
+    return table.replace_schema_metadata(meta)
+
+
+def listed_sample_tokens(table) -> list[str]:
+    """The sample tokens recorded as covered by `table` (`COVERED_KEY`; [] when none are
+    recorded or `table` is not a pyarrow Table). The samples of its rows are covered too.
+    Raises FdInputError for a malformed record."""
+    meta = getattr(getattr(table, "schema", None), "metadata", None) or {}
+    raw = meta.get(COVERED_KEY)
+    if raw is None:
+        return []
+    try:
+        tokens = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        tokens = None
+    if not isinstance(tokens, list) or not all(isinstance(t, str) for t in tokens):
+        raise FdInputError(f"table metadata {COVERED_KEY.decode()} is not a JSON list of "
+                           "sample tokens")
+    return tokens
+
+
+def listed_sample_index(table, tokens: np.ndarray) -> np.ndarray:
+    """(n,) int64 positions in `tokens` (the workspace's sample tokens) of the samples listed
+    as covered by `table` (`listed_sample_tokens`). Raises FdInputError for a listed token
+    not in `tokens`."""
+    listed = listed_sample_tokens(table)
+    if not listed:
+        return np.zeros(0, np.int64)
+    pos = {t: i for i, t in enumerate(np.asarray(tokens).tolist())}
+    bad = [t for t in listed if t not in pos]
+    if bad:
+        raise FdInputError(f"predictions list {len(bad)} covered sample token(s) not in the "
+                           f"workspace, e.g. {', '.join(bad[:3])}")
+    return np.array([pos[t] for t in listed], np.int64)
+
+
+# per table: the columns that may be NULL, and value rules (see the module docstring)
+NULLABLE: dict[str, frozenset[str]] = {
+    "detections": frozenset({"vx_mps", "vy_mps"}),
+    "predictions": frozenset({"vx_mps", "vy_mps"}),
+}
+_POSITIVE = ("w_m", "l_m", "h_m")
+_NON_NEGATIVE = ("detection_id", "hypothesis", "step")
+_AT_MOST = {"step": HORIZON_STEPS}
+
+
+def validate(table: pa.Table, schema: pa.Schema, name: str) -> pa.Table:
+    """`conform(table, schema, name)`, then check the value rules of the contract (module
+    docstring) for `detections` / `predictions` schemas; returns the conformed table (schema
+    metadata kept). Raises FdInputError naming the column, the count and the first offending
+    row (sample token, detection id)."""
+    meta = table.schema.metadata
+    t = conform(table, schema, name)
+    kind = "predictions" if schema.equals(PREDICTIONS) else \
+        "detections" if schema.equals(DETECTIONS) else None
+    if kind is None:
+        return t.replace_schema_metadata(meta)
+    nullable = NULLABLE[kind]
+
+    def where(bad: np.ndarray) -> str:
+        i = int(np.flatnonzero(bad)[0])
+        return (f"e.g. sample_token {t.column('sample_token')[i].as_py()}, detection_id "
+                f"{t.column('detection_id')[i].as_py()}")
+
+    for field in schema:
+        col = t.column(field.name)
+        null = np.asarray(col.is_null().to_numpy(zero_copy_only=False), bool)
+        if field.name not in nullable and null.any():
+            raise FdInputError(f"{name}: column {field.name} has {int(null.sum())} NULL "
+                               f"value(s), {where(null)}")
+        if field.name == "method":
+            for m in col.unique().to_pylist():
+                try:
+                    check_method_name(m)
+                except FdInputError as exc:
+                    raise FdInputError(f"{name}: column method: {exc}") from None
+            continue
+        if not (pa.types.is_floating(field.type) or pa.types.is_integer(field.type)):
+            continue
+        vals = col.to_numpy(zero_copy_only=False).astype(np.float64)
+        rules = [("NaN/inf", ~np.isfinite(vals) & ~null)]
+        if field.name in _POSITIVE:
+            rules.append(("≤ 0", (vals <= 0) & ~null))
+        if field.name in _NON_NEGATIVE:
+            rules.append(("negative", (vals < 0) & ~null))
+        if field.name in _AT_MOST:
+            rules.append((f"> {_AT_MOST[field.name]}", (vals > _AT_MOST[field.name]) & ~null))
+        for what, bad in rules:
+            if bad.any():
+                raise FdInputError(f"{name}: column {field.name} has {int(bad.sum())} {what} "
+                                   f"value(s), {where(bad)}")
+    return t.replace_schema_metadata(meta)
 
 
 def conform(table: pa.Table, schema: pa.Schema, name: str) -> pa.Table:

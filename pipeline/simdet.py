@@ -34,7 +34,13 @@ import pyarrow.compute as pc
 
 from pipeline.errors import FdInputError
 from pipeline.io import write_json_atomic, write_parquet_atomic
-from pipeline.schemas import DETECTIONS, ObjectClass
+from pipeline.schemas import (
+    DETECTIONS,
+    ObjectClass,
+    check_method_name,
+    validate,
+    with_covered_samples,
+)
 from pipeline.workspace import Workspace
 
 SIMULATED_NOTE = ("simulated detections: noisy copies of the ground truth made by "
@@ -70,6 +76,7 @@ class SimDetConfig:
     fp_vel_sigma_mps: float = 0.5
 
     def __post_init__(self) -> None:
+        check_method_name(self.method)
         if not 0.0 <= self.p_max <= 1.0:
             raise FdInputError(f"p_max must be in [0, 1], got {self.p_max}")
         for name in ("max_range_m", "range_width_m", "points_scale", "quality_scale_m"):
@@ -195,7 +202,9 @@ def simulate_detections(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Tab
 def write_simdet(workspace: Path, out: Path | None = None, split: str | None = None,
                  config: SimDetConfig = SimDetConfig()) -> tuple[Path, pa.Table]:
     """Run the simulated detector on W (optionally one split); write W/detections/<method>.parquet
-    (or `out`) and its config JSON (<out stem>.json, with `simulated: true`) beside it."""
+    (or `out`) and its config JSON (<out stem>.json, with `simulated: true`) beside it. The
+    table is validated (`schemas.validate`) and covers every sample it ran on
+    (`schemas.COVERED_KEY`), detections there or not."""
     ws = Workspace(Path(workspace))
     ws.require_dataset()
     samples = ws.read("samples")
@@ -206,6 +215,8 @@ def write_simdet(workspace: Path, out: Path | None = None, split: str | None = N
                                + ", ".join(sorted(map(str, splits))) + ")")
         samples = samples.filter(pc.equal(samples.column("split"), split))
     det = simulate_detections(samples, ws.read("gt_tracks"), ws.read("gt_boxes"), config)
+    det = with_covered_samples(validate(det, DETECTIONS, "detections"),
+                               samples.column("sample_token").to_pylist())
     out = Path(out) if out is not None else ws.root / "detections" / f"{config.method}.parquet"
     write_parquet_atomic(det, out)
     write_json_atomic({"command": "detect --simulated", "simulated": True, "note": SIMULATED_NOTE,

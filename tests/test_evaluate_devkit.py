@@ -70,6 +70,62 @@ def test_ap_det_equals_devkit(real_nusc, real_workspace, tmp_path, seed):
     assert res.value("AP_det") == pytest.approx(mean, abs=1e-6)
 
 
+def _evaluator_reads_listed_coverage() -> bool:
+    import inspect
+
+    from pipeline.evaluate import driver
+    return "listed_sample_index" in inspect.getsource(driver)
+
+
+@pytest.mark.xfail(not _evaluator_reads_listed_coverage(), strict=True,
+                   reason="pipeline/evaluate/driver.py does not yet count the covered samples "
+                          "an imported table lists (schemas.listed_sample_index)")
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ap_det_equals_devkit_with_a_bus_only_sample(real_nusc, real_workspace, tmp_path, seed):
+    """A submission sample whose only box is a `bus` (a class fd does not evaluate) is still
+    covered: `fd import` records it, `fd evaluate` keeps its ground truth, and AP_det equals
+    the devkit's on the same file (the sample's cars are all false negatives)."""
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.detection.evaluate import DetectionEval
+    from typer.testing import CliRunner
+
+    from fd.cli import app
+    from pipeline.evaluate import evaluate_workspace
+    from pipeline.io import read_table
+    from pipeline.schemas import listed_sample_tokens
+
+    doc = _results(real_nusc, seed)
+    # the sample with the most car annotations gets a single bus box instead of its boxes
+    cars = {s["token"]: sum(real_nusc.get("sample_annotation", a)["category_name"] == "vehicle.car"
+                            for a in s["anns"]) for s in real_nusc.sample}
+    bus_only = max(cars, key=cars.get)
+    assert cars[bus_only] > 0
+    car = next(b for b in doc["results"][bus_only] if b["detection_name"] == "car")
+    doc["results"][bus_only] = [dict(car, detection_name="bus", size=[2.9, 11.0, 3.5])]
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(doc))
+    ev = DetectionEval(real_nusc, config_factory("detection_cvpr_2019"), str(path), "mini_val",
+                       output_dir=str(tmp_path / "devkit"), verbose=False)
+    metrics, _ = ev.evaluate()
+
+    out = tmp_path / "bus.parquet"
+    r = CliRunner().invoke(app, ["import", "--data", str(real_workspace), "--format",
+                                 "nuscenes-json", "--method", "bus", str(path),
+                                 "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    table = read_table(out, "detections")
+    assert bus_only not in set(table.column("sample_token").to_pylist())
+    assert bus_only in listed_sample_tokens(table)
+    assert len(listed_sample_tokens(table)) == len(real_nusc.sample)
+    res = evaluate_workspace(real_workspace, out, split="mini_val", classes=("car",), ks=(1,),
+                             horizon_steps=0)
+    assert res.summary["samples_evaluated"] == len(real_nusc.sample)
+    for th in (0.5, 1.0, 2.0, 4.0):
+        devkit = metrics.get_label_ap("car", th)
+        assert 0.01 < devkit < 0.99
+        assert res.value("AP_det", threshold_m=th) == pytest.approx(devkit, abs=1e-6), th
+
+
 def test_forecasting_on_the_real_scene_identity(real_workspace):
     """Ground-truth trajectories as predictions → AP_f 1 for the counted GT, ADE = FDE = 0."""
     import pyarrow as pa
