@@ -3,9 +3,11 @@
 - `plot_pr`: precision–recall of AP_f per subclass (all / static / linear / non-linear), one
   line per method, from the `matches` table (ranked by detection score, ignored matches left
   out, a row's subclass is its GT's when tp_det else its own predicted one — as the evaluator)
-  and the positives per subclass recorded in evaluate.json. With no `threshold_m` the curve is
-  the mean over the threshold pairs of the interpolated precision (max precision at recall ≥ r)
-  at 101 recall points, whose area above 0.1 is what AP_f averages.
+  and the positives per subclass recorded in evaluate.json. Each curve is the precision AP
+  integrates (docs/metric.md "Average precision"): precision after each operating point (equal
+  scores form one), linearly interpolated at 101 recall points, 0 beyond the last recall — not
+  a max-precision envelope; AP_f at a threshold pair = mean of max(p − 0.1, 0) over the points
+  above recall 0.1, / 0.9. With no `threshold_m` the curve is the mean of the pairs' curves.
 - `plot_bev`: one sample: LiDAR points of the keyframe (global frame), ground-truth trajectories
   green, each detection's top forecast blue and its other hypotheses cyan.
 """
@@ -31,18 +33,11 @@ SUBCLASS_PANELS = ("all", "static", "linear", "nonlinear")
 RECALLS = np.linspace(0.0, 1.0, 101)
 
 _PR_SQL = """
-SELECT method, threshold_m, label, detection_score, tp_f,
-       sum(tp_f::INT) OVER w AS ctp, count(*) OVER w AS n
-FROM (
-    SELECT method, threshold_m, detection_score, tp_f, detection_id, sample_token,
-           CASE WHEN tp_det THEN gt_subclass ELSE pred_subclass END AS label
-    FROM matches
-    WHERE "class" = $class AND k = $k AND NOT ignored
-) q
-WINDOW w AS (PARTITION BY method, threshold_m, label
-             ORDER BY detection_score DESC, sample_token, detection_id
-             ROWS BETWEEN UNBOUNDED PRECEDING AND CURRENT ROW)
-ORDER BY method, threshold_m, label, n
+SELECT method, threshold_m, detection_score, tp_f,
+       CASE WHEN tp_det THEN gt_subclass ELSE pred_subclass END AS label
+FROM matches
+WHERE "class" = $class AND k = $k AND NOT ignored
+ORDER BY method, threshold_m, detection_score DESC, sample_token, detection_id
 """
 
 
@@ -80,16 +75,31 @@ def _positives(eval_json: Path, cls: str) -> dict[str, int]:
     return {str(k): int(v) for k, v in pos.items()}
 
 
-def interpolated_precision(ctp: np.ndarray, n: np.ndarray, npos: int) -> np.ndarray:
-    """Cumulative TP counts and ranks (score order) → (101,) max precision at recall ≥ r
-    (0 where r is not reached)."""
-    if npos <= 0 or ctp.size == 0:
+def interpolated_precision(ctp: np.ndarray, n: np.ndarray, npos: int,
+                           score: np.ndarray | None = None) -> np.ndarray:
+    """Cumulative TP counts and ranks (n,) in descending score order (and the scores, whose
+    equal runs form one operating point) → (101,) precision at RECALLS as AP integrates it:
+    `np.interp` over the operating points, 0 beyond the last recall; all 0 without a TP
+    (pipeline.evaluate.metrics.average_precision, the same rule)."""
+    if npos <= 0 or ctp.size == 0 or ctp[-1] == 0:
         return np.zeros(RECALLS.size)
-    rec = ctp / npos
-    prec = ctp / n
-    env = np.maximum.accumulate(prec[::-1])[::-1]  # max precision at rank ≥ i
-    idx = np.searchsorted(rec, RECALLS, side="left")
-    return np.where(idx < rec.size, env[np.minimum(idx, rec.size - 1)], 0.0)
+    last = np.ones(ctp.size, bool) if score is None else np.r_[score[1:] != score[:-1], True]
+    rec = ctp[last] / float(npos)
+    prec = ctp[last] / n[last]
+    return np.interp(RECALLS, rec, prec, right=0)
+
+
+def pr_curve(data: dict[str, np.ndarray], method: str, threshold_m: float, sub: str,
+             npos: int) -> np.ndarray:
+    """(101,) `interpolated_precision` of one method, threshold and subclass panel ("all" or a
+    subclass) from the `_PR_SQL` rows `data` (columns as arrays, in descending score order)."""
+    sel = (data["method"] == method) & np.isclose(data["threshold_m"], threshold_m)
+    if sub != "all":
+        sel &= data["label"] == sub
+    tp = data["tp_f"][sel].astype(bool)
+    ctp = np.cumsum(tp, dtype=np.float64)
+    n = np.arange(1, tp.size + 1, dtype=np.float64)
+    return interpolated_precision(ctp, n, npos, data["detection_score"][sel].astype(np.float64))
 
 
 def plot_pr(*, eval_dir: Path | None = None, workspace: Path | None = None, cls: str = "car",
@@ -120,7 +130,7 @@ def plot_pr(*, eval_dir: Path | None = None, workspace: Path | None = None, cls:
     if threshold_m is not None and not any(np.isclose(threshold_m, t) for t in thresholds):
         raise FdInputError(f"threshold {threshold_m} m not evaluated; have {thresholds}")
     data = {c: rows.column(c).to_numpy(zero_copy_only=False) for c in
-            ("method", "threshold_m", "label", "ctp", "n")}
+            ("method", "threshold_m", "label", "detection_score", "tp_f")}
 
     plt = _plt()
     fig, axes = plt.subplots(1, 4, figsize=(16, 4.2), sharey=True)
@@ -129,22 +139,7 @@ def plot_pr(*, eval_dir: Path | None = None, workspace: Path | None = None, cls:
         for mi, method in enumerate(methods):
             curves = []
             for t in thresholds if threshold_m is None else [threshold_m]:
-                sel = (data["method"] == method) & np.isclose(data["threshold_m"], t)
-                if sub != "all":
-                    sel &= data["label"] == sub
-                ctp = data["ctp"][sel].astype(float)
-                n = data["n"][sel].astype(float)
-                if sub == "all":  # cumulate over the labels in score order
-                    order = np.argsort(-rows.column("detection_score").to_numpy()[sel],
-                                       kind="stable")
-                    tp = rows.column("tp_f").to_numpy(zero_copy_only=False)[sel][order]
-                    ctp, n = np.cumsum(tp).astype(float), np.arange(1, tp.size + 1, dtype=float)
-                if threshold_m is None:
-                    curves.append(interpolated_precision(ctp, n, npos.get(sub, 0)))
-                else:
-                    p = npos.get(sub, 0)
-                    if p and ctp.size:
-                        ax.plot(ctp / p, ctp / n, color=f"C{mi}", label=names[method])
+                curves.append(pr_curve(data, method, t, sub, npos.get(sub, 0)))
             if curves:
                 ax.plot(RECALLS, np.mean(curves, axis=0), color=f"C{mi}",
                         label=names[method])

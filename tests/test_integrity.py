@@ -267,3 +267,44 @@ def test_run_baselines_refuses_invalid_detections(tmp_path):
     with pytest.raises(FdInputError, match="column x_m has 1 NaN/inf value.*A-1, detection_id 4"):
         write_baselines(ws, "det", [Baseline.CV])
     assert not (ws / "predictions").exists()
+
+
+# --- pictures that agree with the numbers ---------------------------------------------------
+
+def test_pr_plot_draws_the_precision_ap_integrates(real_workspace, tmp_path):
+    """On a real evaluation, the plotted precision at the 101 recall points is the precision
+    the evaluator's AP_f averages: for every method, threshold pair and subclass panel,
+    mean(max(p − 0.1, 0)) over recall > 0.1, / 0.9, equals the AP_f of metrics.parquet."""
+    import shutil
+
+    from pipeline.evaluate import evaluate_workspace
+    from pipeline.simdet import write_simdet
+    from reports.plots import _PR_SQL, RECALLS, SUBCLASS_PANELS, plot_pr, pr_curve
+    from reports.query import connect, execute
+
+    w = tmp_path / "real"
+    shutil.copytree(real_workspace, w)
+    write_simdet(w)
+    preds, _ = write_baselines(w, "simdet", [Baseline.CP_STATIC, Baseline.CV])
+    res = evaluate_workspace(w, preds, split="mini_val", ks=(1,), out=w / "eval")
+    npos = json.loads((w / "eval" / "evaluate.json").read_text())["summary"]["ground_truth"]
+    metrics = res.metrics.to_pylist()
+    checked, rising = 0, False
+    for cls in ("car", "pedestrian"):
+        con = connect({"matches": [w / "eval" / "matches.parquet"]})
+        rows = execute(con, _PR_SQL, {"class": cls, "k": 1})
+        con.close()
+        data = {c: rows.column(c).to_numpy(zero_copy_only=False) for c in
+                ("method", "threshold_m", "label", "detection_score", "tp_f")}
+        for r in metrics:
+            if (r["class"], r["metric"], r["k"]) != (cls, "AP_f", 1) or r["threshold_m"] is None \
+                    or r["subclass"] not in SUBCLASS_PANELS:
+                continue
+            p = pr_curve(data, r["method"], r["threshold_m"], r["subclass"],
+                         npos[cls]["positives"].get(r["subclass"], 0))
+            ap = float(np.mean(np.maximum(p[RECALLS > 0.1 + 1e-9] - 0.1, 0))) / 0.9
+            assert ap == pytest.approx(r["value"], abs=1e-12), r
+            rising |= bool(np.any(np.diff(p) > 1e-9))  # no max-precision envelope
+            checked += 1
+    assert checked >= 2 * 2 * 4 * 4 and rising
+    assert plot_pr(workspace=w, cls="pedestrian").stat().st_size > 20_000
