@@ -113,24 +113,21 @@ def test_point_files(nusc, tiny):
 
 
 def test_num_lidar_pts_equals_points_in_box(nusc):
+    """The devkit's own count: the box of `get_sample_data` (keyframe LiDAR frame) and
+    `points_in_box` on the keyframe file's points, exactly, for every annotation."""
     from nuscenes.utils.data_classes import LidarPointCloud
     from nuscenes.utils.geometry_utils import points_in_box
-    from pyquaternion import Quaternion
 
     n_checked = n_nonzero = 0
     for sample in nusc.sample:
-        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-        pc = LidarPointCloud.from_file(nusc.get_sample_data_path(sd["token"]))
-        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        pose = nusc.get("ego_pose", sd["ego_pose_token"])
-        pc.rotate(Quaternion(cs["rotation"]).rotation_matrix)
-        pc.translate(np.array(cs["translation"]))
-        pc.rotate(Quaternion(pose["rotation"]).rotation_matrix)
-        pc.translate(np.array(pose["translation"]))
-        for tok in sample["anns"]:
-            ann = nusc.get("sample_annotation", tok)
-            n = int(points_in_box(nusc.get_box(tok), pc.points[:3]).sum())
-            assert ann["num_lidar_pts"] == n, tok
+        sd_token = sample["data"]["LIDAR_TOP"]
+        path, boxes, _ = nusc.get_sample_data(sd_token)
+        pc = LidarPointCloud.from_file(path)
+        assert len(boxes) == len(sample["anns"])
+        for box in boxes:
+            ann = nusc.get("sample_annotation", box.token)
+            n = int(points_in_box(box, pc.points[:3]).sum())
+            assert ann["num_lidar_pts"] == n, box.token
             assert ann["num_radar_pts"] == 0
             n_checked += 1
             n_nonzero += n > 0
@@ -342,20 +339,23 @@ def test_prepare_reads_synth(tiny, tmp_path):
     assert got == want and sum(got.values()) > 0
 
 
-def test_cli_preview_and_errors(tmp_path):
+def test_cli_preview_and_errors(tmp_path, capsys):
     from typer.testing import CliRunner
 
-    from fd.cli import app
+    from fd.cli import app, main
 
     runner = CliRunner()
     png = tmp_path / "p.png"
     res = runner.invoke(app, ["synth", "--preview", str(png), "--duration-s", "4"])
     assert res.exit_code == 0, res.output
     assert png.read_bytes()[:4] == b"\x89PNG"
-    res = runner.invoke(app, ["synth", "--out", str(tmp_path / "d"), "--scenes", "0"])
-    assert isinstance(res.exception, FdInputError)
-    res = runner.invoke(app, ["synth"])
-    assert isinstance(res.exception, FdInputError)
+    for argv in (["synth", "--out", str(tmp_path / "d"), "--scenes", "0"], ["synth"]):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and err.startswith("fd: error: "), err
+        assert "Traceback" not in err
+    assert not (tmp_path / "d").exists()
 
 
 def test_ego_not_annotated_and_attributes(nusc):

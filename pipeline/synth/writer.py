@@ -103,16 +103,14 @@ _CORNER_Y = np.array([1, -1, -1, 1, 1, -1, -1, 1])
 _CORNER_Z = np.array([1, 1, -1, -1, 1, 1, -1, -1])
 
 
-def _points_in_box(ann: dict, points: np.ndarray) -> np.ndarray:
-    """nuscenes-devkit `points_in_box(Box(translation, size, Quaternion(rotation)), points)`
-    (points (3, n) → (n,) bool), repeated operation for operation so that it gives the same
-    floats: `Box.corners`, then the projections on three edges from corner 0."""
-    from pyquaternion import Quaternion
-
-    w, l, h = np.array(ann["size"]) * 1.0
+def _points_in_box(center: np.ndarray, size, orientation, points: np.ndarray) -> np.ndarray:
+    """nuscenes-devkit `points_in_box(Box(center, size, orientation), points)` (points (3, n)
+    → (n,) bool), repeated operation for operation so that it gives the same floats:
+    `Box.corners`, then the projections on three edges from corner 0."""
+    w, l, h = np.array(size) * 1.0
     corners = np.vstack((l / 2 * _CORNER_X, w / 2 * _CORNER_Y, h / 2 * _CORNER_Z))
-    corners = np.dot(Quaternion(ann["rotation"]).rotation_matrix, corners)
-    x, y, z = np.array(ann["translation"])
+    corners = np.dot(orientation.rotation_matrix, corners)
+    x, y, z = center
     corners[0, :] = corners[0, :] + x
     corners[1, :] = corners[1, :] + y
     corners[2, :] = corners[2, :] + z
@@ -126,39 +124,42 @@ def _points_in_box(ann: dict, points: np.ndarray) -> np.ndarray:
     return np.logical_and(np.logical_and(mask_x, mask_y), mask_z)
 
 
-def _lidar_counts(points: np.ndarray, pose: dict, anns: list[dict]) -> list[int]:
-    """num_lidar_pts exactly as the devkit counts them, for the keyframe's points (M, 5) float32
-    as written: held as LidarPointCloud holds a file ((4, M) float32 view of the (M, 5) rows),
-    moved to the global frame with its rotate / translate (calibrated_sensor, then ego_pose),
-    then `points_in_box` per annotation. The devkit's arithmetic is repeated rather than
-    imported (importing nuscenes costs seconds per worker); tests compare with the devkit."""
+def _box_in_sensor(ann: dict, pose: dict):
+    """(centre (3,), orientation Quaternion) of the annotation's box in the keyframe's LiDAR
+    frame, as `NuScenes.get_sample_data` moves it: `Box(translation, size, rotation)`,
+    translate(−ego translation), rotate(ego rotation⁻¹), translate(−sensor translation),
+    rotate(sensor rotation⁻¹)."""
     from pyquaternion import Quaternion
 
-    pc = points.copy()[:, :4].T
+    center = np.array(ann["translation"])
+    orientation = Quaternion(ann["rotation"])
+    for t, r in ((pose["translation"], pose["rotation"]), (LIDAR_TRANSLATION, LIDAR_ROTATION)):
+        center += -np.array(t)
+        q = Quaternion(r).inverse
+        center = np.dot(q.rotation_matrix, center)
+        orientation = q * orientation
+    return center, orientation
 
-    def rotate(rot):  # LidarPointCloud.rotate
-        pc[:3, :] = np.dot(rot, pc[:3, :])
 
-    def translate(x):  # LidarPointCloud.translate
-        for d in range(3):
-            pc[d, :] = pc[d, :] + x[d]
-
-    rotate(Quaternion(LIDAR_ROTATION).rotation_matrix)
-    translate(np.array(LIDAR_TRANSLATION))
-    rotate(Quaternion(pose["rotation"]).rotation_matrix)
-    translate(np.array(pose["translation"]))
-    xyz = pc[:3]
+def _lidar_counts(points: np.ndarray, pose: dict, anns: list[dict]) -> list[int]:
+    """num_lidar_pts exactly as the devkit counts them: `points_in_box` of the box that
+    `NuScenes.get_sample_data` returns (in the keyframe's LiDAR frame, float64) on the points
+    of the keyframe's file as LidarPointCloud reads them ((3, M) float32, the sensor frame:
+    `points` (M, 5) float32 as written). The devkit's arithmetic is repeated rather than
+    imported (importing nuscenes costs seconds per worker); tests compare with the devkit."""
+    xyz = points[:, :3].T
     order = np.argsort(xyz[0])
     xs = xyz[0][order]
     out = []
     for ann in anns:
-        c = ann["translation"]
+        c, orientation = _box_in_sensor(ann, pose)
         reach = 0.5 * float(np.linalg.norm(ann["size"])) + 0.5
         # a superset of the box's points, in file order; points_in_box is element-wise, so the
         # count is exact
         cand = order[np.searchsorted(xs, c[0] - reach):np.searchsorted(xs, c[0] + reach)]
         near = np.sort(cand[np.abs(xyz[1, cand] - c[1]) < reach])
-        out.append(int(_points_in_box(ann, xyz[:, near]).sum()) if len(near) else 0)
+        out.append(int(_points_in_box(c, ann["size"], orientation, xyz[:, near]).sum())
+                   if len(near) else 0)
     return out
 
 
