@@ -1,11 +1,15 @@
 """The `fd` command line: a thin typer layer over the stage and method functions.
 
 Every command raises `FdInputError` for bad input, and click raises a usage error for a bad
-option; `main` turns either into one line `fd: error: …` on stderr and exit code 2.
+option; `main` turns either into one line `fd: error: …` on stderr and exit code 2. A fault
+of the system the command runs on (`OSError`: a read-only or full output location, a lost
+file; `MemoryError`) is one line `fd: error: …` with exit code 1; Ctrl-C is `fd: interrupted`
+with exit code 130. Outputs are written atomically, so a failed command changes no output.
 """
 
 from __future__ import annotations
 
+import errno
 import sys
 
 import typer
@@ -16,6 +20,7 @@ from fd.commands.detections import detect_command, run_baselines_command
 from fd.commands.models import infer_command, train_command
 from fd.commands.results import query_command, report_command
 from fd.commands.scoring import evaluate_command, export_command, import_command
+from fd.options import EXIT_INTERRUPTED
 from pipeline import __version__
 from pipeline.errors import FdInputError
 
@@ -66,9 +71,38 @@ for _name, _fn, _help in _COMMANDS:
     app.command(_name, help=_help)(_fn)
 
 
-def _error(message: str) -> None:
+EXIT_INPUT = 2  # bad input: options, paths, files given by the user
+EXIT_FAULT = 1  # the system failed the command: disk full, read-only, out of memory
+
+_WRITE_ERRNOS = {errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM,
+                 errno.EFBIG, errno.EISDIR, errno.ENOTDIR, errno.EEXIST, errno.ENOTEMPTY}
+
+
+def _error(message: str, code: int = EXIT_INPUT) -> None:
     print(f"fd: error: {' '.join(message.split())}", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(code)
+
+
+def os_error_message(exc: OSError) -> str:
+    """One line for an OSError: `cannot write PATH: strerror` for the errors of writing."""
+    name = exc.filename2 or exc.filename
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if name is None:
+        return reason
+    if exc.errno in _WRITE_ERRNOS:
+        return f"cannot write {name}: {reason}"
+    return f"{name}: {reason}"
+
+
+def _first_line(message: str) -> str:
+    """A worker's error re-raised by torch's DataLoader carries the worker's traceback after
+    its first line; keep the message only."""
+    marker = "Original Traceback (most recent call last):"
+    if marker in message:
+        head, _, tail = message.partition(marker)
+        last = [ln for ln in tail.strip().splitlines() if ln.strip()]
+        return (head.strip() + " " + (last[-1].strip() if last else "")).strip()
+    return message
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -76,14 +110,18 @@ def main(argv: list[str] | None = None) -> None:
     try:
         code = app(args=argv, standalone_mode=False)
     except FdInputError as exc:
-        _error(str(exc))
+        _error(_first_line(str(exc)))
     except typer.TyperException as exc:  # click's usage errors: bad or missing option, …
         ctx = getattr(exc, "ctx", None)
         hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
         _error(exc.format_message() + hint)
     except (typer.Abort, KeyboardInterrupt):
         print("fd: interrupted", file=sys.stderr)
-        sys.exit(130)
+        sys.exit(EXIT_INTERRUPTED)
+    except OSError as exc:
+        _error(_first_line(os_error_message(exc)), EXIT_FAULT)
+    except MemoryError:
+        _error("out of memory", EXIT_FAULT)
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -1,4 +1,4 @@
-"""Option parsing shared by every command: comma lists, integer lists, enum choices.
+"""Option parsing shared by every command: comma lists, integer lists, devices, bounds.
 
 Enum-valued options are declared with their enum type in the typer signature, so click checks
 them; `fd.cli.main` turns any usage error into one `fd: error: …` line with exit code 2.
@@ -6,7 +6,18 @@ them; `fd.cli.main` turns any usage error into one `fd: error: …` line with ex
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 from pipeline.errors import FdInputError
+from pipeline.io import check_writable_dir
+from pipeline.workspace import OutputKind, check_output_path
+
+EXIT_INTERRUPTED = 130  # Ctrl-C, as shells report SIGINT
+SEED_MAX = 2**32 - 1  # numpy's seed range
+WORKERS_MAX = 64
+_DEVICE = re.compile(r"^(cpu|cuda(:\d{1,2})?)$")
+DEVICE_HELP = "cpu, cuda or cuda:N (default: cuda if available, else cpu)."
 
 
 def csv_list(value: str, option: str) -> list[str]:
@@ -17,9 +28,31 @@ def csv_list(value: str, option: str) -> list[str]:
     return items
 
 
-def int_list(value: str, option: str) -> list[int]:
-    """"1,5" → [1, 5]."""
+def int_list(value: str, option: str, lo: int | None = None, hi: int | None = None
+             ) -> list[int]:
+    """"1,5" → [1, 5]; each value must lie in lo..hi (where given)."""
     try:
-        return [int(v) for v in csv_list(value, option)]
+        values = [int(v) for v in csv_list(value, option)]
     except ValueError as exc:
         raise FdInputError(f"{option}: expected comma-separated integers, got {value!r}") from exc
+    bad = [v for v in values if (lo is not None and v < lo) or (hi is not None and v > hi)]
+    if bad:
+        raise FdInputError(f"{option}: values must be in {lo}..{hi}, got {bad[0]}")
+    return values
+
+
+def device(value: str | None) -> str | None:
+    """A torch device name: cpu, cuda or cuda:N (None = the best available)."""
+    if value is not None and not _DEVICE.match(value.strip()):
+        raise FdInputError(f"--device: expected cpu, cuda or cuda:N, got {value!r}")
+    return value.strip() if value is not None else None
+
+
+def output(path: Path | None, kind: OutputKind, option: str = "--out") -> Path | None:
+    """`path` once `pipeline.workspace.check_output_path` accepts it and its folder is
+    writable (`pipeline.io.check_writable_dir`; None passes). Creates nothing."""
+    if path is None:
+        return None
+    path = check_output_path(Path(path), kind, option)
+    check_writable_dir(path.parent if kind is OutputKind.FILE else path)
+    return path

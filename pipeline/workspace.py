@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,10 +10,56 @@ from pathlib import Path
 import pyarrow as pa
 
 from pipeline.errors import FdInputError
-from pipeline.io import read_table
+from pipeline.io import read_json, read_table
 
 PREPARE_CONFIG = "prepare.json"
+PREPARE_PROGRESS = ".prepare-progress.json"  # written by fd prepare before any table
 DATASET_TABLES = ("samples", "sweeps", "gt_tracks", "gt_boxes")
+RESULT_TABLES = ("detections", "predictions")  # folders of one file per method
+
+
+class OutputKind(enum.Enum):
+    """What an output path names, for `check_output_path`."""
+
+    FILE = "file"  # a file written whole (may go into W/detections/, W/predictions/)
+    FOLDER = "folder"  # a folder replaced or filled by the command (evaluation, run, dataroot)
+    WORKSPACE = "workspace"  # a workspace root (fd prepare, fd demo)
+
+
+def is_workspace_root(path: Path) -> bool:
+    """A prepared workspace, or one `fd prepare` has started writing."""
+    return (path / PREPARE_CONFIG).is_file() or (path / PREPARE_PROGRESS).is_file()
+
+
+def check_output_path(path: Path, kind: OutputKind, option: str = "--out") -> Path:
+    """Raise FdInputError where writing `path` would damage a workspace: it lands on or inside
+    a dataset table folder (samples, sweeps, gt_tracks, gt_boxes) or on the workspace's
+    prepare.json; a folder output lands on a workspace root or on its detections/predictions
+    folder; a file output names an existing folder. Symlinks are resolved first."""
+    path = Path(path)
+    real = path.resolve()
+    for anc in (real, *real.parents):
+        parent = anc.parent
+        if anc.name in DATASET_TABLES and is_workspace_root(parent):
+            raise FdInputError(f"{option} {path} lies in the table folder {anc.name}/ of "
+                               f"workspace {parent}; choose another path")
+    parent = real.parent
+    if kind is OutputKind.FILE:
+        if real.name == PREPARE_CONFIG and is_workspace_root(parent):
+            raise FdInputError(f"{option} {path} would overwrite the record of workspace "
+                               f"{parent}; choose another path")
+        if real.is_dir():
+            raise FdInputError(f"{option} {path} is a folder; give a file path")
+    elif kind is OutputKind.FOLDER:
+        if is_workspace_root(real):
+            raise FdInputError(f"{option} {path} is a workspace root; give a folder inside it, "
+                               "e.g. W/eval")
+        if real.name in RESULT_TABLES and is_workspace_root(parent):
+            raise FdInputError(f"{option} {path} is the {real.name} folder of workspace "
+                               f"{parent}; give another folder")
+    if real.exists() and kind is not OutputKind.FILE and not real.is_dir():
+        raise FdInputError(f"{option} {path} is a file; give a folder")
+    return path
 
 
 @dataclass(frozen=True)
@@ -37,7 +83,7 @@ class Workspace:
         if not path.exists():
             raise FdInputError(f"{self.root} is not a prepared workspace (no {PREPARE_CONFIG}); "
                                "run `fd prepare` first")
-        return json.loads(path.read_text())
+        return read_json(path, "workspace record")
 
     @property
     def dataroot(self) -> Path:

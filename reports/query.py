@@ -7,6 +7,9 @@ plain SQL identifier: `samples`, `sweeps`, `gt_tracks`, `gt_boxes`, `detections`
 same name under `eval/`. The database is in memory; after the views are made, file access is
 limited to exactly the registered files and then external access is switched off, so a query can
 neither read other files nor write anything. Only one SELECT (or WITH … SELECT) statement runs.
+
+A table whose files cannot be read (a corrupt or truncated Parquet file) fails only the queries
+that name it, with one line naming the table and the file; the other views work as usual.
 """
 
 from __future__ import annotations
@@ -64,14 +67,27 @@ def _sql_str(s: str) -> str:
     return "'" + s.replace("'", "''") + "'"
 
 
+UNREADABLE = "fd_unreadable_tables"  # (name, reason) of the tables whose view failed
+
+
 def connect(tables: dict[str, list[Path]]) -> duckdb.DuckDBPyConnection:
-    """In-memory DuckDB with one view per table and external access then disabled."""
+    """In-memory DuckDB with one view per table and external access then disabled.
+
+    A table DuckDB cannot read becomes a view that raises its reason when a row is read, and
+    a row of UNREADABLE, which `execute` checks before running a query that names it."""
     con = duckdb.connect(":memory:")
+    con.execute(f"CREATE TEMP TABLE {UNREADABLE} (name VARCHAR, reason VARCHAR)")
     allowed: list[str] = []
     for name, files in tables.items():
         lst = "[" + ", ".join(_sql_str(str(f)) for f in files) + "]"
-        con.execute(f'CREATE VIEW "{name}" AS SELECT * FROM read_parquet({lst}, '
-                    "union_by_name = true)")
+        try:
+            con.execute(f'CREATE VIEW "{name}" AS SELECT * FROM read_parquet({lst}, '
+                        "union_by_name = true)")
+        except duckdb.Error as exc:
+            reason = f"cannot read table {name}: {_first_line(exc)}"
+            con.execute(f"INSERT INTO {UNREADABLE} VALUES (?, ?)", [name, reason])
+            con.execute(f'CREATE VIEW "{name}" AS SELECT 1 AS unreadable FROM range(1) '
+                        f"WHERE error({_sql_str(reason)}) IS NULL")
         allowed += [str(f) for f in files]
     if allowed:
         con.execute("SET allowed_paths = [" + ", ".join(_sql_str(a) for a in allowed) + "]")
@@ -101,11 +117,27 @@ def _one_line(exc: Exception) -> str:
     return " ".join(str(exc).split())
 
 
+def _first_line(exc: Exception) -> str:
+    """DuckDB's message without the echoed SQL (`LINE 1: …` and its caret line)."""
+    return " ".join(str(exc).split("\nLINE ")[0].split())
+
+
 def execute(con: duckdb.DuckDBPyConnection, sql: str, params: dict | None = None) -> pa.Table:
-    """Run one read-only query → Arrow table; bad SQL raises FdInputError."""
+    """Run one read-only query → Arrow table; bad SQL, or a query naming an unreadable
+    table, raises FdInputError; Ctrl-C during the query raises KeyboardInterrupt."""
     check_read_only(con, sql)
+    unreadable = dict(con.execute(f"SELECT lower(name), reason FROM {UNREADABLE}").fetchall())
+    if unreadable:
+        try:  # the connection's own get_table_names leaves views out: parse elsewhere
+            named = {n.lower() for n in duckdb.connect(":memory:").get_table_names(sql)}
+        except duckdb.Error:
+            named = set()
+        for name in sorted(named & unreadable.keys()):
+            raise FdInputError(unreadable[name])
     try:
         return con.sql(sql, params=params or None).to_arrow_table()
+    except duckdb.InterruptException as exc:
+        raise KeyboardInterrupt from exc
     except duckdb.Error as exc:
         raise FdInputError(f"query failed: {_one_line(exc)}") from exc
 

@@ -8,23 +8,27 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from fd.options import csv_list
+from fd.options import SEED_MAX, WORKERS_MAX, csv_list, output
 from pipeline.errors import FdInputError
 from pipeline.prepare import prepare_workspace
 from pipeline.synth import synthesize
 from pipeline.synth.config import LidarParams, MotionMix, SynthConfig
+from pipeline.workspace import OutputKind
 
 
 def synth_command(
     out: Path = typer.Option(None, help="Dataroot to write (gets <version>/, samples/, sweeps/, maps/)."),  # noqa: B008
-    scenes: int = typer.Option(20, help="Number of scenes."),
-    duration_s: float = typer.Option(20.0, help="Scene length in seconds (keyframes every 0.5 s)."),
-    seed: int = typer.Option(0, help="Random seed: same seed, same bytes."),
+    scenes: int = typer.Option(20, min=1, max=10_000, help="Number of scenes."),
+    duration_s: float = typer.Option(20.0, min=1.0, max=3600.0,
+                                     help="Scene length in seconds (keyframes every 0.5 s)."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Random seed: same seed, same bytes."),
     version: str = typer.Option("v1.0-synth", help="Dataset version (table folder name)."),
-    beams: int = typer.Option(32, help="LiDAR beams (elevation −30° … +10°)."),
-    azimuth_steps: int = typer.Option(1000, help="LiDAR rays per beam per revolution."),
+    beams: int = typer.Option(32, min=1, max=256, help="LiDAR beams (elevation −30° … +10°)."),
+    azimuth_steps: int = typer.Option(1000, min=1, max=10_000,
+                                      help="LiDAR rays per beam per revolution."),
     motion_mix: MotionMix = typer.Option(MotionMix.DEFAULT, help="Behaviour mix: default (nuScenes-like) or multimodal."),  # noqa: B008
-    workers: int = typer.Option(1, help="Parallel scene workers (processes)."),
+    workers: int = typer.Option(1, min=1, max=WORKERS_MAX,
+                                help="Parallel scene workers (processes)."),
     overwrite: bool = typer.Option(False, help="Replace an existing dataset of this version."),
     preview: Path = typer.Option(None, help="Only draw a bird's-eye view PNG of scene 0's middle keyframe to this path."),  # noqa: B008
 ) -> None:
@@ -38,12 +42,12 @@ def synth_command(
 
         if preview.suffix.lower() != ".png":
             raise FdInputError(f"--preview must name a .png file, got {preview}")
-        render_preview(config, preview)
+        render_preview(config, output(preview, OutputKind.FILE, "--preview"))
         console.print(f"preview written to {preview}")
         return
     if out is None:
         raise FdInputError("--out is required (or --preview PNG)")
-    s = synthesize(config, out, workers=workers, overwrite=overwrite)
+    s = synthesize(config, output(out, OutputKind.FOLDER), workers=workers, overwrite=overwrite)
     table = Table(title=f"fd synth → {s.dataroot} ({s.version}, {config.motion_mix.value})")
     table.add_column("item")
     table.add_column("value", justify="right")
@@ -62,14 +66,15 @@ def prepare_command(
     out: Path = typer.Option(..., help="Workspace folder to write the tables into."),
     split: str = typer.Option(None, help="Split name (official: train/val/test/mini_train/mini_val; else from <version>/splits.json). Default: all scenes."),
     scenes: str = typer.Option(None, help="Comma-separated scene names to restrict to."),
-    nsweeps: int = typer.Option(10, help="LiDAR sweeps per keyframe, keyframe included."),
+    nsweeps: int = typer.Option(10, min=1, max=50,
+                                help="LiDAR sweeps per keyframe, keyframe included."),
     classes: str = typer.Option("car,pedestrian", help="Comma-separated classes."),
     allow_missing_sweeps: bool = typer.Option(False, help="Record the sweeps that exist instead of failing on missing files."),
-    workers: int = typer.Option(1, help="Parallel writer threads."),
+    workers: int = typer.Option(1, min=1, max=WORKERS_MAX, help="Parallel writer threads."),
     overwrite: bool = typer.Option(False, help="Rebuild every scene, replacing existing tables."),
 ) -> None:
     """nuScenes (real or simulated) → Parquet tables with motion subclasses."""
-    result = prepare_workspace(dataroot, version, out, split=split,
+    result = prepare_workspace(dataroot, version, output(out, OutputKind.WORKSPACE), split=split,
                                scenes=csv_list(scenes, "--scenes") if scenes else None,
                                nsweeps=nsweeps, classes=csv_list(classes, "--classes"),
                                allow_missing_sweeps=allow_missing_sweeps, workers=workers,

@@ -8,17 +8,22 @@ import typer
 from rich.console import Console
 
 from fd.demo import DemoConfig, print_summary, run_demo
+from fd.options import SEED_MAX, WORKERS_MAX, output
+from pipeline.workspace import OutputKind
 
 
 def demo_command(
     out: Path = typer.Option(Path("ws/demo"), help="Workspace folder for every stage's output."),
-    scenes: int = typer.Option(20, help="Scenes of the simulated world."),
-    duration_s: float = typer.Option(20.0, help="Seconds per scene."),
-    seed: int = typer.Option(0, help="Seed of the world and the simulated detector."),
-    workers: int = typer.Option(2, help="Parallel workers for synth and prepare."),
+    scenes: int = typer.Option(20, min=1, max=10_000, help="Scenes of the simulated world."),
+    duration_s: float = typer.Option(20.0, min=1.0, max=3600.0, help="Seconds per scene."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX,
+                             help="Seed of the world and the simulated detector."),
+    workers: int = typer.Option(2, min=1, max=WORKERS_MAX,
+                                help="Parallel workers for synth and prepare."),
 ) -> None:
     """Main job: synth → prepare → simulated detector → baselines → evaluate → report."""
     console = Console()
-    result = run_demo(DemoConfig(out=out, scenes=scenes, duration_s=duration_s, seed=seed,
+    result = run_demo(DemoConfig(out=output(out, OutputKind.WORKSPACE), scenes=scenes,
+                                 duration_s=duration_s, seed=seed,
                                  workers=workers), console)
     print_summary(result, console)

@@ -9,8 +9,10 @@ import typer
 from rich.console import Console
 
 from baselines.constant import BaselineConfig, parse_baselines, write_baselines
+from fd.options import SEED_MAX, output
 from pipeline.errors import FdInputError
 from pipeline.simdet import SimDetConfig, write_simdet
+from pipeline.workspace import OutputKind
 
 _console = Console(stderr=True)
 
@@ -24,14 +26,15 @@ def run_baselines_command(
     split: str = typer.Option(None, "--split", help="Keep detections of this split only."),
     out: Path = typer.Option(None, "--out",
                              help="Output predictions file [W/predictions/<det>-baselines.parquet]."),
-    fallback_dt_s: float = typer.Option(0.5, "--fallback-dt-s",
+    fallback_dt_s: float = typer.Option(0.5, "--fallback-dt-s", min=0.05, max=10.0,
                                         help="Step offset (s) where the scene ends before t+6."),
-    static_min_iou: float = typer.Option(0.0, "--static-min-iou",
+    static_min_iou: float = typer.Option(0.0, "--static-min-iou", min=0.0, max=1.0,
                                          help="cp-static: IoU(box, box + v·Δt6) must exceed this."),
 ) -> None:
     """Constant-position / stationary-only / constant-velocity forecasts from detections."""
     chosen = parse_baselines(methods)
-    path, preds = write_baselines(data, detections, chosen, out=out, split=split,
+    path, preds = write_baselines(data, detections, chosen, out=output(out, OutputKind.FILE),
+                                  split=split,
                                   config=BaselineConfig(fallback_dt_s, static_min_iou))
     counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
         .aggregate([("detection_id", "count")]).to_pylist()
@@ -45,7 +48,8 @@ def detect_command(
     simulated: bool = typer.Option(False, "--simulated",
                                    help="Use the simulated noisy-ground-truth detector."),
     split: str = typer.Option(None, "--split", help="Detect on this split only."),
-    seed: int = typer.Option(0, "--seed", help="Random seed of the simulated detector."),
+    seed: int = typer.Option(0, "--seed", min=0, max=SEED_MAX,
+                             help="Random seed of the simulated detector."),
     method: str = typer.Option("simdet", "--method", help="Method name written to the table."),
     out: Path = typer.Option(None, "--out", help="Output file [W/detections/<method>.parquet]."),
 ) -> None:
@@ -53,7 +57,7 @@ def detect_command(
     if not simulated:
         raise FdInputError("only the simulated detector exists so far: pass --simulated "
                            "(or use `fd infer` with a trained model)")
-    path, det = write_simdet(data, out=out, split=split,
+    path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split,
                              config=SimDetConfig(method=method, seed=seed))
     n_fp = det.column("source_instance_token").null_count
     _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "

@@ -5,13 +5,17 @@ that `fd --help` and the other commands start without it."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
+from fd.options import DEVICE_HELP, EXIT_INTERRUPTED, output
+from fd.options import device as parse_device
 from futuredet.config import Method, Preset, apply_overrides, make_config
+from pipeline.workspace import OutputKind
 
 _console = Console()
 
@@ -23,13 +27,16 @@ def train_command(
     preset: Preset = typer.Option(Preset.CPU, "--preset", help="Scale: cpu (default) or nuscenes."),
     set_: list[str] | None = typer.Option(None, "--set",
                                              help="Config override key=value (repeatable)."),
-    epochs: int | None = typer.Option(None, "--epochs", help="Epochs (overrides train.epochs)."),
-    max_steps: int | None = typer.Option(None, "--max-steps",
+    epochs: int | None = typer.Option(None, "--epochs", min=1, max=10_000,
+                                      help="Epochs (overrides train.epochs)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", min=1, max=10**9,
                                             help="Stop after this many optimizer steps in total."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly."),
-    device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: best)."),
+    device: str | None = typer.Option(None, "--device", help=DEVICE_HELP),
 ) -> None:
-    """Train a detector / FutureDet / FaF* model."""
+    """Train a detector / FutureDet / FaF* model. Ctrl-C saves a checkpoint, exit code 130."""
+    device = parse_device(device)
+    output(out, OutputKind.FOLDER)
     from futuredet.train import train
 
     cfg = None
@@ -48,6 +55,10 @@ def train_command(
     if r.interrupted:
         t.add_row("status", "[yellow]interrupted — resumable with --resume[/yellow]")
     _console.print(t)
+    if r.interrupted:  # scripts must not carry on as if training had finished
+        print(f"fd: interrupted; checkpoint saved, continue with `fd train --out {out} "
+              "--resume`", file=sys.stderr)
+        raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def infer_command(
@@ -58,12 +69,18 @@ def infer_command(
                                             "DATA/detections|predictions/<method>.parquet)."),
     split: str | None = typer.Option("val", "--split", help="Split to run on ('all' = every sample)."),
     method: str | None = typer.Option(None, "--method", help="Method name (default: run folder name)."),
-    batch_size: int = typer.Option(2, "--batch-size", help="Frames per forward pass."),
-    device: str | None = typer.Option(None, "--device", help="cpu or cuda (default: best)."),
+    batch_size: int = typer.Option(2, "--batch-size", min=1, max=256,
+                                   help="Frames per forward pass."),
+    device: str | None = typer.Option(None, "--device", help=DEVICE_HELP),
     set_: list[str] | None = typer.Option(None, "--set",
                                              help="Inference override key=value, e.g. nsweeps=1."),
 ) -> None:
     """Run a trained model → detections (detector) or predictions (FutureDet, FaF*)."""
+    device = parse_device(device)
+    if out is not None:  # a folder out gets <method>.parquet, like futuredet.infer does
+        target = out if out.suffix == ".parquet" else \
+            out / f"{method or Path(run).resolve().name}.parquet"
+        output(target, OutputKind.FILE)
     from futuredet.infer import infer
 
     r = infer(run, data, out, split=None if split == "all" else split, method=method,

@@ -8,8 +8,11 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from fd.options import output
 from pipeline.errors import FdInputError
+from pipeline.evaluate.config import MAX_K
 from pipeline.io import write_bytes_atomic
+from pipeline.workspace import OutputKind
 from reports.plots import PlotKind, plot_bev, plot_pr
 from reports.query import OutputFormat, query_workspace
 from reports.render import ReportFormat, ReportTable, report_table
@@ -24,16 +27,18 @@ def report_command(
     workspace: Path = typer.Option(None, "--workspace", help="Workspace W (reads W/eval/)."),
     fmt: ReportFormat = typer.Option(ReportFormat.MARKDOWN, "--format", help="Table format."),  # noqa: B008
     out: Path = typer.Option(None, "--out", help="Write here instead of stdout (PNG for plots)."),
-    k: int = typer.Option(1, "--k", help="Top-K of the forecasts (1 or 5)."),
+    k: int = typer.Option(1, "--k", min=1, max=MAX_K,
+                          help="Top-K of the forecasts (as evaluated: 1 or 5)."),
     cls: str = typer.Option("car", "--class", help="Object class."),
     sample: str = typer.Option(None, "--sample", help="bev: the sample token to draw."),
     method: str = typer.Option(None, "--method", help="Plots: method(s), comma-separated."),
-    threshold: float = typer.Option(None, "--threshold",
+    threshold: float = typer.Option(None, "--threshold", min=0.0, max=100.0,
                                     help="pr: one current-frame threshold (m) [average of all]."),
 ) -> None:
     """Paper-style tables (DuckDB SQL over `metrics`) and plots (PR curves, bird's-eye view)."""
     if (table is None) == (plot is None):
         raise FdInputError("give exactly one of --table breakdown|results or --plot pr|bev")
+    output(out, OutputKind.FILE)
     if table is not None:
         text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls)
         if out is None:

@@ -10,13 +10,14 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from fd.options import csv_list, int_list
+from fd.options import csv_list, int_list, output
 from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
+from pipeline.evaluate.config import MAX_K
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
 from pipeline.io import read_table, write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS
-from pipeline.workspace import Workspace
+from pipeline.workspace import OutputKind, Workspace
 
 
 def evaluate_command(
@@ -25,17 +26,19 @@ def evaluate_command(
                                      help="predictions or detections Parquet file or folder."),
     split: str = typer.Option("val", "--split", help="Split of the workspace to evaluate."),
     classes: str = typer.Option("car,pedestrian", "--classes", help="Comma-separated classes."),
-    k: str = typer.Option("1,5", "--k", help="Comma-separated top-K values."),
+    k: str = typer.Option("1,5", "--k", help=f"Comma-separated top-K values, each in 1..{MAX_K}."),
     profile: Profile = typer.Option(Profile.PAPER, "--profile", help="Metric profile."),  # noqa: B008
-    horizon_steps: int = typer.Option(HORIZON_STEPS, "--horizon-steps",
+    horizon_steps: int = typer.Option(HORIZON_STEPS, "--horizon-steps", min=0, max=HORIZON_STEPS,
                                       help="Forecast horizon in keyframes (0 = detection only)."),
     allow_subset: bool = typer.Option(False, "--allow-subset",
                                       help="Restrict ground truth to the samples predicted."),
     out: Path = typer.Option(..., "--out", help="Output folder for metrics/matches/evaluate.json."),
 ) -> None:
     """Forecasting AP, detection AP, ADE/FDE/MR per class, subclass and K."""
+    output(out, OutputKind.FOLDER)
     result = evaluate_workspace(data, predictions, split=split,
-                                classes=csv_list(classes, "--classes"), ks=int_list(k, "--k"),
+                                classes=csv_list(classes, "--classes"),
+                                ks=int_list(k, "--k", 1, MAX_K),
                                 profile=profile, horizon_steps=horizon_steps,
                                 allow_subset=allow_subset, out=out)
     console = Console()
@@ -105,7 +108,8 @@ def import_command(
         table, summary = read_futuredet_json(file, method)
         kind = "predictions"
     _check_tokens(data, table)
-    path = out if out is not None else Path(data) / kind / f"{method}.parquet"
+    path = output(out if out is not None else Path(data) / kind / f"{method}.parquet",
+                  OutputKind.FILE)
     write_parquet_atomic(table, path)
     Console().print(f"imported {summary} → {kind} table {path} ({table.num_rows} rows)")
 
@@ -135,6 +139,7 @@ def export_command(
     """Write step-0 boxes as a nuScenes detection submission JSON."""
     if format is not Format.NUSCENES_JSON:
         raise FdInputError(f"--format {format.value} cannot be exported; known: nuscenes-json")
+    output(out, OutputKind.FILE)
     samples = Workspace(Path(data)).read("samples")
     tokens = [t for t, s in zip(samples.column("sample_token").to_pylist(),
                                 samples.column("split").to_pylist()) if s == split]

@@ -79,6 +79,11 @@ _PED_PAPER = {"current": (0.125, 0.25, 0.5, 1.0), "final": (0.25, 0.5, 1.0, 2.0)
 _PED_REFERENCE = {"current": (0.5, 1.0, 2.0, 4.0), "final": (0.25, 0.5, 1.0, 2.0), "range": 40.0}
 
 
+# Top-K beyond this is no forecasting benchmark (the paper reports K = 1, 5), and the (n, K)
+# candidate arrays grow with K: K = 20,000 took 9.4 GB.
+MAX_K = 100
+
+
 def make_config(profile: Profile | str = Profile.PAPER,
                 classes: Sequence[str] = ("car", "pedestrian"),
                 ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS) -> EvalConfig:
@@ -90,8 +95,8 @@ def make_config(profile: Profile | str = Profile.PAPER,
     if not 0 <= horizon_steps <= HORIZON_STEPS:
         raise FdInputError(f"--horizon-steps must be in 0..{HORIZON_STEPS}, got {horizon_steps}")
     ks = tuple(sorted({int(k) for k in ks}))
-    if not ks or ks[0] < 1:
-        raise FdInputError(f"--k values must be ≥ 1, got {list(ks)}")
+    if not ks or ks[0] < 1 or ks[-1] > MAX_K:
+        raise FdInputError(f"--k values must be in 1..{MAX_K}, got {list(ks)}")
     names = []
     for c in classes:
         try:

@@ -27,8 +27,11 @@ from pipeline.evaluate.matching import greedy_match, padded, reference_topk
 from pipeline.evaluate.metrics import class_rows
 from pipeline.evaluate.predictions import Hypotheses, load_hypotheses, read_predictions
 from pipeline.evaluate.result import EvalResult, Timings
-from pipeline.io import check_writable_dir, write_json_atomic, write_parquet_atomic
+from pipeline.io import atomic_dir, check_writable_dir, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES
+from pipeline.workspace import OutputKind, check_output_path
+
+OUTPUT_FILES = ("metrics.parquet", "matches.parquet", "evaluate.json")
 
 
 @dataclass(frozen=True)
@@ -292,12 +295,15 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
     """Evaluate a predictions (or detections) table/file/folder against a prepared workspace.
 
     With `out`, writes out/metrics.parquet, out/matches.parquet and out/evaluate.json (the
-    resolved config and an input summary), each atomically, after everything is computed.
-    `gt` may be passed to reuse loaded ground truth (e.g. per-epoch validation).
+    resolved config and an input summary) as one set, after everything is computed: into a
+    temp folder beside `out` that then replaces `out` whole (`pipeline.io.atomic_dir`), so
+    `out` holds the previous set or the new one, never a mix. `out` must be new, empty or an
+    evaluation folder (only those files). `gt` may be passed to reuse loaded ground truth
+    (e.g. per-epoch validation).
     """
     config = make_config(profile, classes, ks, horizon_steps)
     if out is not None:
-        check_writable_dir(Path(out))
+        check_eval_out(Path(out))
     t0 = time.perf_counter()
     if gt is None:
         gt = GroundTruth.from_workspace(Path(data))
@@ -313,11 +319,26 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
     result.summary["predictions_source"] = "<table>" if isinstance(predictions, pa.Table) \
         else str(predictions)
     if out is not None:
-        out = Path(out)
-        with timings("write"):
-            write_parquet_atomic(result.metrics, out / "metrics.parquet")
-            result.write_matches(out / "matches.parquet")
-        write_json_atomic({"config": config, "summary": dict(
-            result.summary, timings_s={k: round(v, 3) for k, v in timings.items()})},
-            out / "evaluate.json")
+        with atomic_dir(Path(out)) as tmp:
+            with timings("write"):
+                write_parquet_atomic(result.metrics, tmp / "metrics.parquet")
+                result.write_matches(tmp / "matches.parquet")
+            write_json_atomic({"config": config, "summary": dict(
+                result.summary, timings_s={k: round(v, 3) for k, v in timings.items()})},
+                tmp / "evaluate.json")
     return result
+
+
+def check_eval_out(out: Path) -> None:
+    """Raise FdInputError unless `out` may be replaced by an evaluation's set of files: not in
+    a workspace's table folders (`check_output_path`), writable, and new, empty or holding
+    only an evaluation's files (and temporaries of a killed write)."""
+    check_output_path(out, OutputKind.FOLDER)
+    check_writable_dir(out)
+    if out.is_dir():
+        foreign = sorted(e.name for e in out.iterdir() if e.name not in OUTPUT_FILES
+                         and not (e.name.startswith(".") and e.name.endswith(".tmp")))
+        if foreign:
+            raise FdInputError(f"--out {out} holds files that are not an evaluation's "
+                               f"({', '.join(foreign[:3])}); an evaluation replaces its "
+                               "folder whole: give a new or an evaluation folder")
