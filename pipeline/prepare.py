@@ -435,7 +435,14 @@ def _build_gt(nusc, samples, sample_pos, s_scene, s_time, frame_idx, ego_t, conf
 
 
 def _scene_done(out: Path, scene: str) -> bool:
-    return all((out / t / f"{scene}.parquet").exists() for t in DATASET_TABLES)
+    """Every table file of `scene` is there and its Parquet footer parses: a file truncated
+    or damaged after it was written makes the scene be rebuilt."""
+    for t in DATASET_TABLES:
+        try:
+            pq.read_metadata(out / t / f"{scene}.parquet")
+        except (OSError, pa.ArrowException, ValueError):
+            return False
+    return True
 
 
 def prepare_workspace(dataroot: Path | str, version: str, out: Path | str, *,
@@ -508,7 +515,7 @@ def _prior_fingerprint(out: Path) -> str | None:
         if path.exists():
             try:
                 return json.loads(path.read_text())["fingerprint"]
-            except (json.JSONDecodeError, KeyError):
+            except (ValueError, KeyError, TypeError, RecursionError):
                 return None
     if any((out / t).is_dir() and any((out / t).glob("*.parquet")) for t in DATASET_TABLES):
         return "unknown"

@@ -147,6 +147,19 @@ def test_resume_after_interruption_gives_identical_tables(real_root, tmp_path):
     assert not (out / ".prepare-progress.json").exists()
 
 
+def test_truncated_finished_scene_is_rebuilt(real_root, tmp_path):
+    out = tmp_path / "ws"
+    prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
+    want = {t: (out / t / "scene-0916.parquet").read_bytes()
+            for t in ("samples", "sweeps", "gt_tracks", "gt_boxes")}
+    damaged = out / "gt_tracks" / "scene-0916.parquet"
+    damaged.write_bytes(want["gt_tracks"][: len(want["gt_tracks"]) // 2])  # footer gone
+    res = prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
+    assert res.scenes_skipped == 0  # the finished-looking scene was rebuilt
+    for t, data in want.items():
+        assert (out / t / "scene-0916.parquet").read_bytes() == data, t
+
+
 def test_other_settings_refused_without_overwrite(real_root, tmp_path):
     prepare_workspace(real_root, REAL_VERSION, tmp_path, nsweeps=1, progress=False)
     with pytest.raises(FdInputError, match="other settings"):
