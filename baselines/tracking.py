@@ -1,0 +1,281 @@
+"""`fd track`: detections → tracks, with the rule of CenterPoint's public tracker.
+
+Per scene, keyframe by keyframe in time order:
+1. every detection (score ≥ `score_threshold`) is cast back by its own velocity × Δt, the real
+   time since the scene's previous keyframe;
+2. detections, in descending score, each take the nearest live track of the same class whose
+   last centre is within the class's distance (CenterPoint's nuScenes table: car 4 m,
+   pedestrian 1 m; a distance equal to it still matches). Equal scores (CenterPoint leaves
+   them in input order) go nearest-first: the detection closest to a track it may join, then
+   ascending detection_id — so ground truth given as detections (all scores 1) keeps every
+   identity where a new object appears beside a tracked one;
+3. an unmatched detection starts a track;
+4. an unmatched track lives on while its age (keyframes since it was last matched, 1 when
+   matched) is below `max_age`, its centre propagated by its velocity × Δt; a coasting track
+   writes no row, so a track can bridge up to `max_age − 1` missed keyframes.
+A keyframe the detections do not cover (not listed in their covered samples, or without any
+row when the table records no coverage) breaks every track; the summary counts such breaks.
+Velocities are required (NULL velocity is an error).
+
+Unlike CenterPoint, a covered keyframe without detections lets tracks coast instead of
+deleting them (CenterPoint resets its tracker on an empty frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from baselines.constant import resolve_detections
+from pipeline.errors import FdInputError
+from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
+from pipeline.schemas import (
+    DETECTIONS,
+    SAMPLES,
+    ObjectClass,
+    check_method_name,
+    conform,
+    listed_sample_tokens,
+    validate,
+)
+from pipeline.workspace import Workspace
+
+# A detection's row (the DETECTIONS columns, so a tracks table is self-contained) + its track.
+TRACKS = pa.schema(list(DETECTIONS) + [
+    ("track_id", pa.int64()),  # unique within the table; tracks never span scenes
+    ("track_index", pa.int32()),  # 0 for a track's first detection, then 1, 2, …
+    ("age_frames", pa.int32()),  # keyframes since the track's first detection
+    ("gap_frames", pa.int16()),  # keyframes coasted since the track's previous detection
+])
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Options of `track` (recorded beside its output)."""
+
+    score_threshold: float = 0.0  # detections below it are not tracked (and get no row)
+    max_dist_car_m: float = 4.0
+    max_dist_pedestrian_m: float = 1.0
+    max_age: int = 3  # CenterPoint's max_age: a track may miss max_age − 1 keyframes
+
+    def __post_init__(self) -> None:
+        if not self.max_age >= 1:
+            raise FdInputError(f"max_age must be ≥ 1, got {self.max_age}")
+        for name in ("max_dist_car_m", "max_dist_pedestrian_m"):
+            if not getattr(self, name) > 0:
+                raise FdInputError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not np.isfinite(self.score_threshold):
+            raise FdInputError("score_threshold must be a finite number")
+
+    def max_dist(self, cls: str) -> float:
+        return {ObjectClass.CAR.value: self.max_dist_car_m,
+                ObjectClass.PEDESTRIAN.value: self.max_dist_pedestrian_m}[cls]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackSummary:
+    detections: int  # rows tracked
+    tracks: int
+    scenes: int
+    breaks: int  # keyframes of a scene the detections do not cover (every track ends there)
+
+
+def greedy_assign(dist: np.ndarray) -> np.ndarray:
+    """(N, M) distances, rows in priority order, inf where not allowed → (N,) int64 column
+    each row takes (−1: none). Row i takes its nearest column still free (CenterPoint's
+    greedy_assignment)."""
+    dist = np.array(dist, dtype=np.float64)
+    out = np.full(dist.shape[0], -1, np.int64)
+    if dist.shape[1] == 0:
+        return out
+    for i in range(dist.shape[0]):
+        j = int(dist[i].argmin())
+        if np.isfinite(dist[i, j]):
+            out[i] = j
+            dist[:, j] = np.inf
+    return out
+
+
+@dataclasses.dataclass
+class _Live:
+    """The live tracks of one scene: M rows."""
+
+    xy: np.ndarray  # (M, 2) last (or propagated) centre, m
+    v: np.ndarray  # (M, 2) velocity of the last detection, m/s
+    cls: np.ndarray  # (M,) int class code
+    tid: np.ndarray  # (M,) int64 track id
+    n: np.ndarray  # (M,) detections so far
+    first: np.ndarray  # (M,) frame of the first detection
+    last: np.ndarray  # (M,) frame of the last detection
+    age: np.ndarray  # (M,) keyframes since last matched (1 when matched)
+
+    @classmethod
+    def empty(cls) -> _Live:
+        z = np.zeros(0, np.int64)
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z, z, z)
+
+    def take(self, keep: np.ndarray) -> _Live:
+        return _Live(*(getattr(self, f.name)[keep] for f in dataclasses.fields(self)))
+
+
+def track_arrays(frame: np.ndarray, dt_s: np.ndarray, covered: np.ndarray, xy: np.ndarray,
+                 v: np.ndarray, cls: np.ndarray, score: np.ndarray, order_key: np.ndarray,
+                 max_dist: np.ndarray, max_age: int) -> tuple[np.ndarray, ...]:
+    """Track one scene.
+
+    frame: (N,) int keyframe index of each detection (0 … F−1); dt_s: (F,) seconds since the
+    previous keyframe (dt_s[0] unused); covered: (F,) bool; xy, v: (N, 2) m, m/s; cls: (N,) int
+    class code; score, order_key: (N,) priority: descending score, then (ties) the detection
+    nearest to a track it may join, then ascending key;
+    max_dist: (n_classes,) m per class code. Returns (track (N,) int64 scene-local track number
+    0 …, index (N,), age (N,), gap (N,) int64, breaks: uncovered keyframes between the first
+    and the last covered one).
+    """
+    n = frame.size
+    track = np.full(n, -1, np.int64)
+    index, age_f, gap = (np.zeros(n, np.int64) for _ in range(3))
+    frame_rows = np.argsort(frame, kind="stable")
+    starts = np.searchsorted(frame[frame_rows], np.arange(dt_s.size + 1))
+    live, next_id = _Live.empty(), 0
+    spanned = np.nonzero(covered)[0]
+    breaks = int((~covered[spanned[0]:spanned[-1] + 1]).sum()) if spanned.size else 0
+    for f in range(dt_s.size):
+        if not covered[f]:
+            live = _Live.empty()
+            continue
+        rows = frame_rows[starts[f]:starts[f + 1]]
+        back = xy[rows] - v[rows] * dt_s[f]  # cast back to the previous keyframe
+        d = np.hypot(back[:, None, 0] - live.xy[None, :, 0], back[:, None, 1] - live.xy[None, :, 1])
+        d = np.where((cls[rows][:, None] == live.cls[None, :])
+                     & (d <= max_dist[cls[rows]][:, None]), d, np.inf)
+        nearest = d.min(1, initial=np.inf)
+        prio = np.lexsort((order_key[rows], nearest, -score[rows]))
+        rows, d = rows[prio], d[prio]
+        col = greedy_assign(d)
+        hit = col >= 0
+        m, new = col[hit], rows[~hit]
+        track[rows[hit]] = live.tid[m]
+        index[rows[hit]] = live.n[m]
+        age_f[rows[hit]] = f - live.first[m]
+        gap[rows[hit]] = f - live.last[m] - 1
+        track[new] = next_id + np.arange(new.size)
+        # tracks after this keyframe: matched (updated), new, coasting (propagated)
+        unmatched = np.setdiff1d(np.arange(live.tid.size), m)
+        coast = live.take(unmatched[live.age[unmatched] < max_age])
+        coast.xy = coast.xy + coast.v * dt_s[f]
+        coast.age = coast.age + 1
+        upd = rows[hit]
+        live = _Live(
+            xy=np.concatenate([xy[upd], xy[new], coast.xy]),
+            v=np.concatenate([v[upd], v[new], coast.v]),
+            cls=np.concatenate([cls[upd], cls[new], coast.cls]),
+            tid=np.concatenate([live.tid[m], track[new], coast.tid]),
+            n=np.concatenate([live.n[m] + 1, np.ones(new.size, np.int64), coast.n]),
+            first=np.concatenate([live.first[m], np.full(new.size, f), coast.first]),
+            last=np.concatenate([np.full(m.size, f), np.full(new.size, f), coast.last]),
+            age=np.concatenate([np.ones(m.size + new.size, np.int64), coast.age]))
+        next_id += new.size
+    return track, index, age_f, gap, breaks
+
+
+def track(detections: pa.Table, samples: pa.Table, config: TrackerConfig = TrackerConfig(),
+          covered: set[str] | None = None) -> tuple[pa.Table, TrackSummary]:
+    """DETECTIONS (one method) + their samples → (TRACKS table, summary).
+
+    `covered`: the sample tokens the detections cover (None: those with a row). Scenes are
+    taken in scene-name order, keyframes in frame_idx order; only the scenes the detections
+    touch are tracked.
+    """
+    det = conform(detections, DETECTIONS, "detections")
+    methods = det.column("method").unique().to_pylist()
+    if len(methods) > 1:
+        raise FdInputError(f"detections hold {len(methods)} methods ({', '.join(methods[:3])}…); "
+                           "track one method at a time")
+    det = det.filter(pc.greater_equal(det.column("score"), config.score_threshold))
+    for c in ("vx_mps", "vy_mps"):
+        if det.column(c).null_count:
+            raise FdInputError(f"detections: {det.column(c).null_count} row(s) without velocity "
+                               f"({c} NULL); tracking casts each detection back by its velocity")
+    need = ("sample_token", "scene_name", "frame_idx", "timestamp_us")
+    samples = conform(samples, pa.schema([SAMPLES.field(c) for c in need]), "samples")
+    tok = np.asarray(samples.column("sample_token").to_pylist(), object)
+    scene = np.asarray(samples.column("scene_name").to_pylist(), object)
+    fidx = samples.column("frame_idx").to_numpy()
+    ts = samples.column("timestamp_us").to_numpy()
+    pos = pc.index_in(det.column("sample_token"), value_set=pa.array(tok, pa.string()))
+    if pos.null_count:
+        bad = pc.filter(det.column("sample_token"), pc.is_null(pos)).unique()
+        raise FdInputError(f"detections reference {len(bad)} sample(s) not in the samples table, "
+                           f"e.g. {bad[0].as_py()}")
+    d_sample = pos.to_numpy().astype(np.int64)
+    cover = np.isin(tok, list(covered)) if covered is not None else np.isin(
+        np.arange(tok.size), d_sample)
+    classes = [c.value for c in ObjectClass]
+    d_cls = np.array([classes.index(c) for c in det.column("class").to_pylist()], np.int64)
+    xy = np.stack([det.column("x_m").to_numpy(), det.column("y_m").to_numpy()], 1)
+    v = np.stack([det.column("vx_mps").to_numpy(), det.column("vy_mps").to_numpy()], 1)
+    score = det.column("score").to_numpy()
+    did = det.column("detection_id").to_numpy()
+    max_dist = np.array([config.max_dist(c) for c in classes])
+
+    n = det.num_rows
+    tid, index, age, gap = (np.zeros(n, np.int64) for _ in range(4))
+    offset, breaks, scenes = 0, 0, sorted(set(scene[d_sample]))
+    for name in scenes:
+        s_rows = np.nonzero(scene == name)[0]
+        s_rows = s_rows[np.argsort(fidx[s_rows], kind="stable")]
+        local = np.full(tok.size, -1, np.int64)
+        local[s_rows] = np.arange(s_rows.size)
+        rows = np.nonzero(local[d_sample] >= 0)[0]
+        dt = np.diff(ts[s_rows], prepend=ts[s_rows[0]]) / 1e6
+        t, i, a, g, b = track_arrays(local[d_sample[rows]], dt, cover[s_rows], xy[rows], v[rows],
+                                     d_cls[rows], score[rows], did[rows], max_dist,
+                                     config.max_age)
+        tid[rows], index[rows], age[rows], gap[rows] = t + offset, i, a, g
+        offset += int(t.max()) + 1 if t.size else 0
+        breaks += b
+    out = det.select(DETECTIONS.names).append_column("track_id", pa.array(tid)) \
+        .append_column("track_index", pa.array(index.astype(np.int32))) \
+        .append_column("age_frames", pa.array(age.astype(np.int32))) \
+        .append_column("gap_frames", pa.array(gap.astype(np.int16))).cast(TRACKS)
+    out = out.sort_by([("sample_token", "ascending"), ("detection_id", "ascending")])
+    return out, TrackSummary(detections=n, tracks=offset, scenes=len(scenes), breaks=breaks)
+
+
+def write_tracks(workspace: Path, detections: str, out: Path | None = None,
+                 split: str | None = None, method: str | None = None,
+                 config: TrackerConfig = TrackerConfig()) -> tuple[Path, pa.Table, TrackSummary]:
+    """Track the detections `NAME_OR_PATH` of workspace W; write the TRACKS table atomically.
+
+    `method` (default: the detections' method) names the tracks table and its `method` column;
+    `out` defaults to W/tracks/<method>.parquet, with the resolved config and summary beside it
+    as <out stem>.json. `split` keeps the detections of that split's samples. Coverage: the
+    sample tokens the detections table lists (`listed_sample_tokens`) and those of its rows.
+    """
+    ws = Workspace(Path(workspace))
+    samples = ws.read("samples")
+    det_path = resolve_detections(ws.root, detections)
+    raw = read_table(det_path, "detections")
+    covered = set(listed_sample_tokens(raw)) | set(raw.column("sample_token").to_pylist())
+    det = validate(raw, DETECTIONS, f"detections {det_path}")
+    if split is not None:
+        in_split = [t for t, s in zip(samples.column("sample_token").to_pylist(),
+                                      samples.column("split").to_pylist()) if s == split]
+        if not in_split:
+            raise FdInputError(f"split {split!r} not in the workspace")
+        det = det.filter(pc.is_in(det.column("sample_token"), pa.array(in_split, pa.string())))
+        samples = samples.filter(pc.equal(samples.column("split"), split))
+    names = det.column("method").unique().to_pylist()
+    name = check_method_name(method if method is not None else (names[0] if names else
+                                                                Path(det_path).stem))
+    tracks, summary = track(det, samples, config, covered)
+    tracks = tracks.set_column(0, "method", pa.array([name] * tracks.num_rows, pa.string()))
+    path = Path(out) if out is not None else ws.root / "tracks" / f"{name}.parquet"
+    write_parquet_atomic(tracks, path)
+    write_json_atomic({"config": config, "summary": summary, "detections": str(det_path),
+                       "split": split, "method": name}, path.with_suffix(".json"))
+    return path, tracks, summary
