@@ -41,6 +41,7 @@ from pipeline.schemas import (
     conform,
     listed_sample_tokens,
     validate,
+    with_covered_samples,
 )
 from pipeline.workspace import Workspace
 
@@ -248,13 +249,16 @@ def track(detections: pa.Table, samples: pa.Table, config: TrackerConfig = Track
 
 def write_tracks(workspace: Path, detections: str, out: Path | None = None,
                  split: str | None = None, method: str | None = None,
-                 config: TrackerConfig = TrackerConfig()) -> tuple[Path, pa.Table, TrackSummary]:
+                 config: TrackerConfig = TrackerConfig(), oracle: bool = False
+                 ) -> tuple[Path, pa.Table, TrackSummary]:
     """Track the detections `NAME_OR_PATH` of workspace W; write the TRACKS table atomically.
 
-    `method` (default: the detections' method) names the tracks table and its `method` column;
-    `out` defaults to W/tracks/<method>.parquet, with the resolved config and summary beside it
-    as <out stem>.json. `split` keeps the detections of that split's samples. Coverage: the
-    sample tokens the detections table lists (`listed_sample_tokens`) and those of its rows.
+    `oracle`: ground-truth identities instead of the tracker (`oracle_tracks`). `method`
+    (default `<detections method>-track`, or `-oracle`) names the table and its `method`
+    column; `out` defaults to W/tracks/<method>.parquet, with the resolved config and summary
+    beside it as <out stem>.json. `split` keeps the detections of that split's samples.
+    Coverage: the sample tokens the detections list (`listed_sample_tokens`) and those of
+    their rows.
     """
     ws = Workspace(Path(workspace))
     samples = ws.read("samples")
@@ -270,12 +274,126 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
         det = det.filter(pc.is_in(det.column("sample_token"), pa.array(in_split, pa.string())))
         samples = samples.filter(pc.equal(samples.column("split"), split))
     names = det.column("method").unique().to_pylist()
-    name = check_method_name(method if method is not None else (names[0] if names else
-                                                                Path(det_path).stem))
-    tracks, summary = track(det, samples, config, covered)
+    base = names[0] if names else Path(det_path).stem
+    name = check_method_name(method if method is not None
+                             else f"{base}-{'oracle' if oracle else 'track'}")
+    if oracle:
+        tracks, summary = oracle_tracks(det, samples, ws.read("gt_tracks"), ws.read("gt_boxes"),
+                                        config)
+    else:
+        tracks, summary = track(det, samples, config, covered)
     tracks = tracks.set_column(0, "method", pa.array([name] * tracks.num_rows, pa.string()))
+    tracks = with_covered_samples(tracks, covered & set(samples.column("sample_token").to_pylist()))
     path = Path(out) if out is not None else ws.root / "tracks" / f"{name}.parquet"
     write_parquet_atomic(tracks, path)
     write_json_atomic({"config": config, "summary": summary, "detections": str(det_path),
-                       "split": split, "method": name}, path.with_suffix(".json"))
+                       "split": split, "method": name, "oracle": oracle},
+                      path.with_suffix(".json"))
     return path, tracks, summary
+
+
+def _frames(samples: pa.Table, tokens: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """(scene code (N,), frame_idx (N,)) of each token's sample."""
+    pos = pc.index_in(tokens, value_set=samples.column("sample_token")).to_numpy()
+    scene = pc.dictionary_encode(samples.column("scene_name")).combine_chunks().indices
+    return scene.to_numpy()[pos].astype(np.int64), samples.column("frame_idx").to_numpy()[pos]
+
+
+def _sequence_columns(key: np.ndarray, scene: np.ndarray, frame: np.ndarray
+                      ) -> tuple[np.ndarray, ...]:
+    """Rows grouped by `key` (int64, one track each), ordered by (scene, frame) →
+    (track_id numbered by first appearance, track_index, age_frames, gap_frames), all (N,)."""
+    n = key.size
+    order = np.lexsort((frame, scene, key))
+    k, f = key[order], frame[order]
+    first = np.r_[True, k[1:] != k[:-1]] if n else np.zeros(0, bool)
+    start = np.maximum.accumulate(np.where(first, np.arange(n), 0)) if n else first
+    index, age, gap = (np.zeros(n, np.int64) for _ in range(3))
+    index[order] = np.arange(n) - start
+    age[order] = f - f[start]
+    gap[order] = np.where(first, 0, f - np.r_[f[:1], f[:-1]] - 1)
+    # number the tracks by their first detection's (scene, frame, key)
+    heads = order[first]
+    rank = np.empty(heads.size, np.int64)
+    rank[np.lexsort((key[heads], frame[heads], scene[heads]))] = np.arange(heads.size)
+    tid = np.empty(n, np.int64)
+    tid[order] = np.repeat(rank, np.diff(np.r_[np.nonzero(first)[0], n]))
+    return tid, index, age, gap
+
+
+def oracle_tracks(detections: pa.Table, samples: pa.Table, gt_tracks: pa.Table,
+                  gt_boxes: pa.Table, config: TrackerConfig = TrackerConfig(),
+                  match_m: float = 2.0) -> tuple[pa.Table, TrackSummary]:
+    """Ground-truth identities for the detector's boxes: per sample and class, detections in
+    descending score take the nearest untaken ground-truth object closer than `match_m`; a
+    matched detection joins its object's track, an unmatched one is a track of its own.
+
+    Separates the cost of tracking from the cost of forecasting. Returns (TRACKS, summary;
+    breaks 0)."""
+    det = conform(detections, DETECTIONS, "detections")
+    det = det.filter(pc.greater_equal(det.column("score"), config.score_threshold))
+    gt = gt_boxes.filter(pc.equal(gt_boxes.column("step"), 0))
+    key_gt = pc.binary_join_element_wise(gt.column("sample_token"), gt.column("instance_token"), "|")
+    key_tr = pc.binary_join_element_wise(gt_tracks.column("sample_token"),
+                                         gt_tracks.column("instance_token"), "|")
+    gt_cls = pc.take(gt_tracks.column("class"), pc.index_in(key_gt, value_set=key_tr)).to_numpy(
+        zero_copy_only=False)
+    inst = pc.dictionary_encode(gt.column("instance_token")).combine_chunks()
+    gt_inst = inst.indices.to_numpy().astype(np.int64)
+    gt_sample = pc.index_in(gt.column("sample_token"), value_set=samples.column("sample_token"))
+    d_sample = pc.index_in(det.column("sample_token"), value_set=samples.column("sample_token"))
+    if d_sample.null_count:
+        raise FdInputError("detections reference samples not in the samples table")
+    gs = np.asarray(gt_sample.to_numpy(zero_copy_only=False), dtype=np.float64)
+    ds = d_sample.to_numpy().astype(np.int64)
+    gxy = np.stack([gt.column("x_m").to_numpy(), gt.column("y_m").to_numpy()], 1)
+    dxy = np.stack([det.column("x_m").to_numpy(), det.column("y_m").to_numpy()], 1)
+    dcls = det.column("class").to_numpy(zero_copy_only=False)
+    score, did = det.column("score").to_numpy(), det.column("detection_id").to_numpy()
+    n = det.num_rows
+    key = -1 - np.arange(n, dtype=np.int64)  # unmatched: a track of its own
+    d_order = np.lexsort((did, -score, ds))
+    d_start = np.searchsorted(ds[d_order], np.arange(samples.num_rows + 1))
+    g_order = np.argsort(gs, kind="stable")
+    g_start = np.searchsorted(gs[g_order], np.arange(samples.num_rows + 1))
+    for s_i in np.unique(ds):
+        rows = d_order[d_start[s_i]:d_start[s_i + 1]]
+        cand = g_order[g_start[s_i]:g_start[s_i + 1]]
+        dist = np.hypot(dxy[rows, None, 0] - gxy[None, cand, 0],
+                        dxy[rows, None, 1] - gxy[None, cand, 1])
+        ok = (dcls[rows][:, None] == gt_cls[cand][None, :]) & (dist < match_m)
+        col = greedy_assign(np.where(ok, dist, np.inf))
+        hit = col >= 0
+        key[rows[hit]] = gt_inst[cand[col[hit]]]
+    scene, frame = _frames(samples, det.column("sample_token"))
+    tid, index, age, gap = _sequence_columns(key, scene, frame)
+    out = det.select(DETECTIONS.names).append_column("track_id", pa.array(tid)) \
+        .append_column("track_index", pa.array(index.astype(np.int32))) \
+        .append_column("age_frames", pa.array(age.astype(np.int32))) \
+        .append_column("gap_frames", pa.array(gap.astype(np.int16))).cast(TRACKS)
+    out = out.sort_by([("sample_token", "ascending"), ("detection_id", "ascending")])
+    return out, TrackSummary(detections=n, tracks=int(tid.max()) + 1 if n else 0,
+                             scenes=int(np.unique(scene).size), breaks=0)
+
+
+def tracks_as_detections(tracks: pa.Table, samples: pa.Table) -> pa.Table:
+    """A TRACKS table → DETECTIONS whose velocity is the track's own: (position − the track's
+    previous position) / their real time apart, for every row after a track's first; a first
+    row keeps the detected velocity. Method = the tracks' method."""
+    t = conform(tracks, TRACKS, "tracks")
+    scene, frame = _frames(samples, t.column("sample_token"))
+    pos = pc.index_in(t.column("sample_token"), value_set=samples.column("sample_token")).to_numpy()
+    ts = samples.column("timestamp_us").to_numpy()[pos]
+    tid = t.column("track_id").to_numpy()
+    order = np.lexsort((frame, scene, tid))
+    x, y = t.column("x_m").to_numpy()[order], t.column("y_m").to_numpy()[order]
+    tt = ts[order] / 1e6
+    same = np.r_[False, tid[order][1:] == tid[order][:-1]]
+    dt = np.where(same, tt - np.r_[tt[:1], tt[:-1]], 1.0)
+    vx = np.where(same, (x - np.r_[x[:1], x[:-1]]) / dt, t.column("vx_mps").to_numpy()[order])
+    vy = np.where(same, (y - np.r_[y[:1], y[:-1]]) / dt, t.column("vy_mps").to_numpy()[order])
+    vxs, vys = np.empty_like(vx), np.empty_like(vy)
+    vxs[order], vys[order] = vx, vy
+    det = t.select(DETECTIONS.names)
+    det = det.set_column(det.schema.get_field_index("vx_mps"), "vx_mps", pa.array(vxs))
+    return det.set_column(det.schema.get_field_index("vy_mps"), "vy_mps", pa.array(vys))

@@ -10,7 +10,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
-from baselines.tracking import TRACKS, TrackerConfig, greedy_assign, track, write_tracks
+from baselines.tracking import (
+    TRACKS,
+    TrackerConfig,
+    greedy_assign,
+    oracle_tracks,
+    track,
+    tracks_as_detections,
+    write_tracks,
+)
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_parquet_atomic
 from pipeline.schemas import DETECTIONS, with_covered_samples
@@ -144,7 +152,7 @@ def test_ground_truth_as_detections_one_track_per_instance(real_workspace, tmp_p
     write_parquet_atomic(with_covered_samples(det, read_table(w / "samples").column(
         "sample_token").to_pylist()), w / "detections" / "gt.parquet")
     path, tracks, summary = write_tracks(w, "gt")
-    assert path == w / "tracks" / "gt.parquet" and tracks.schema.equals(TRACKS)
+    assert path == w / "tracks" / "gt-track.parquet" and tracks.schema.equals(TRACKS)
     assert read_table(path).num_rows == n and summary.breaks == 0
     inst = dict(zip(range(n), bx.column("instance_token").to_pylist()))
     pairs = {(inst[r["detection_id"]], r["track_id"]) for r in tracks.to_pylist()}
@@ -166,3 +174,46 @@ def test_bad_input(tmp_path):
         track(two, samples_table(1))
     with pytest.raises(FdInputError, match="max_age"):
         TrackerConfig(max_age=0)
+
+
+def _gt(rows: list[tuple]) -> tuple[pa.Table, pa.Table]:
+    """rows: (sample_token, instance, class, x, y) → (gt_tracks, gt_boxes step 0)."""
+    tr = pa.table({"sample_token": [r[0] for r in rows], "instance_token": [r[1] for r in rows],
+                   "class": [r[2] for r in rows]})
+    bx = pa.table({"sample_token": [r[0] for r in rows], "instance_token": [r[1] for r in rows],
+                   "step": pa.array([0] * len(rows), pa.int8()),
+                   "x_m": [float(r[3]) for r in rows], "y_m": [float(r[4]) for r in rows]})
+    return tr, bx
+
+
+def test_oracle_tracks_take_ground_truth_identities():
+    """Two cars 3 m apart swap nothing: each detection joins the object it lies within 2 m of;
+    a far false positive and a second detection of a taken object are tracks of their own."""
+    gt = [(f"s-{f}", inst, "car", x + f, 0.0) for f in range(3) for inst, x in (("a", 0), ("b", 3))]
+    tr, bx = _gt(gt)
+    rows = [(f"s-{f}", i, "car", x + f + 0.5, 0.3, 0.0, 0.0, 0.9 - 0.1 * i)
+            for f in range(3) for i, x in ((0, 3), (1, 0))]
+    rows += [("s-1", 7, "car", 40.0, 0.0, 0.0, 0.0, 0.99),  # false positive
+             ("s-2", 8, "car", 2.9 + 0.1, 0.0, 0.0, 0.0, 0.1)]  # a second box on b, lower score
+    t, summary = oracle_tracks(det_table(rows), samples_table(3), tr, bx)
+    got = ids(t)
+    # tracks are numbered by first appearance, then by object (a before b)
+    assert {got[(f"s-{f}", 1)] for f in range(3)} == {0}  # detection 1 lies on a
+    assert {got[(f"s-{f}", 0)] for f in range(3)} == {1}  # detection 0 lies on b
+    assert got[("s-1", 7)] == 2 and got[("s-2", 8)] == 3
+    assert summary.tracks == 4
+    last = t.filter(pc.equal(t.column("sample_token"), "s-2")).to_pylist()
+    assert [(r["detection_id"], r["track_index"], r["age_frames"]) for r in last] == [
+        (0, 2, 2), (1, 2, 2), (8, 0, 0)]
+
+
+def test_tracks_as_detections_velocity_from_the_track():
+    rows = [(f"s-{f}", 0, "car", 5.0 * f, 1.0 * f, 9.0, 9.0, 0.9) for f in (0, 1, 3)]
+    t, _ = track(det_table(rows), samples_table(4, dt_s=0.5),
+                 TrackerConfig(max_dist_car_m=20.0), covered={"s-0", "s-1", "s-2", "s-3"})
+    det = tracks_as_detections(t, samples_table(4, dt_s=0.5))
+    v = {r["sample_token"]: (r["vx_mps"], r["vy_mps"]) for r in det.to_pylist()}
+    assert v["s-0"] == (9.0, 9.0)  # a track's first row keeps the detected velocity
+    assert v["s-1"] == pytest.approx((10.0, 2.0))  # 5 m and 1 m in 0.5 s
+    assert v["s-3"] == pytest.approx((10.0, 2.0))  # 10 m and 2 m over the 1 s gap
+    assert det.schema.equals(DETECTIONS)
