@@ -1,0 +1,132 @@
+"""Typed, frozen configuration of the Trajectron++-style forecaster (`fd train --config
+trajectron`).
+
+Overrides `section.field=value` (or a bare unique `field=value`) go through
+`pipeline.settings`; a run records `config_to_json` (with `CONFIG_VERSION`) as RUN/config.json
+and `config_from_json` reads it back strictly (unknown or missing key: FdInputError). The
+top-level `method` is fixed to "trajectron", so a run of another model (FutureDet's config) is
+refused with one line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pipeline import settings
+from pipeline.errors import FdInputError
+from pipeline.io import to_jsonable
+
+from trajectron.history import HISTORY_STEPS, Radii
+
+METHOD = "trajectron"
+CONFIG_VERSION = 1
+_FIXED = ("method",)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    train_split: str = "train"
+    val_split: str = "val"  # per-epoch validation loss (skipped where the workspace lacks it)
+    history_steps: int = HISTORY_STEPS  # keyframes of history, current included (4 s at 2 Hz)
+    drop_parked: bool = False  # True: the original's choice, no parked (static) cars in training
+    radius_car_car_m: float = 30.0
+    radius_car_pedestrian_m: float = 20.0
+    radius_pedestrian_pedestrian_m: float = 10.0
+    step_dt_s: float = 0.5  # Δt of the dynamics (2 Hz keyframes)
+
+    def radii(self) -> Radii:
+        return Radii(self.radius_car_car_m, self.radius_car_pedestrian_m,
+                     self.radius_pedestrian_pedestrian_m)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    history_hidden: int = 32  # LSTM history encoder
+    edge_hidden: int = 16  # LSTM neighbour encoder per edge type
+    attention_dim: int = 16  # additive attention over edge types
+    class_embedding: int = 4
+    latent_values: int = 25  # discrete latent z
+    future_hidden: int = 16  # bidirectional GRU future encoder of q(z | x, y)
+    decoder_hidden: int = 64  # GRU decoder
+    mlp_hidden: int = 32  # p(z | x), q(z | x, y)
+    min_log_std: float = -5.0  # clamp of the controls' log-std
+    max_log_std: float = 3.0
+    position_var_floor_m2: float = 1e-3  # added to the integrated position covariance
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 20
+    batch_size: int = 256
+    lr: float = 3e-3  # AdamW, cosine decay to lr_min_ratio · lr
+    lr_min_ratio: float = 0.05
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    kl_weight: float = 1.0
+    free_bits: float = 0.07  # KL(q ‖ p) floor (nats per agent, batch mean), Trajectron++'s kl_min
+    gumbel_tau: float = 0.5  # Gumbel-softmax temperature (straight-through one-hot)
+    seed: int = 0
+    log_every: int = 10  # optimizer steps between train_log rows
+    threads: int = 2  # torch CPU threads (0: torch's default)
+
+
+@dataclass(frozen=True)
+class Config:
+    method: str = METHOD
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self) -> Config:
+        if self.method != METHOD:
+            raise FdInputError(f"config method {self.method!r} is not {METHOD!r}")
+        d, m, t = self.data, self.model, self.train
+        checks = [(d.history_steps >= 1, "data.history_steps must be ≥ 1"),
+                  (d.step_dt_s > 0, "data.step_dt_s must be > 0"),
+                  (min(d.radius_car_car_m, d.radius_car_pedestrian_m,
+                       d.radius_pedestrian_pedestrian_m) >= 0, "radii must be ≥ 0"),
+                  (m.latent_values >= 1, "model.latent_values must be ≥ 1"),
+                  (min(m.history_hidden, m.edge_hidden, m.attention_dim, m.class_embedding,
+                       m.future_hidden, m.decoder_hidden, m.mlp_hidden) >= 1,
+                   "model sizes must be ≥ 1"),
+                  (m.min_log_std < m.max_log_std, "model.min_log_std must be < max_log_std"),
+                  (m.position_var_floor_m2 > 0, "model.position_var_floor_m2 must be > 0"),
+                  (t.epochs >= 1 and t.batch_size >= 1, "train.epochs, batch_size must be ≥ 1"),
+                  (t.lr > 0 and 0 < t.lr_min_ratio <= 1, "train.lr > 0, 0 < lr_min_ratio ≤ 1"),
+                  (t.gumbel_tau > 0, "train.gumbel_tau must be > 0"),
+                  (t.free_bits >= 0 and t.kl_weight >= 0, "free_bits, kl_weight must be ≥ 0"),
+                  (t.log_every >= 1 and t.threads >= 0, "log_every ≥ 1, threads ≥ 0")]
+        for ok, msg in checks:
+            if not ok:
+                raise FdInputError(f"trajectron config: {msg}")
+        return self
+
+
+def make_config(overrides: Iterable[str] = ()) -> Config:
+    """The default config with `key=value` overrides applied (FdInputError on a bad key)."""
+    return apply_overrides(Config(), overrides)
+
+
+def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
+    return settings.apply_overrides(cfg, overrides, fixed=_FIXED).validate()
+
+
+def config_to_json(cfg: Config) -> dict[str, Any]:
+    return {"config_version": CONFIG_VERSION, **to_jsonable(cfg)}
+
+
+def config_from_json(record: Any, where: str = "config") -> Config:
+    """Inverse of `config_to_json`; a record of another model or version is one FdInputError."""
+    if not isinstance(record, dict):
+        raise FdInputError(f"{where}: not a config record")
+    if record.get("method") != METHOD:
+        raise FdInputError(f"{where} is a run of {record.get('method')!r}, not {METHOD!r}; "
+                           "give a run trained with `fd train --config trajectron`")
+    version = record.get("config_version")
+    if version != CONFIG_VERSION:
+        raise FdInputError(f"{where}: trajectron config_version {version!r}; this fd reads "
+                           f"version {CONFIG_VERSION}")
+    body = {k: v for k, v in record.items() if k != "config_version"}
+    return settings.from_jsonable(Config, body, where).validate()

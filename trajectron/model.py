@@ -1,0 +1,264 @@
+"""A Trajectron++-style CVAE forecaster (Salzmann et al. 2020) in plain torch.
+
+Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 future steps):
+- node history encoder: an LSTM over the agent's states (x, y, vx, vy, heading in its own
+  frame, scaled, + a validity flag) → h_hist;
+- edge encoders: one LSTM per edge type (car–car, car–pedestrian, pedestrian–car,
+  pedestrian–pedestrian) over [agent state, summed neighbour states of that class]
+  (`trajectron.history`), and additive attention over the agent's two edge types (query
+  h_hist) → h_edge;
+- x = [h_hist, h_edge, class embedding] (ONE model for both classes, with a class embedding;
+  per-class edge encoders and per-class dynamics);
+- p(z | x): an MLP to 25 logits; q(z | x, y): a bidirectional GRU future encoder over the true
+  future states, then an MLP on [x, its final states]; z is discrete (25 values), sampled in
+  training with straight-through Gumbel-softmax from q;
+- decoder: a GRU cell (initial state from [x, z], input [x, z, previous mean control]) that
+  emits per step a Gaussian control u_t ~ N(μ_t, diag σ_t²) (2 values), integrated by the
+  class's dynamics with Δt = 0.5 s:
+  * cars, unicycle: u = (acceleration a, yaw rate ω); speed v_t = v_{t−1} + a Δt, heading
+    θ_t = θ_{t−1} + ω Δt, position by the exact integral of (v + a τ)(cos, sin)(θ + ω τ) over
+    the step (so a = ω = 0 is constant velocity on a line, constant ω a circle of radius v/ω);
+    initial (v, θ) = (forward speed of the current velocity, 0) in the agent frame;
+  * pedestrians, single integrator: u = velocity (vx, vy), p_t = p_{t−1} + u_t Δt.
+  So every forecast is kinematically plausible (a car cannot move sideways).
+- Loss (per agent, summed over steps t = 1 … T, mean over the batch):
+      L = Σ_t −log N(y_t; m_t, Σ_t) + β · max(KL(q(z|x,y) ‖ p(z|x)), free_bits)
+  with y_t the true future position (agent frame, m), m_t the position of the mean controls
+  integrated through the dynamics, and Σ_t the 2×2 position covariance from linearised
+  propagation of the control noise: the state s = (x, y, θ, v) covariance P_t = F P_{t−1} Fᵀ +
+  G diag(σ_t²) Gᵀ (P_0 = 0), F, G the Jacobians of one Euler step at the mean state
+  (unicycle: F = I + Δt [[0,0,−v sinθ, cosθ],[0,0,v cosθ, sinθ],0,0], G = [[Δt²/2 cosθ,
+  −v Δt²/2 sinθ],[Δt²/2 sinθ, v Δt²/2 cosθ],[0, Δt],[Δt, 0]]; single integrator: F = I,
+  G = Δt [[1,0],[0,1],0,0]), Σ_t = P_t[:2,:2] + floor·I. The NLL term uses one z sampled
+  from q (ELBO style; the −log p(y|x,z) expectation by one sample).
+Left out: maps (no map encoder), the ego node (the ego vehicle is not an agent), and the
+controls' correlation (diagonal Gaussians); one Gaussian per z rather than a GMM head.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from trajectron.config import Config
+from trajectron.history import NEIGH_DIM, STATE_DIM
+
+CAR, PEDESTRIAN = 0, 1
+_STATE_SCALE = (10.0, 10.0, 5.0, 5.0, 1.0)  # m, m, m/s, m/s, rad
+_NEIGH_SCALE = (30.0, 30.0, 10.0, 10.0, 3.0, 3.0)
+
+
+def unicycle(a: torch.Tensor, omega: torch.Tensor, v0: torch.Tensor, theta0: torch.Tensor,
+             dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Integrate unicycle controls from the origin. a, omega: (B, T) m/s², rad/s; v0, theta0:
+    (B,). Returns positions (B, T, 2) m, headings (B, T) rad, speeds (B, T) m/s at the step
+    ends; exact for controls constant over each step."""
+    xs, hs, vs = [], [], []
+    x = torch.zeros_like(v0)
+    y = torch.zeros_like(v0)
+    v, th = v0, theta0
+    for t in range(a.shape[1]):
+        at, wt = a[:, t], omega[:, t]
+        th1 = th + wt * dt
+        small = wt.abs() < 1e-3
+        w = torch.where(small, torch.ones_like(wt), wt)
+        s0, c0, s1, c1 = torch.sin(th), torch.cos(th), torch.sin(th1), torch.cos(th1)
+        dx_arc = v * (s1 - s0) / w + at * (dt * s1 / w + (c1 - c0) / w ** 2)
+        dy_arc = v * (c0 - c1) / w + at * (-dt * c1 / w + (s1 - s0) / w ** 2)
+        dist = v * dt + 0.5 * at * dt * dt
+        thm = th + 0.5 * wt * dt
+        x = x + torch.where(small, dist * torch.cos(thm), dx_arc)
+        y = y + torch.where(small, dist * torch.sin(thm), dy_arc)
+        v, th = v + at * dt, th1
+        xs.append(torch.stack([x, y], -1))
+        hs.append(th)
+        vs.append(v)
+    return torch.stack(xs, 1), torch.stack(hs, 1), torch.stack(vs, 1)
+
+
+def single_integrator(u: torch.Tensor, dt: float) -> torch.Tensor:
+    """Velocities u (B, T, 2) m/s → positions (B, T, 2) m from the origin."""
+    return torch.cumsum(u * dt, 1)
+
+
+def integrate(mean: torch.Tensor, log_std: torch.Tensor, cls: torch.Tensor, v0: torch.Tensor,
+              dt: float, var_floor: float, with_cov: bool = True) -> dict[str, torch.Tensor]:
+    """Gaussian controls (B, T, 2) → position means (B, T, 2), covariances (B, T, 2, 2; only
+    with_cov), headings (B, T) and velocities (B, T, 2) (agent frame), per class (module
+    doc)."""
+    b, steps = mean.shape[:2]
+    car = (cls == CAR)
+    pos_u, head_u, speed_u = unicycle(mean[..., 0], mean[..., 1], v0, torch.zeros_like(v0), dt)
+    pos_s = single_integrator(mean, dt)
+    pos = torch.where(car[:, None, None], pos_u, pos_s)
+    heading = torch.where(car[:, None], head_u, torch.zeros_like(head_u))
+    vel_u = speed_u[..., None] * torch.stack([torch.cos(head_u), torch.sin(head_u)], -1)
+    vel = torch.where(car[:, None, None], vel_u, mean)
+    if not with_cov:
+        return {"pos": pos, "heading": heading, "vel": vel}
+    var = torch.exp(2 * log_std)
+    # covariance propagation over s = (x, y, θ, v)
+    P = mean.new_zeros(b, 4, 4)
+    eye = torch.eye(4, dtype=mean.dtype, device=mean.device).expand(b, 4, 4)
+    covs = []
+    th_prev = torch.zeros_like(v0)
+    v_prev = v0
+    carf = car.to(mean.dtype)
+    for t in range(steps):
+        c, s = torch.cos(th_prev) * carf, torch.sin(th_prev) * carf
+        Fm = eye.clone()
+        Fm[:, 0, 2] = -v_prev * dt * s
+        Fm[:, 0, 3] = dt * c
+        Fm[:, 1, 2] = v_prev * dt * c
+        Fm[:, 1, 3] = dt * s
+        G = mean.new_zeros(b, 4, 2)
+        h = 0.5 * dt * dt
+        G[:, 0, 0] = torch.where(car, h * c, torch.full_like(c, dt))
+        G[:, 0, 1] = -v_prev * h * s
+        G[:, 1, 0] = h * s
+        G[:, 1, 1] = torch.where(car, v_prev * h * c, torch.full_like(c, dt))
+        G[:, 2, 1] = dt * carf
+        G[:, 3, 0] = dt * carf
+        P = Fm @ P @ Fm.transpose(1, 2) + (G * var[:, t, None, :]) @ G.transpose(1, 2)
+        covs.append(P[:, :2, :2])
+        th_prev = head_u[:, t]
+        v_prev = speed_u[:, t]
+    cov = torch.stack(covs, 1) + var_floor * torch.eye(2, dtype=mean.dtype, device=mean.device)
+    return {"pos": pos, "cov": cov, "heading": heading, "vel": vel}
+
+
+def gaussian_nll(y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    """−log N(y; mean, cov) for 2-D points: y, mean (..., 2), cov (..., 2, 2) → (...)."""
+    a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    det = (a * c - b * b).clamp_min(1e-12)
+    dx, dy = (y - mean).unbind(-1)
+    maha = (c * dx * dx - 2 * b * dx * dy + a * dy * dy) / det
+    return 0.5 * maha + 0.5 * torch.log(det) + math.log(2 * math.pi)
+
+
+def _mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_out))
+
+
+class Trajectron(nn.Module):
+    """See the module doc. Inputs are the `trajectron.history.Agents` arrays as tensors."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        m = cfg.model
+        self.cfg = cfg
+        self.register_buffer("state_scale", torch.tensor(_STATE_SCALE), persistent=False)
+        self.register_buffer("neigh_scale", torch.tensor(_NEIGH_SCALE), persistent=False)
+        self.class_embedding = nn.Embedding(2, m.class_embedding)
+        self.history_encoder = nn.LSTM(STATE_DIM + 1, m.history_hidden, batch_first=True)
+        self.edge_encoders = nn.ModuleList(
+            nn.LSTM(STATE_DIM + 1 + NEIGH_DIM, m.edge_hidden, batch_first=True) for _ in range(4))
+        self.att_query = nn.Linear(m.history_hidden, m.attention_dim, bias=False)
+        self.att_key = nn.Linear(m.edge_hidden, m.attention_dim)
+        self.att_v = nn.Linear(m.attention_dim, 1, bias=False)
+        x_dim = m.history_hidden + m.edge_hidden + m.class_embedding
+        self.x_dim = x_dim
+        self.p_z = _mlp(x_dim, m.mlp_hidden, m.latent_values)
+        self.future_encoder = nn.GRU(STATE_DIM, m.future_hidden, batch_first=True,
+                                     bidirectional=True)
+        self.q_z = _mlp(x_dim + 2 * m.future_hidden, m.mlp_hidden, m.latent_values)
+        self.decoder_init = nn.Linear(x_dim + m.latent_values, m.decoder_hidden)
+        self.decoder = nn.GRUCell(x_dim + m.latent_values + 2, m.decoder_hidden)
+        self.decoder_out = nn.Linear(m.decoder_hidden, 4)
+
+    def encode(self, hist: torch.Tensor, hist_mask: torch.Tensor, neigh: torch.Tensor,
+               cls: torch.Tensor) -> torch.Tensor:
+        """hist (B, H, 5), hist_mask (B, H) bool, neigh (B, H, 2, 6), cls (B,) → x (B, x_dim)."""
+        flag = hist_mask.to(hist.dtype)[..., None]
+        h_in = torch.cat([hist / self.state_scale, flag], -1)
+        _, (h_hist, _) = self.history_encoder(h_in)
+        h_hist = h_hist[-1]
+        n_in = neigh / self.neigh_scale
+        n_in = torch.sign(n_in) * torch.log1p(n_in.abs())  # sums of many neighbours: compress
+        b = hist.shape[0]
+        edges = hist.new_zeros(b, 2, self.cfg.model.edge_hidden)
+        for c in (CAR, PEDESTRIAN):
+            idx = torch.nonzero(cls == c).squeeze(1)
+            if idx.numel() == 0:
+                continue
+            for n in (CAR, PEDESTRIAN):
+                inp = torch.cat([h_in[idx], n_in[idx, :, n]], -1)
+                _, (h, _) = self.edge_encoders[2 * c + n](inp)
+                edges = edges.index_put((idx, torch.full_like(idx, n)), h[-1])
+        score = self.att_v(torch.tanh(self.att_query(h_hist)[:, None] + self.att_key(edges)))
+        alpha = torch.softmax(score, 1)  # (B, 2, 1) over edge types
+        h_edge = (alpha * edges).sum(1)
+        return torch.cat([h_hist, h_edge, self.class_embedding(cls)], -1)
+
+    def q_logits(self, x: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+        _, h = self.future_encoder(fut / self.state_scale)  # h: (2, B, Hf)
+        return self.q_z(torch.cat([x, h[0], h[1]], -1))
+
+    def decode(self, x: torch.Tensor, z: torch.Tensor, steps: int) -> tuple[torch.Tensor,
+                                                                           torch.Tensor]:
+        """x (B, x_dim), z (B, Z) one-hot (or relaxed) → control mean, log-std (B, T, 2)."""
+        m = self.cfg.model
+        xz = torch.cat([x, z], -1)
+        h = torch.tanh(self.decoder_init(xz))
+        u = x.new_zeros(x.shape[0], 2)
+        means, logs = [], []
+        for _ in range(steps):
+            h = self.decoder(torch.cat([xz, u], -1), h)
+            out = self.decoder_out(h)
+            u = out[:, :2]
+            means.append(u)
+            logs.append(out[:, 2:].clamp(m.min_log_std, m.max_log_std))
+        return torch.stack(means, 1), torch.stack(logs, 1)
+
+    def loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+             ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss (module doc) on a batch of Agents tensors (hist, hist_mask, neigh,
+        fut, fut_mask, cls); Gumbel noise drawn from `generator`."""
+        tc = self.cfg.train
+        x = self.encode(batch["hist"], batch["hist_mask"], batch["neigh"], batch["cls"])
+        fut = batch["fut"]
+        logp = torch.log_softmax(self.p_z(x), -1)
+        logq = torch.log_softmax(self.q_logits(x, fut), -1)
+        u = torch.rand(logq.shape, generator=generator, dtype=logq.dtype).to(logq.device)
+        g = -torch.log(-torch.log(u.clamp(1e-10, 1 - 1e-7)))
+        soft = torch.softmax((logq + g) / tc.gumbel_tau, -1)
+        hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
+        z = hard - soft.detach() + soft  # straight-through
+        mean, log_std = self.decode(x, z, fut.shape[1])
+        out = integrate(mean, log_std, batch["cls"], batch["hist"][:, -1, 2],
+                        self.cfg.data.step_dt_s, self.cfg.model.position_var_floor_m2)
+        nll = gaussian_nll(fut[..., :2], out["pos"], out["cov"])
+        mask = batch["fut_mask"].to(nll.dtype)
+        nll = (nll * mask).sum(1).mean()
+        kl = (logq.exp() * (logq - logp)).sum(-1).mean()
+        loss = nll + tc.kl_weight * torch.clamp(kl, min=tc.free_bits)
+        with torch.no_grad():
+            err = torch.linalg.norm(out["pos"] - fut[..., :2], dim=-1)
+            fde = err[:, -1].mean()
+        return loss, {"loss": float(loss.detach()), "nll": float(nll.detach()),
+                      "kl": float(kl.detach()),
+                      "fde_q_m": float(fde)}
+
+    @torch.no_grad()
+    def forecast(self, hist: torch.Tensor, hist_mask: torch.Tensor, neigh: torch.Tensor,
+                 cls: torch.Tensor, k: int, steps: int) -> dict[str, torch.Tensor]:
+        """The k most likely modes of p(z | x), each decoded with its mean controls.
+        Returns pos (B, k, T, 2), heading (B, k, T), vel (B, k, T, 2) in the agent frame and
+        prob (B, k) = p(z_j | x), descending."""
+        x = self.encode(hist, hist_mask, neigh, cls)
+        probs = torch.softmax(self.p_z(x), -1)
+        k = min(k, probs.shape[-1])
+        top, idx = probs.topk(k, -1)
+        b = x.shape[0]
+        xk = x.repeat_interleave(k, 0)
+        z = F.one_hot(idx.reshape(-1), probs.shape[-1]).to(x.dtype)
+        mean, log_std = self.decode(xk, z, steps)
+        out = integrate(mean, log_std, cls.repeat_interleave(k),
+                        hist[:, -1, 2].repeat_interleave(k), self.cfg.data.step_dt_s,
+                        self.cfg.model.position_var_floor_m2, with_cov=False)
+        return {"pos": out["pos"].reshape(b, k, steps, 2),
+                "heading": out["heading"].reshape(b, k, steps),
+                "vel": out["vel"].reshape(b, k, steps, 2), "prob": top}
