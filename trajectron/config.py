@@ -58,7 +58,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 20
+    epochs: int = 12
     batch_size: int = 256
     lr: float = 3e-3  # AdamW, cosine decay to lr_min_ratio · lr
     lr_min_ratio: float = 0.05
