@@ -16,9 +16,15 @@ being the detection itself. Definitions:
   Δt_k = `fallback_dt_s` × k (by default `schemas.KEYFRAME_STEP_S`, 0.5 s, the nuScenes 2 Hz
   keyframe spacing). z, size, yaw and velocity are kept. A NULL/NaN velocity counts as zero.
 
-Scores: every baseline emits one deterministic hypothesis, so `forecast_score` =
-`detection_score` = the detection's `score` for all three ("high confidence" in cp-static is the
-stationarity filter itself; a monotone rescaling of scores would not change any AP).
+- `cv-multi`: five constant-velocity hypotheses, the detection's velocity scaled by
+  `CV_MULTI_SCALES` = 1.0, 1.2, 1.4, 0.8, 0.6, ranked in that order (hypotheses 0 … 4): the
+  end-to-end forecasting baseline of the FutureDet authors' later LT3D work, a fair K = 5
+  reference for multi-hypothesis methods. Its K = 1 forecast is `cv`'s.
+
+Scores: `forecast_score` = `detection_score` = the detection's `score` for every hypothesis
+("high confidence" in cp-static is the stationarity filter itself; a monotone rescaling of
+scores would not change any AP); cv-multi's equal forecast scores rank by hypothesis index
+(docs/metric.md "Top-K").
 
 Method naming rule: the `method` column is `<detections method>+<baseline>`, e.g. `simdet+cv`,
 so results of the same baseline on different detectors never collide.
@@ -63,6 +69,10 @@ class Baseline(str, enum.Enum):
     CP = "cp"
     CP_STATIC = "cp-static"
     CV = "cv"
+    CV_MULTI = "cv-multi"
+
+
+CV_MULTI_SCALES = (1.0, 1.2, 1.4, 0.8, 0.6)  # velocity scale of hypotheses 0 … 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,8 +117,8 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
                   config: BaselineConfig = BaselineConfig()) -> pa.Table:
     """Detections (DETECTIONS schema) + their samples → one PREDICTIONS table, all methods.
 
-    Rows are sorted by (method, sample_token, detection_id, step); every detection of a method
-    yields NUM_STEPS rows. Raises FdInputError when a detection's sample is not in `samples` or
+    Rows are sorted by (method, sample_token, detection_id, hypothesis, step); every detection
+    yields NUM_STEPS rows per hypothesis (one, five for cv-multi). Raises FdInputError when a detection's sample is not in `samples` or
     the detections break the table contract (`schemas.validate`).
     """
     det = validate(detections, DETECTIONS, "detections")
@@ -141,11 +151,13 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
         else:
             keep = np.ones(n, dtype=bool)
         idx = np.nonzero(keep)[0]
-        rows = np.repeat(idx, NUM_STEPS)
-        step = np.tile(np.arange(NUM_STEPS, dtype=np.int8), len(idx))
+        scales = np.asarray(CV_MULTI_SCALES if baseline is Baseline.CV_MULTI else (1.0,))
+        rows = np.repeat(np.repeat(idx, scales.size), NUM_STEPS)
+        hyp = np.tile(np.repeat(np.arange(scales.size, dtype=np.int16), NUM_STEPS), idx.size)
+        step = np.tile(np.arange(NUM_STEPS, dtype=np.int8), idx.size * scales.size)
         sub = det.take(pa.array(rows, pa.int64()))
-        if baseline is Baseline.CV:
-            t = dt[rows, step]
+        if baseline in (Baseline.CV, Baseline.CV_MULTI):
+            t = dt[rows, step] * scales[hyp]
             px, py = x[rows] + vx[rows] * t, y[rows] + vy[rows] * t
         else:
             px, py = x[rows], y[rows]
@@ -156,18 +168,19 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
             "method": names,
             "sample_token": sub.column("sample_token"),
             "detection_id": sub.column("detection_id"),
-            "hypothesis": pa.array(np.zeros(len(rows), np.int16)),
+            "hypothesis": pa.array(hyp),
             "step": pa.array(step),
             "class": sub.column("class"),
             "x_m": pa.array(px), "y_m": pa.array(py),
             **{c: sub.column(c) for c in ("z_m", "w_m", "l_m", "h_m", "yaw_rad")},
-            "vx_mps": pa.array(vx[rows]), "vy_mps": pa.array(vy[rows]),
+            "vx_mps": pa.array(vx[rows] * scales[hyp]), "vy_mps": pa.array(vy[rows] * scales[hyp]),
             "detection_score": score, "forecast_score": score,
         }
         parts.append(pa.table({k: cols[k] for k in PREDICTIONS.names}).cast(PREDICTIONS))
     out = pa.concat_tables(parts) if parts else PREDICTIONS.empty_table()
     return out.sort_by([("method", "ascending"), ("sample_token", "ascending"),
-                        ("detection_id", "ascending"), ("step", "ascending")])
+                        ("detection_id", "ascending"), ("hypothesis", "ascending"),
+                        ("step", "ascending")])
 
 
 def resolve_detections(workspace: Path, detections: str) -> Path:

@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
 import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings
@@ -106,6 +107,25 @@ def test_cv_uses_real_time_offsets():
     assert set(p.column("vx_mps").to_pylist()) == {2.0}
     for c in ("z_m", "w_m", "l_m", "h_m", "yaw_rad"):
         assert len(set(p.column(c).to_pylist())) == 1
+
+
+def test_cv_multi_five_scaled_velocities_ranked_in_order():
+    det = make_dets([{"sample_token": "B-0", "x_m": 1.0, "vx_mps": 2.0, "vy_mps": -1.0,
+                      "score": 0.7}])
+    p = run_baselines(det, make_samples(SCENES), [Baseline.CV, Baseline.CV_MULTI])
+    multi = p.filter(pa.compute.equal(p.column("method"), "det+cv-multi"))
+    assert multi.num_rows == 5 * NUM_STEPS
+    assert multi.column("hypothesis").to_pylist() == [h for h in range(5) for _ in range(7)]
+    x = np.asarray(multi.column("x_m").to_pylist()).reshape(5, 7)
+    y = np.asarray(multi.column("y_m").to_pylist()).reshape(5, 7)
+    # step 6 is 3 s ahead: 1 + 2 m/s · scale · 3 s; hypotheses in the order 1.0, 1.2, 1.4, 0.8, 0.6
+    np.testing.assert_allclose(x[:, 6], [7.0, 8.2, 9.4, 5.8, 4.6], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(y[:, 6], [-3.0, -3.6, -4.2, -2.4, -1.8], rtol=0, atol=1e-12)
+    assert np.all(x[:, 0] == 1.0)  # step 0 is the detection itself
+    assert set(multi.column("forecast_score").to_pylist()) == {0.7}  # ties rank by hypothesis
+    cv = p.filter(pa.compute.equal(p.column("method"), "det+cv"))
+    np.testing.assert_array_equal(cv.column("x_m").to_numpy(), x[0])  # K = 1 is cv
+    assert parse_baselines("cv-multi") == [Baseline.CV_MULTI]
 
 
 def test_cp_repeats_box_and_null_velocity_is_zero():
