@@ -17,7 +17,6 @@ from typing import Any
 from pipeline import settings
 from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable
-
 from trajectron.history import HISTORY_STEPS, Radii
 
 METHOD = "trajectron"

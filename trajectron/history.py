@@ -29,6 +29,7 @@ sparse pairing of the nodes of each sample (processed in chunks of `PAIR_CHUNK` 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pyarrow as pa
@@ -127,7 +128,7 @@ def neighbour_sums(nodes: Nodes, vx: np.ndarray, vy: np.ndarray, radii: Radii = 
     bounds = np.unique(np.concatenate([np.searchsorted(cum, np.arange(0, cum[-1], PAIR_CHUNK),
                                                        side="right") - 1, [m]]))
     flat = np.zeros((2 * m, NEIGH_DIM))
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
+    for lo, hi in itertools.pairwise(bounds):
         a_sorted = np.repeat(np.arange(lo, hi), n_pairs[lo:hi])
         within = np.arange(a_sorted.size) - np.repeat(cum[lo:hi] - cum[lo], n_pairs[lo:hi])
         b_sorted = start[group[a_sorted]] + within
@@ -259,7 +260,7 @@ def gt_agents(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Table, split:
                   vx=_num(nodes_t, "vx_mps"),
                   vy=_num(nodes_t, "vy_mps"), prev=prev)
     sub = np.asarray(nodes_t.column("subclass").to_pylist(), object)
-    is_agent = sub != None  # noqa: E711 (object array)
+    is_agent = np.array([v is not None for v in sub], bool)
     if drop_parked:
         is_agent &= ~((nodes.cls == CLASSES.index("car")) & (sub == "static"))
     agents = np.nonzero(is_agent)[0]

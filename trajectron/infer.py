@@ -131,9 +131,10 @@ def agent_tensors(agents: Agents, device: torch.device) -> dict[str, torch.Tenso
 
 
 def forecast_agents(model, agents: Agents, k: int, *, batch_size: int = 8192,
-                    device: torch.device = torch.device("cpu")) -> dict[str, np.ndarray]:
+                    device: torch.device | None = None) -> dict[str, np.ndarray]:
     """Global forecasts of `agents`: x, y, yaw, vx, vy (N, K, T) float64 (steps 1 … T) and
     prob (N, K) = p(z_j | x), descending in j."""
+    device = torch.device("cpu") if device is None else device
     n, steps = len(agents), HORIZON_STEPS
     kk = min(int(k), model.cfg.model.latent_values)
     pos = np.zeros((n, kk, steps, 2))

@@ -197,16 +197,34 @@ class Trajectron(nn.Module):
         _, h = self.future_encoder(fut / self.state_scale)  # h: (2, B, Hf)
         return self.q_z(torch.cat([x, h[0], h[1]], -1))
 
-    def decode(self, x: torch.Tensor, z: torch.Tensor, steps: int) -> tuple[torch.Tensor,
-                                                                           torch.Tensor]:
-        """x (B, x_dim), z (B, Z) one-hot (or relaxed) → control mean, log-std (B, T, 2)."""
+    def decode(self, x: torch.Tensor, z: torch.Tensor, steps: int, k: int = 1
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, x_dim), z (B·k, Z) one-hot (or relaxed; agent b's k values at rows b·k …
+        b·k + k − 1) → control mean, log-std (B·k, T, 2).
+
+        The GRU cell's input [x, z, u] is split by columns of its weights, so the x part is
+        projected once per agent (not per value of z, not per step): the same function as
+        `nn.GRUCell` on the concatenated input, several times fewer multiply-adds."""
         m = self.cfg.model
-        xz = torch.cat([x, z], -1)
-        h = torch.tanh(self.decoder_init(xz))
-        u = x.new_zeros(x.shape[0], 2)
+        nx, nz = x.shape[1], z.shape[1]
+        w_init = self.decoder_init.weight
+        h = torch.tanh((F.linear(x, w_init[:, :nx], self.decoder_init.bias)
+                        ).repeat_interleave(k, 0) + z @ w_init[:, nx:].t())
+        cell = self.decoder
+        w_ih = cell.weight_ih
+        gi_const = F.linear(x, w_ih[:, :nx], cell.bias_ih).repeat_interleave(k, 0) \
+            + z @ w_ih[:, nx:nx + nz].t()
+        w_u = w_ih[:, nx + nz:]
+        u = x.new_zeros(z.shape[0], 2)
         means, logs = [], []
         for _ in range(steps):
-            h = self.decoder(torch.cat([xz, u], -1), h)
+            gi = gi_const + u @ w_u.t()
+            gh = F.linear(h, cell.weight_hh, cell.bias_hh)
+            i_r, i_z, i_n = gi.chunk(3, 1)
+            h_r, h_z, h_n = gh.chunk(3, 1)
+            r = torch.sigmoid(i_r + h_r)
+            zz = torch.sigmoid(i_z + h_z)
+            h = (1 - zz) * torch.tanh(i_n + r * h_n) + zz * h
             out = self.decoder_out(h)
             u = out[:, :2]
             means.append(u)
@@ -253,9 +271,8 @@ class Trajectron(nn.Module):
         k = min(k, probs.shape[-1])
         top, idx = probs.topk(k, -1)
         b = x.shape[0]
-        xk = x.repeat_interleave(k, 0)
         z = F.one_hot(idx.reshape(-1), probs.shape[-1]).to(x.dtype)
-        mean, log_std = self.decode(xk, z, steps)
+        mean, log_std = self.decode(x, z, steps, k)
         out = integrate(mean, log_std, cls.repeat_interleave(k),
                         hist[:, -1, 2].repeat_interleave(k), self.cfg.data.step_dt_s,
                         self.cfg.model.position_var_floor_m2, with_cov=False)
