@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
         _error(_first_line(os_error_message(exc)), EXIT_FAULT)
     except MemoryError:
         _error("out of memory", EXIT_FAULT)
+    if code == EXIT_INTERRUPTED:  # typer turns Ctrl-C into this exit code, silently
+        print("fd: interrupted", file=sys.stderr)
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -268,7 +268,28 @@ class Config:
             raise FdInputError("data.nsweeps must be ≥ 1")
         if not self.data.classes:
             raise FdInputError("data.classes is empty")
+        self._validate_train()
         return self
+
+    def _validate_train(self) -> None:
+        """Bounds of the training loop's settings (each bound named in its message)."""
+        t = self.train
+        bounds = [("epochs", t.epochs, 1, 10_000), ("batch_size", t.batch_size, 1, 256),
+                  ("num_workers", t.num_workers, 0, 64), ("log_every", t.log_every, 1, 10**9),
+                  ("val_max_samples", t.val_max_samples, 0, 10**9),
+                  ("seed", t.seed, 0, 2**32 - 1)]
+        for name, value, lo, hi in bounds:
+            if not lo <= value <= hi:
+                raise FdInputError(f"train.{name} must be in {lo}..{hi}, got {value}")
+        positive = [("lr_max", t.lr_max), ("div_factor", t.div_factor),
+                    ("grad_clip", t.grad_clip)]
+        for name, value in positive:
+            if not (math.isfinite(value) and value > 0):
+                raise FdInputError(f"train.{name} must be a finite number > 0, got {value}")
+        if not (math.isfinite(t.weight_decay) and t.weight_decay >= 0):
+            raise FdInputError(f"train.weight_decay must be finite and ≥ 0, got {t.weight_decay}")
+        if not 0 < t.pct_start < 1:
+            raise FdInputError(f"train.pct_start must be in (0, 1), got {t.pct_start}")
 
 
 def make_config(method: Method = Method.DETECTOR, preset: Preset = Preset.CPU) -> Config:

@@ -4,7 +4,6 @@ frame."""
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +28,7 @@ from futuredet.model import Detector, build_model
 from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
 from pipeline.errors import FdInputError
-from pipeline.io import check_writable_dir, write_parquet_atomic
+from pipeline.io import check_writable_dir, read_json, write_parquet_atomic
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
@@ -81,12 +80,64 @@ def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Det
     if not cfg_path.exists() or not ckpt.exists():
         raise FdInputError(f"{run} is not a training run folder (needs {CONFIG_FILE} and "
                            f"{CHECKPOINT}); run `fd train --out {run}` first")
-    cfg = config_from_json(json.loads(cfg_path.read_text()), str(cfg_path))
+    cfg = read_run_config(cfg_path)
     device = device or default_device()
-    state = torch.load(ckpt, map_location=device, weights_only=True)
+    state = load_checkpoint(ckpt, device)
     model = build_model(cfg)
-    model.load_state_dict(state["model"])
+    load_state(model.load_state_dict, state, "model", ckpt)
     return cfg, prepare_model(model, device).eval()
+
+
+def read_run_config(path: Path) -> Config:
+    """A run's config.json; unreadable, malformed or too deeply nested → FdInputError."""
+    record = read_json(path, "run config")
+    if not isinstance(record, dict):
+        raise FdInputError(f"run config {path} is not a JSON object")
+    try:
+        return config_from_json(record, str(path))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise FdInputError(f"run config {path} is malformed: {_first_line(exc)}") from exc
+
+
+def load_checkpoint(path: Path, device: torch.device) -> dict:
+    """torch.load(weights_only=True) of a checkpoint; a truncated or corrupt file (torch
+    raises RuntimeError, EOFError, UnpicklingError, …) → FdInputError naming it."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except OSError:
+        raise
+    except Exception as exc:
+        raise FdInputError(f"cannot read checkpoint {path}: {_first_line(exc)}") from exc
+    if not isinstance(state, dict) or "model" not in state:
+        raise FdInputError(f"checkpoint {path} holds no model state")
+    return state
+
+
+def load_state(load, state: dict, key: str, path: Path) -> None:
+    """`load(state[key])` (a module's / optimizer's load_state_dict); a missing or mismatched
+    entry → FdInputError naming the checkpoint."""
+    try:
+        load(state[key])
+    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+        raise FdInputError(f"checkpoint {path} does not fit this model ({key}): "
+                           f"{_first_line(exc)}") from exc
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+def next_batch(it):
+    """next(it) of a DataLoader iterator; an error in the loading (in a worker process or
+    not) → FdInputError with its first line (torch appends the worker's traceback to the
+    message). StopIteration and KeyboardInterrupt pass."""
+    try:
+        return next(it)
+    except (StopIteration, KeyboardInterrupt, FdInputError):
+        raise
+    except Exception as exc:
+        raise FdInputError(f"loading the data failed: {_first_line(exc)}") from exc
 
 
 @torch.no_grad()
@@ -109,7 +160,7 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
     while True:
         ta = time.perf_counter()
         try:
-            batch = next(it)
+            batch = next_batch(it)
         except StopIteration:
             break
         tb = time.perf_counter()

@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from futuredet.config import Config, Method, config_from_json, config_to_json
+from futuredet.config import Config, Method, config_to_json
 from futuredet.copypaste import build_database, load_database, save_database
 from futuredet.data import FrameDataset, collate
 from futuredet.frames import load_frames
@@ -40,9 +40,13 @@ from futuredet.infer import (
     autocast_dtype,
     default_device,
     detections_table,
+    load_checkpoint,
+    load_state,
+    next_batch,
     predict,
     predictions_table,
     prepare_model,
+    read_run_config,
 )
 from futuredet.losses import detection_loss
 from futuredet.model import build_model
@@ -108,7 +112,19 @@ def _log_table(rows: list[dict]) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=TRAIN_LOG)
 
 
-def validate(model, cfg: Config, data: Path, frames, gt=None) -> dict[str, float]:
+@dataclass(frozen=True)
+class Validation:
+    """Validation metrics by name; None where the evaluation failed, `reason` saying why
+    (a real 0.0, e.g. no detections at all, stays 0.0)."""
+
+    values: dict[str, float | None]
+    reason: str | None = None
+
+    def __getitem__(self, name: str) -> float | None:
+        return self.values[name]
+
+
+def validate(model, cfg: Config, data: Path, frames, gt=None) -> Validation:
     """Metrics on `frames` via the evaluator's API (paper profile, thresholds averaged):
     AP_det/<class> (all subclasses, K=1) and mAP_det over classes; for FutureDet / FaF*
     also mAP_f/<class>/K1 and /K5 (mean over motion subclasses)."""
@@ -119,6 +135,7 @@ def validate(model, cfg: Config, data: Path, frames, gt=None) -> dict[str, float
     out = {f"AP_det/{c}": 0.0 for c in classes}
     if forecasting:
         out.update({f"mAP_f/{c}/K{k}": 0.0 for c in classes for k in (1, 5)})
+    reason = None
     if table.num_rows:
         try:
             res = evaluate_workspace(data, table, split=None, classes=classes,
@@ -130,10 +147,12 @@ def validate(model, cfg: Config, data: Path, frames, gt=None) -> dict[str, float
                 if forecasting:
                     for k in (1, 5):
                         out[f"mAP_f/{c}/K{k}"] = res.value("AP_f", cls=c, subclass="mean", k=k)
-        except (FdInputError, KeyError):
-            pass
-    out["mAP_det"] = float(np.mean([out[f"AP_det/{c}"] for c in classes]))
-    return out
+        except (FdInputError, KeyError) as exc:  # the evaluator refused, or a row is missing
+            reason = f"validation failed: {type(exc).__name__}: {' '.join(str(exc).split())}"
+            out = dict.fromkeys(out)
+    ap = [out[f"AP_det/{c}"] for c in classes]
+    out["mAP_det"] = None if None in ap else float(np.mean(ap))
+    return Validation(out, reason)
 
 
 def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
@@ -151,7 +170,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     if resume:
         if not ckpt_path.exists():
             raise FdInputError(f"--resume: no checkpoint at {ckpt_path}")
-        saved = config_from_json(json.loads(cfg_path.read_text()), str(cfg_path))
+        saved = read_run_config(cfg_path)
         if cfg is not None and to_jsonable(cfg) != to_jsonable(saved):
             raise FdInputError(f"--resume: the given config differs from {cfg_path}; resume "
                                "without --config/--set or start a new run folder")
@@ -165,11 +184,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     train_frames = load_frames(ws, cfg, cfg.data.train_split)
     val_frames = []
     if cfg.train.validate:
-        try:
+        splits = set(ws.read("samples", columns=["split"]).column("split").to_pylist())
+        if cfg.data.val_split in splits:  # a workspace without a val split trains unvalidated
             val_frames = load_frames(ws, cfg, cfg.data.val_split)
-        except FdInputError as exc:
-            if "has no samples" not in str(exc):
-                raise
         if cfg.train.val_max_samples > 0:
             val_frames = val_frames[:cfg.train.val_max_samples]
 
@@ -198,11 +215,15 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     position = {"epoch": 0, "step_in_epoch": 0, "global_step": 0}
     log_rows: list[dict] = []
     if resume:
-        state = torch.load(ckpt_path, map_location=dev, weights_only=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        position = {k: int(v) for k, v in state["position"].items()}
+        state = load_checkpoint(ckpt_path, dev)
+        load_state(model.load_state_dict, state, "model", ckpt_path)
+        load_state(optimizer.load_state_dict, state, "optimizer", ckpt_path)
+        load_state(scheduler.load_state_dict, state, "scheduler", ckpt_path)
+        try:
+            position = {k: int(state["position"][k])
+                        for k in ("epoch", "step_in_epoch", "global_step")}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise FdInputError(f"checkpoint {ckpt_path} holds no training position") from exc
         if (out / TRAIN_LOG_FILE).exists():
             log_rows = read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
     net = model
@@ -235,9 +256,10 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
             save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
             write_parquet_atomic(_log_table(log_rows), out / TRAIN_LOG_FILE)
 
-    def log(split: str, metric: str, value: float) -> None:
+    def log(split: str, metric: str, value: float | None, note: str | None = None) -> None:
         log_rows.append({"epoch": position["epoch"], "step": position["global_step"],
-                         "split": split, "metric": metric, "value": float(value),
+                         "split": split, "metric": metric,
+                         "value": None if value is None else float(value), "note": note,
                          "wall_s": time.perf_counter() - t_start})
 
     stop = False
@@ -274,11 +296,11 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                     break
                 t0 = time.perf_counter()
                 try:
-                    batch = next(it)
+                    batch = next_batch(it)
                 except StopIteration:
                     break
-                except RuntimeError:
-                    if not sigint["hit"]:  # a loader worker stopped by the same Ctrl-C
+                except FdInputError:
+                    if not sigint["hit"]:  # else a loader worker stopped by the same Ctrl-C
                         raise
                     stop = interrupted = True
                     break
@@ -317,9 +339,10 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
             log("train", "samples_per_s", samples_seen / max(step_time, 1e-9))
             log("train", "data_share", data_time / max(step_time, 1e-9))
             if main and val_frames:
-                val_metrics = validate(model, cfg, Path(data), val_frames, gt)
+                val = validate(model, cfg, Path(data), val_frames, gt)
+                val_metrics = val.values
                 for k, v in val_metrics.items():
-                    log("val", k, v)
+                    log("val", k, v, val.reason)
             checkpoint()
             if world > 1:
                 dist.barrier()

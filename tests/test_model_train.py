@@ -285,3 +285,85 @@ def test_cli_infer_rejects_a_network_key(toy, tmp_path, capsys):
     assert err.startswith("fd: error: fd infer --set model.head_channels: the trained network "
                           "depends on model.head_channels; after training only decode.*, ")
     assert err.count("\n") == 1
+
+
+def test_cli_ctrl_c_exits_130_after_the_checkpoint(toy, tmp_path, monkeypatch, capsys):
+    real_loss = train_mod.detection_loss
+    calls = {"n": 0}
+
+    def loss_then_interrupt(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            signal.raise_signal(signal.SIGINT)
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "detection_loss", loss_then_interrupt)
+    args = ["train", "--data", str(toy), "--out", str(tmp_path / "run"), "--epochs", "1"]
+    for s in SMALL + ["validate=false", "batch_size=1"]:
+        args += ["--set", s]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 130
+    assert "fd: interrupted" in capsys.readouterr().err
+    assert _state(tmp_path / "run")["position"]["global_step"] == 1
+
+
+def test_corrupt_checkpoint_and_config_are_one_error(toy, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(small("epochs=1", "validate=false"), toy, run, progress=False, max_steps=1)
+    ckpt, cfg = run / "checkpoints" / "last.pt", run / "config.json"
+    good_ckpt, good_cfg = ckpt.read_bytes(), cfg.read_bytes()
+    cases = [(ckpt, good_ckpt[: len(good_ckpt) // 2], "cannot read checkpoint"),
+             (ckpt, b"not a checkpoint", "cannot read checkpoint"),
+             (cfg, b"{\"version\": 1, ", "not valid JSON"),
+             (cfg, b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+             (cfg, b"[1, 2]", "not a JSON object")]
+    for path, data, message in cases:
+        path.write_bytes(data)
+        with pytest.raises(FdInputError, match=message):
+            load_run(run)
+        with pytest.raises(FdInputError, match=message):
+            train(None, toy, run, resume=True, progress=False)
+        with pytest.raises(SystemExit) as exc:
+            main(["infer", "--run", str(run), "--data", str(toy), "--split", "train",
+                  "--out", str(tmp_path / "d.parquet")])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and err.startswith("fd: error:") and message in err
+        assert "Traceback" not in err and not (tmp_path / "d.parquet").exists()
+        ckpt.write_bytes(good_ckpt)
+        cfg.write_bytes(good_cfg)
+
+
+def test_data_loading_error_is_one_line(toy, tmp_path, monkeypatch):
+    from futuredet.data import FrameDataset
+
+    def broken(self, i):
+        raise ValueError("point file damaged\nsecond line")
+
+    monkeypatch.setattr(FrameDataset, "__getitem__", broken)
+    with pytest.raises(FdInputError, match="loading the data failed: ValueError: point file "
+                                           "damaged$"):
+        train(small("epochs=1", "validate=false"), toy, tmp_path / "run", progress=False)
+
+
+def test_worker_traceback_reduced_to_one_line():
+    from fd.cli import _first_line
+
+    msg = ("Caught ValueError in DataLoader worker process 0.\nOriginal Traceback (most "
+           "recent call last):\n  File \"x.py\", line 1, in f\nValueError: bad frame")
+    assert _first_line(msg) == "Caught ValueError in DataLoader worker process 0. ValueError: bad frame"
+
+
+def test_failed_validation_is_null_with_a_reason(toy, tmp_path, monkeypatch):
+    def refuse(*args, **kwargs):
+        raise FdInputError("predictions cover 1 of the 4 samples")
+
+    monkeypatch.setattr(train_mod, "evaluate_workspace", refuse)
+    cfg = small("epochs=1", "validate=true", "max_objects=8", "score_threshold=0.0")
+    r = train(cfg, toy, tmp_path / "run", progress=False)
+    assert r.val and all(v is None for v in r.val.values())
+    rows = [row for row in pq.read_table(tmp_path / "run" / "train_log.parquet").to_pylist()
+            if row["split"] == "val"]
+    assert rows and all(row["value"] is None for row in rows)  # not 0.0: no AP was measured
+    if "note" in TRAIN_LOG.names:
+        assert all("FdInputError: predictions cover 1" in row["note"] for row in rows)

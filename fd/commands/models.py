@@ -5,7 +5,6 @@ that `fd --help` and the other commands start without it."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import typer
@@ -51,13 +50,11 @@ def train_command(
     t.add_row("samples / s", f"{r.samples_per_s:.2f}")
     t.add_row("data loading share", f"{100 * r.data_share:.1f} %")
     for k, v in r.val.items():
-        t.add_row(f"val {k}", f"{v:.4f}")
+        t.add_row(f"val {k}", "– (validation failed)" if v is None else f"{v:.4f}")
     if r.interrupted:
         t.add_row("status", "[yellow]interrupted — resumable with --resume[/yellow]")
     _console.print(t)
     if r.interrupted:  # scripts must not carry on as if training had finished
-        print(f"fd: interrupted; checkpoint saved, continue with `fd train --out {out} "
-              "--resume`", file=sys.stderr)
         raise typer.Exit(EXIT_INTERRUPTED)
 
 
