@@ -14,11 +14,14 @@ that name it, with one line naming the table and the file; the other views work 
 
 from __future__ import annotations
 
+import contextlib
 import decimal
 import enum
 import json
 import math
 import re
+import signal
+import threading
 from pathlib import Path
 
 import duckdb
@@ -134,12 +137,37 @@ def execute(con: duckdb.DuckDBPyConnection, sql: str, params: dict | None = None
             named = set()
         for name in sorted(named & unreadable.keys()):
             raise FdInputError(unreadable[name])
+    with _ctrl_c_interrupts(con) as hit:
+        try:
+            return con.sql(sql, params=params or None).to_arrow_table()
+        except (duckdb.Error, RuntimeError) as exc:
+            if hit:  # DuckDB reports its interruption as an error of its own
+                raise KeyboardInterrupt from exc
+            if isinstance(exc, duckdb.Error):
+                raise FdInputError(f"query failed: {_one_line(exc)}") from exc
+            raise
+
+
+@contextlib.contextmanager
+def _ctrl_c_interrupts(con: duckdb.DuckDBPyConnection):
+    """While the block runs, Ctrl-C interrupts the query (`con.interrupt()`) and is recorded
+    in the yielded list, so the caller can raise KeyboardInterrupt for it."""
+    hit: list[bool] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield hit
+        return
+
+    def on_sigint(signum, frame):
+        hit.append(True)
+        con.interrupt()
+
+    old = signal.signal(signal.SIGINT, on_sigint)
     try:
-        return con.sql(sql, params=params or None).to_arrow_table()
-    except duckdb.InterruptException as exc:
-        raise KeyboardInterrupt from exc
-    except duckdb.Error as exc:
-        raise FdInputError(f"query failed: {_one_line(exc)}") from exc
+        yield hit
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if hit:
+        raise KeyboardInterrupt
 
 
 def _json_default(v):

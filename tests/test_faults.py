@@ -241,6 +241,9 @@ def test_evaluate_bounds(ws, tmp_path, args, contains):
     (["train", "--epochs", "-1"], "--epochs"),
     (["train", "--max-steps", "-5"], "--max-steps"),
     (["train", "--device", "tpu"], "--device"),
+    (["train", "--set", "batch_size=0"], "train.batch_size must be in 1..256"),
+    (["train", "--set", "epochs=99999999999999999999999"], "train.epochs"),
+    (["train", "--set", "lr_max=nan"], "train.lr_max"),
     (["infer", "--batch-size", "0"], "--batch-size"),
     (["infer", "--device", "cuda:x"], "--device"),
     (["prepare", "--workers", "0"], "--workers"),
@@ -395,3 +398,16 @@ def test_full_output_location(ws, mounts, tmp_path):
             assert sorted(p.name for p in full.iterdir()) == ["filler"]
     finally:
         (full / "filler").unlink()
+
+
+def test_ctrl_c_in_query_exits_130(ws):
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "fd.cli", "query", "-w", str(ws),
+                             "SELECT count(*) FROM range(100000000000) t(x) WHERE x % 7 = 3"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip() == "fd: interrupted" and out == ""

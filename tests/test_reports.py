@@ -222,10 +222,16 @@ def test_cli_query_and_report(tmp_path, ws, capsys):
 
 
 def test_interpolated_precision_exact():
-    # ranks: TP, FP, TP, FP with 4 positives → recall 0.25, 0.25, 0.5, 0.5
+    """The curve AP integrates: np.interp over the operating points (no max-precision
+    envelope), equal scores one point, 0 beyond the last recall."""
+    # ranks: TP, FP, TP, FP with 4 positives → last point recall 0.5 at precision 0.5
     p = interpolated_precision(np.array([1, 1, 2, 2.0]), np.array([1, 2, 3, 4.0]), 4)
-    assert p[0] == 1.0 and p[25] == 1.0 and p[26] == pytest.approx(2 / 3)
-    assert p[50] == pytest.approx(2 / 3) and p[51] == 0.0
+    assert p[0] == 1.0 and p[50] == pytest.approx(0.5) and p[51] == 0.0
+    # TP, TP, TP, FP; the last two share a score: points (0.25, 1), (0.5, 1), (0.75, 0.75)
+    p = interpolated_precision(np.array([1, 2, 3, 3.0]), np.array([1, 2, 3, 4.0]), 4,
+                               np.array([0.9, 0.8, 0.7, 0.7]))
+    assert p[0] == 1.0 and p[50] == 1.0 and p[60] == pytest.approx(0.9)
+    assert p[75] == pytest.approx(0.75) and p[76] == 0.0  # an envelope would keep 1.0 … 0.75
     assert interpolated_precision(np.array([]), np.array([]), 3).sum() == 0
 
 
