@@ -12,9 +12,10 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
 - p(z | x): an MLP to 25 logits; q(z | x, y): a bidirectional GRU future encoder over the true
   future states, then an MLP on [x, its final states]; z is discrete (25 values), sampled in
   training with straight-through Gumbel-softmax from q;
-- decoder: a GRU cell (initial state from [x, z], input [x, z, previous mean control]; before
-  the first step the previous control is the current velocity for pedestrians, 0 for cars) that
-  emits per step a Gaussian control u_t ~ N(μ_t, diag σ_t²) (2 values), integrated by the
+- decoder: a GRU cell (initial state from [x, z], input [x, z, previous mean control]) that
+  emits per step a Gaussian control u_t ~ N(μ_t, diag σ_t²) (2 values), μ_t = base + the
+  output (base = the current velocity for pedestrians, 0 for cars; also the first input),
+  integrated by the
   class's dynamics with Δt = 0.5 s:
   * cars, unicycle: u = (acceleration a, yaw rate ω); speed v_t = v_{t−1} + a Δt, heading
     θ_t = θ_{t−1} + ω Δt, position by the exact integral of (v + a τ)(cos, sin)(θ + ω τ) over
@@ -140,10 +141,10 @@ def gaussian_nll(y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor) -> torc
     return 0.5 * maha + 0.5 * torch.log(det) + math.log(2 * math.pi)
 
 
-def previous_control(hist: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
-    """(B, 2) the decoder's first input, the control before the forecast: the current velocity
-    (agent frame) for pedestrians (a single integrator's control), 0 for cars (acceleration
-    and yaw rate are not observed)."""
+def base_control(hist: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
+    """(B, 2) the control the decoder's outputs are added to (and its first input): the current
+    velocity (agent frame) for pedestrians, 0 for cars — so a zero output is constant velocity
+    for both classes (for cars through the unicycle's initial speed)."""
     v = hist[:, -1, 2:4]
     return torch.where((cls == PEDESTRIAN)[:, None], v, torch.zeros_like(v))
 
@@ -207,10 +208,10 @@ class Trajectron(nn.Module):
         return self.q_z(torch.cat([x, h[0], h[1]], -1))
 
     def decode(self, x: torch.Tensor, z: torch.Tensor, steps: int, k: int = 1,
-               u0: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """x (B, x_dim), z (B·k, Z) one-hot (or relaxed; agent b's k values at rows b·k …
-        b·k + k − 1), u0 (B, 2) the previous control (0 if None) → control mean, log-std
-        (B·k, T, 2).
+        b·k + k − 1), base (B, 2) `base_control` (0 if None) → control mean, log-std
+        (B·k, T, 2). The mean control is base + the network's output; the first input is base.
 
         The GRU cell's input [x, z, u] is split by columns of its weights, so the x part is
         projected once per agent (not per value of z, not per step): the same function as
@@ -225,7 +226,8 @@ class Trajectron(nn.Module):
         gi_const = F.linear(x, w_ih[:, :nx], cell.bias_ih).repeat_interleave(k, 0) \
             + z @ w_ih[:, nx:nx + nz].t()
         w_u = w_ih[:, nx + nz:]
-        u = x.new_zeros(z.shape[0], 2) if u0 is None else u0.repeat_interleave(k, 0)
+        base = x.new_zeros(z.shape[0], 2) if base is None else base.repeat_interleave(k, 0)
+        u = base
         means, logs = [], []
         for _ in range(steps):
             gi = gi_const + u @ w_u.t()
@@ -236,7 +238,7 @@ class Trajectron(nn.Module):
             zz = torch.sigmoid(i_z + h_z)
             h = (1 - zz) * torch.tanh(i_n + r * h_n) + zz * h
             out = self.decoder_out(h)
-            u = out[:, :2]
+            u = base + out[:, :2]
             means.append(u)
             logs.append(out[:, 2:].clamp(m.min_log_std, m.max_log_std))
         return torch.stack(means, 1), torch.stack(logs, 1)
@@ -255,7 +257,7 @@ class Trajectron(nn.Module):
         soft = torch.softmax((logq + g) / tc.gumbel_tau, -1)
         hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
         z = hard - soft.detach() + soft  # straight-through
-        mean, log_std = self.decode(x, z, fut.shape[1], u0=previous_control(batch["hist"],
+        mean, log_std = self.decode(x, z, fut.shape[1], base=base_control(batch["hist"],
                                                                             batch["cls"]))
         out = integrate(mean, log_std, batch["cls"], batch["hist"][:, -1, 2],
                         self.cfg.data.step_dt_s, self.cfg.model.position_var_floor_m2)
@@ -283,7 +285,7 @@ class Trajectron(nn.Module):
         top, idx = probs.topk(k, -1)
         b = x.shape[0]
         z = F.one_hot(idx.reshape(-1), probs.shape[-1]).to(x.dtype)
-        mean, log_std = self.decode(x, z, steps, k, previous_control(hist, cls))
+        mean, log_std = self.decode(x, z, steps, k, base_control(hist, cls))
         out = integrate(mean, log_std, cls.repeat_interleave(k),
                         hist[:, -1, 2].repeat_interleave(k), self.cfg.data.step_dt_s,
                         self.cfg.model.position_var_floor_m2, with_cov=False)
