@@ -45,6 +45,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from baselines.tracking import tracks_as_detections
 from pipeline.errors import FdInputError
 from pipeline.geometry import bev_iou
 from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
@@ -62,7 +63,7 @@ from pipeline.schemas import (
     validate,
     with_covered_samples,
 )
-from pipeline.workspace import Workspace
+from pipeline.workspace import Workspace, resolve_table
 
 
 class Baseline(str, enum.Enum):
@@ -183,30 +184,32 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
                         ("step", "ascending")])
 
 
-def resolve_detections(workspace: Path, detections: str) -> Path:
-    """`NAME_OR_PATH` → an existing path: a file/folder as given, else W/detections/NAME.parquet."""
-    p = Path(detections)
-    if p.exists():
-        return p
-    cand = Path(workspace) / "detections" / f"{detections}.parquet"
-    if cand.exists():
-        return cand
-    raise FdInputError(f"detections {detections!r} not found (neither a path nor {cand})")
-
-
-def write_baselines(workspace: Path, detections: str, methods: Sequence[Baseline],
+def write_baselines(workspace: Path, detections: str | None, methods: Sequence[Baseline],
                     out: Path | None = None, split: str | None = None,
-                    config: BaselineConfig = BaselineConfig()) -> tuple[Path, pa.Table]:
-    """Read W's samples and the detections, run the baselines, write `out` atomically.
+                    config: BaselineConfig = BaselineConfig(), tracks: str | None = None
+                    ) -> tuple[Path, pa.Table]:
+    """Read W's samples and the detections (or, with `tracks`, a TRACKS table whose velocities
+    come from the tracks: `baselines.tracking.tracks_as_detections`), run the baselines, write
+    `out` atomically.
 
-    `out` defaults to W/predictions/<detections stem>-baselines.parquet; the resolved config is
-    written beside it as <out stem>.json. `split` keeps the detections of that split's samples.
-    Returns (out path, predictions table).
+    Exactly one of `detections` / `tracks` (NAME_OR_PATH). `out` defaults to
+    W/predictions/<input stem>-baselines.parquet; the resolved config is written beside it as
+    <out stem>.json. `split` keeps the detections of that split's samples. Returns (out path,
+    predictions table).
     """
+    if (detections is None) == (tracks is None):
+        raise FdInputError("give exactly one of --detections or --tracks")
     ws = Workspace(Path(workspace))
     samples = ws.read("samples")
-    det_path = resolve_detections(ws.root, detections)
-    det = validate(read_table(det_path, "detections"), DETECTIONS, f"detections {det_path}")
+    if tracks is not None:
+        src = resolve_table(ws.root, "tracks", tracks)
+        raw = read_table(src, "tracks")
+        det = with_covered_samples(tracks_as_detections(raw, samples),
+                                   listed_sample_tokens(raw))
+    else:
+        src = resolve_table(ws.root, "detections", detections)
+        det = read_table(src, "detections")
+    det = validate(det, DETECTIONS, f"detections {src}")
     if split is not None:
         splits = set(samples.column("split").to_pylist())
         if split not in splits:
@@ -220,13 +223,14 @@ def write_baselines(workspace: Path, detections: str, methods: Sequence[Baseline
     preds = run_baselines(det, samples, methods, config)
     preds = with_covered_samples(validate(preds, PREDICTIONS, "predictions"), covered)
     if out is None:
-        out = ws.root / "predictions" / f"{det_path.stem}-baselines.parquet"
+        out = ws.root / "predictions" / f"{src.stem}-baselines.parquet"
     out = Path(out)
     write_parquet_atomic(preds, out)
     write_json_atomic({
-        "command": "run-baselines", "workspace": str(ws.root), "detections": str(det_path),
+        "command": "run-baselines", "workspace": str(ws.root),
+        **({"tracks": str(src)} if tracks is not None else {"detections": str(src)}),
         "methods": [Baseline(m).value for m in methods], "split": split, "config": config,
         "method_naming": "<detections method>+<baseline>",
-        "forecast_score": "= detection_score (one deterministic hypothesis per detection)",
+        "forecast_score": "= detection_score (every hypothesis)",
     }, out.with_suffix(".json"))
     return out, preds

@@ -30,7 +30,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from baselines.constant import resolve_detections
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import (
@@ -43,7 +42,7 @@ from pipeline.schemas import (
     validate,
     with_covered_samples,
 )
-from pipeline.workspace import Workspace
+from pipeline.workspace import Workspace, resolve_table
 
 # A detection's row (the DETECTIONS columns, so a tracks table is self-contained) + its track.
 TRACKS = pa.schema(list(DETECTIONS) + [
@@ -262,7 +261,7 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
     """
     ws = Workspace(Path(workspace))
     samples = ws.read("samples")
-    det_path = resolve_detections(ws.root, detections)
+    det_path = resolve_table(ws.root, "detections", detections)
     raw = read_table(det_path, "detections")
     covered = set(listed_sample_tokens(raw)) | set(raw.column("sample_token").to_pylist())
     det = validate(raw, DETECTIONS, f"detections {det_path}")

@@ -16,7 +16,7 @@ import typer
 
 from fd.commands.data import prepare_command, synth_command
 from fd.commands.demo import demo_command
-from fd.commands.detections import detect_command, run_baselines_command
+from fd.commands.detections import detect_command, run_baselines_command, track_command
 from fd.commands.models import infer_command, train_command
 from fd.commands.results import query_command, report_command
 from fd.commands.scoring import evaluate_command, export_command, import_command
@@ -60,7 +60,8 @@ _COMMANDS = [
     ("evaluate", evaluate_command, "Forecasting AP and friends → metrics + per-match tables."),
     ("export", export_command, "Prediction table → nuScenes detection submission JSON."),
     ("detect", detect_command, "Detections table; --simulated: noisy ground truth (seeded)."),
-    ("run-baselines", run_baselines_command, "cp / cp-static / cv forecasts from a detections table."),
+    ("track", track_command, "Detections → tracks (CenterPoint's greedy tracker; --oracle: ground-truth identities)."),
+    ("run-baselines", run_baselines_command, "cp / cp-static / cv / cv-multi forecasts from detections or tracks."),
     ("report", report_command, "Paper tables (DuckDB SQL over metrics) and PR / BEV plots."),
     ("query", query_command, "Read-only SQL over every table of a workspace."),
     ("train", train_command, "Train a detector / FutureDet / FaF* model (resumable)."),

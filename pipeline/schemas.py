@@ -148,7 +148,9 @@ TRAIN_LOG = pa.schema([
     ("epoch", pa.int32()), ("step", pa.int64()),  # global optimizer step after which it was logged
     ("split", _str),  # train | val
     ("metric", _str),  # loss, hm_loss, reg_loss, lr, samples_per_s, data_share, AP_det/<class>, …
-    ("value", _f64), ("wall_s", _f64),  # seconds since the run started (this process)
+    ("value", _f64),  # NULL when it could not be measured (the reason is in `note`)
+    ("wall_s", _f64),  # seconds since the run started (this process)
+    ("note", _str),  # why `value` is NULL (e.g. the per-epoch validation failed), else NULL
 ])
 
 TABLES: dict[str, pa.Schema] = {

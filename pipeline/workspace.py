@@ -26,6 +26,18 @@ class OutputKind(enum.Enum):
     WORKSPACE = "workspace"  # a workspace root (fd prepare, fd demo)
 
 
+def resolve_table(workspace: Path, kind: str, name_or_path: str | Path) -> Path:
+    """`NAME_OR_PATH` → an existing path: a file or folder as given, else
+    W/<kind>/NAME.parquet (kind: detections, predictions, tracks). Raises FdInputError."""
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    cand = Path(workspace) / kind / f"{name_or_path}.parquet"
+    if cand.exists():
+        return cand
+    raise FdInputError(f"{kind} {str(name_or_path)!r} not found (neither a path nor {cand})")
+
+
 def is_workspace_root(path: Path) -> bool:
     """A prepared workspace, or one `fd prepare` has started writing."""
     return (path / PREPARE_CONFIG).is_file() or (path / PREPARE_PROGRESS).is_file()

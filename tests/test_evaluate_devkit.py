@@ -70,16 +70,6 @@ def test_ap_det_equals_devkit(real_nusc, real_workspace, tmp_path, seed):
     assert res.value("AP_det") == pytest.approx(mean, abs=1e-6)
 
 
-def _evaluator_reads_listed_coverage() -> bool:
-    import inspect
-
-    from pipeline.evaluate import driver
-    return "listed_sample_index" in inspect.getsource(driver)
-
-
-@pytest.mark.xfail(not _evaluator_reads_listed_coverage(), strict=True,
-                   reason="pipeline/evaluate/driver.py does not yet count the covered samples "
-                          "an imported table lists (schemas.listed_sample_index)")
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ap_det_equals_devkit_with_a_bus_only_sample(real_nusc, real_workspace, tmp_path, seed):
     """A submission sample whose only box is a `bus` (a class fd does not evaluate) is still

@@ -1,4 +1,5 @@
-"""`fd detect --simulated` and `fd run-baselines`: detections and the baselines' forecasts."""
+"""`fd detect --simulated`, `fd track` and `fd run-baselines`: detections, tracks and the
+baselines' forecasts."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import typer
 from rich.console import Console
 
 from baselines.constant import BaselineConfig, parse_baselines, write_baselines
+from baselines.tracking import TrackerConfig, write_tracks
 from fd.options import SEED_MAX, output
 from pipeline.errors import FdInputError
 from pipeline.simdet import SimDetConfig, write_simdet
@@ -19,10 +21,13 @@ _console = Console(stderr=True)
 
 def run_baselines_command(
     data: Path = typer.Option(..., "--data", help="Prepared workspace folder W."),
-    detections: str = typer.Option(..., "--detections",
+    detections: str = typer.Option(None, "--detections",
                                    help="Detections: a name in W/detections/ or a path."),
+    tracks: str = typer.Option(None, "--tracks",
+                               help="Instead of --detections: a tracks table (W/tracks/ name or "
+                                    "path); velocities from the tracks' last two positions."),
     methods: str = typer.Option("cp,cp-static,cv", "--methods",
-                                help="Comma-separated baselines: cp, cp-static, cv."),
+                                help="Comma-separated baselines: cp, cp-static, cv, cv-multi."),
     split: str = typer.Option(None, "--split", help="Keep detections of this split only."),
     out: Path = typer.Option(None, "--out",
                              help="Output predictions file [W/predictions/<det>-baselines.parquet]."),
@@ -35,7 +40,8 @@ def run_baselines_command(
     chosen = parse_baselines(methods)
     path, preds = write_baselines(data, detections, chosen, out=output(out, OutputKind.FILE),
                                   split=split,
-                                  config=BaselineConfig(fallback_dt_s, static_min_iou))
+                                  config=BaselineConfig(fallback_dt_s, static_min_iou),
+                                  tracks=tracks)
     counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
         .aggregate([("detection_id", "count")]).to_pylist()
     for r in sorted(counts, key=lambda r: r["method"]):
@@ -62,4 +68,35 @@ def detect_command(
     n_fp = det.column("source_instance_token").null_count
     _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "
                    f"{det.num_rows} boxes, {n_fp} false positives")
+    _console.print(f"[green]wrote[/green] {path} (+ {path.with_suffix('.json').name})")
+
+
+def track_command(
+    data: Path = typer.Option(..., "--data", help="Prepared workspace folder W."),
+    detections: str = typer.Option(..., "--detections",
+                                   help="Detections: a name in W/detections/ or a path."),
+    split: str = typer.Option(None, "--split", help="Track the detections of this split only."),
+    method: str = typer.Option(None, "--method",
+                               help="Tracks table name [<detections method>-track / -oracle]."),
+    out: Path = typer.Option(None, "--out", help="Output file [W/tracks/<method>.parquet]."),
+    oracle: bool = typer.Option(False, "--oracle",
+                                help="Ground-truth identities for the boxes (a 2 m match) "
+                                     "instead of the tracker."),
+    score_threshold: float = typer.Option(0.0, "--score-threshold",
+                                          help="Detections below it are not tracked."),
+    max_dist_car_m: float = typer.Option(4.0, "--max-dist-car", min=0.1, max=50.0,
+                                         help="Car gate (m) between a cast-back detection and "
+                                              "a track."),
+    max_dist_pedestrian_m: float = typer.Option(1.0, "--max-dist-pedestrian", min=0.1,
+                                                max=50.0, help="Pedestrian gate (m)."),
+    max_age: int = typer.Option(3, "--max-age", min=1, max=100,
+                                help="A track may miss max_age − 1 keyframes."),
+) -> None:
+    """Detections → tracks (CenterPoint's greedy tracker, or --oracle identities)."""
+    cfg = TrackerConfig(score_threshold, max_dist_car_m, max_dist_pedestrian_m, max_age)
+    path, tracks, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
+                                         split=split, method=method, config=cfg, oracle=oracle)
+    _console.print(f"{summary.detections} detections → {summary.tracks} tracks in "
+                   f"{summary.scenes} scene(s); keyframes not covered (tracks broken there): "
+                   f"{summary.breaks}")
     _console.print(f"[green]wrote[/green] {path} (+ {path.with_suffix('.json').name})")

@@ -16,7 +16,7 @@ from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
 from pipeline.io import read_table, write_parquet_atomic
-from pipeline.schemas import HORIZON_STEPS
+from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
 from pipeline.workspace import OutputKind, Workspace
 
 
@@ -99,8 +99,7 @@ def import_command(
     out: Path = typer.Option(None, "--out", help="Output Parquet file (default: in the workspace)."),
 ) -> None:
     """Read a submission JSON into a `detections` or `predictions` table."""
-    if not method or "/" in method:
-        raise FdInputError(f"bad --method {method!r}")
+    check_method_name(method)
     if format is Format.NUSCENES_JSON:
         table, summary = read_nuscenes_json(file, method)
         kind = "detections"
@@ -120,7 +119,8 @@ def _check_tokens(data: Path, table) -> None:
     if not ws.table_path("samples").exists():
         raise FdInputError(f"workspace {data} has no samples table; run `fd prepare` first")
     known = set(ws.read("samples").column("sample_token").to_pylist())
-    toks = set(pc.unique(table.column("sample_token")).to_pylist())
+    toks = set(pc.unique(table.column("sample_token")).to_pylist()) | set(
+        listed_sample_tokens(table))
     bad = sorted(toks - known)
     if bad:
         raise FdInputError(f"{len(bad)} sample token(s) not in workspace {data}, e.g. "

@@ -28,7 +28,7 @@ from pipeline.evaluate.metrics import class_rows
 from pipeline.evaluate.predictions import Hypotheses, load_hypotheses, read_predictions
 from pipeline.evaluate.result import EvalResult, Timings
 from pipeline.io import atomic_dir, check_writable_dir, write_json_atomic, write_parquet_atomic
-from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES
+from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES, listed_sample_index
 from pipeline.workspace import OutputKind, check_output_path
 
 OUTPUT_FILES = ("metrics.parquet", "matches.parquet", "evaluate.json")
@@ -248,10 +248,12 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
                            f"{', '.join(toks[:3])}")
     if not hyps.methods:
         raise FdInputError("predictions table is empty")
-    # Coverage is a property of the table: a sample that some method predicts on is covered,
-    # and a method with no row there predicted nothing (cp-static skips moving-only samples).
+    # Coverage is a property of the table: a sample that some method predicts on, or that the
+    # table lists as covered (a submission sample with only classes fd does not evaluate), is
+    # covered; a method with no row there predicted nothing (cp-static skips moving-only samples).
     covered = np.zeros(s.tokens.size, bool)
     covered[hyps.sample_idx] = True
+    covered[listed_sample_index(predictions, s.tokens)] = True
     for mi, name in enumerate(hyps.methods):
         summary["methods"][name] = {
             "samples_with_predictions": int(np.unique(hyps.sample_idx[hyps.method == mi]).size),
