@@ -4,10 +4,12 @@
     python scripts/import_graph.py --check    # also exit 1 on a broken rule
 
 Rules (imports anywhere in a module, at module level or inside a function):
-- `pipeline` (ground and stages) imports none of `baselines`, `futuredet`, `reports`, `fd`;
+- `pipeline` (ground and stages) imports none of `baselines`, `futuredet`, `trajectron`,
+  `reports`, `fd`;
 - the ground (`pipeline.{errors, io, geometry, schemas, workspace, settings, keyframes}`)
   imports only the ground; `reports` imports only the ground;
-- `baselines` and `futuredet` import neither `reports` nor `fd`, nor each other;
+- the methods import neither `reports` nor `fd`; `baselines` and `futuredet` import no other
+  method, `trajectron` only `baselines` (the tracks table);
 - no import cycle between modules.
 Reads the source with `ast`; imports nothing of fd.
 """
@@ -20,13 +22,14 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("pipeline", "baselines", "futuredet", "reports", "fd")
+PACKAGES = ("pipeline", "baselines", "futuredet", "trajectron", "reports", "fd")
 GROUND = {"pipeline", "pipeline.errors", "pipeline.io", "pipeline.geometry", "pipeline.schemas",
           "pipeline.workspace", "pipeline.settings", "pipeline.keyframes"}
-FORBIDDEN = {"pipeline": {"baselines", "futuredet", "reports", "fd"},
-             "reports": {"baselines", "futuredet", "fd"},
-             "baselines": {"futuredet", "reports", "fd"},
-             "futuredet": {"baselines", "reports", "fd"}}
+FORBIDDEN = {"pipeline": {"baselines", "futuredet", "trajectron", "reports", "fd"},
+             "reports": {"baselines", "futuredet", "trajectron", "fd"},
+             "baselines": {"futuredet", "trajectron", "reports", "fd"},
+             "futuredet": {"baselines", "trajectron", "reports", "fd"},
+             "trajectron": {"futuredet", "reports", "fd"}}  # it forecasts baselines' tracks
 
 
 def module_name(path: Path) -> str:

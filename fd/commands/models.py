@@ -1,10 +1,13 @@
-"""`fd train` and `fd infer`: the learned models (futuredet package).
+"""`fd train` and `fd infer`: the learned models — the detector, FutureDet and FaF*
+(`futuredet`) and the Trajectron++-style forecaster (`trajectron`, which forecasts tracks).
 
-`futuredet.train` / `futuredet.infer` load torch; they are imported when the command runs so
-that `fd --help` and the other commands start without it."""
+The training and inference modules load torch; they are imported when the command runs so
+that `fd --help` and the other commands start without it. A run folder's `config.json` says
+which model it holds (`method`), so `--resume` and `fd infer` need no `--config`."""
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 
 import typer
@@ -14,7 +17,19 @@ from rich.table import Table
 from fd.options import DEVICE_HELP, EXIT_INTERRUPTED, output
 from fd.options import device as parse_device
 from futuredet.config import Method, Preset, apply_overrides, make_config
+from pipeline.errors import FdInputError
+from pipeline.io import read_json
 from pipeline.workspace import OutputKind
+
+TRAJECTRON = "trajectron"
+Model = enum.Enum("Model", {m.name: m.value for m in Method} | {"TRAJECTRON": TRAJECTRON},
+                  type=str)  # the --config choices: futuredet's methods + trajectron
+
+
+def _run_method(run: Path) -> str | None:
+    """The `method` recorded in RUN/config.json (None when the run has none yet)."""
+    path = Path(run) / "config.json"
+    return read_json(path, "run config").get("method") if path.is_file() else None
 
 _console = Console()
 
@@ -22,8 +37,10 @@ _console = Console()
 def train_command(
     data: Path = typer.Option(..., "--data", help="Prepared workspace (fd prepare / fd synth)."),
     out: Path = typer.Option(..., "--out", help="Run folder (config, checkpoints, train_log)."),
-    config: Method = typer.Option(Method.DETECTOR, "--config", help="Method to train."),
-    preset: Preset = typer.Option(Preset.CPU, "--preset", help="Scale: cpu (default) or nuscenes."),
+    config: Model = typer.Option(Model.DETECTOR, "--config",  # noqa: B008
+                                 help="Model to train (--resume: the run's own)."),
+    preset: Preset = typer.Option(Preset.CPU, "--preset",  # noqa: B008
+                                  help="Scale: cpu (default) or nuscenes (not for trajectron)."),
     set_: list[str] | None = typer.Option(None, "--set",
                                              help="Config override key=value (repeatable)."),
     epochs: int | None = typer.Option(None, "--epochs", min=1, max=10_000,
@@ -33,22 +50,33 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly."),
     device: str | None = typer.Option(None, "--device", help=DEVICE_HELP),
 ) -> None:
-    """Train a detector / FutureDet / FaF* model. Ctrl-C saves a checkpoint, exit code 130."""
+    """Train a detector / FutureDet / FaF* / Trajectron++-style model. Ctrl-C saves a
+    checkpoint, exit code 130."""
     device = parse_device(device)
     output(out, OutputKind.FOLDER)
-    from futuredet.train import train
+    method = (_run_method(out) if resume else None) or Model(config).value
+    overrides = list(set_ or []) + ([f"train.epochs={epochs}"] if epochs is not None else [])
+    changed = not resume or bool(overrides)
+    if method == TRAJECTRON:
+        from trajectron.config import make_config as trajectron_config
+        from trajectron.train import train as train_trajectron
 
-    cfg = None
-    if not resume or set_ or epochs is not None:
-        overrides = list(set_ or []) + ([f"train.epochs={epochs}"] if epochs is not None else [])
-        cfg = apply_overrides(make_config(config, preset), overrides)
-    r = train(cfg, data, out, resume=resume, max_steps=max_steps, device=device)
+        r = train_trajectron(trajectron_config(overrides) if changed else None, data, out,
+                             resume=resume, max_steps=max_steps, device=device)
+        rate = ("agents / s", f"{r.agents_per_s:.0f}")
+    else:
+        from futuredet.train import train
+
+        cfg = apply_overrides(make_config(Method(method), preset), overrides) if changed else None
+        r = train(cfg, data, out, resume=resume, max_steps=max_steps, device=device)
+        rate = ("samples / s", f"{r.samples_per_s:.2f}")
     t = Table(title=f"fd train → {r.run}", show_header=False)
     t.add_row("epochs done", str(r.epochs_done))
     t.add_row("optimizer steps", str(r.global_step))
     t.add_row("last loss", f"{r.last_loss:.4f}")
-    t.add_row("samples / s", f"{r.samples_per_s:.2f}")
-    t.add_row("data loading share", f"{100 * r.data_share:.1f} %")
+    t.add_row(*rate)
+    if method != TRAJECTRON:
+        t.add_row("data loading share", f"{100 * r.data_share:.1f} %")
     for k, v in r.val.items():
         t.add_row(f"val {k}", "– (validation failed)" if v is None else f"{v:.4f}")
     if r.interrupted:
@@ -71,9 +99,31 @@ def infer_command(
     device: str | None = typer.Option(None, "--device", help=DEVICE_HELP),
     set_: list[str] | None = typer.Option(None, "--set",
                                              help="Inference override key=value, e.g. nsweeps=1."),
+    tracks: str | None = typer.Option(None, "--tracks",
+                                      help="Trajectron runs: the tracks to forecast (a W/tracks/ "
+                                           "name or a path, from fd track)."),
+    k: int = typer.Option(5, "--k", min=1, max=25,
+                          help="Trajectron runs: hypotheses per detection (latent modes)."),
 ) -> None:
-    """Run a trained model → detections (detector) or predictions (FutureDet, FaF*)."""
+    """Run a trained model → detections (detector) or predictions (FutureDet, FaF*;
+    Trajectron from tracks)."""
     device = parse_device(device)
+    if _run_method(run) == TRAJECTRON:
+        if tracks is None:
+            raise FdInputError("a trajectron run forecasts tracks: pass --tracks NAME (fd track)")
+        if set_:
+            raise FdInputError("--set is not available for trajectron runs")
+        from trajectron.infer import infer as infer_trajectron
+
+        r = infer_trajectron(run, data, tracks, output(out, OutputKind.FILE),
+                             split=None if split == "all" else split, method=method, k=k,
+                             device=device)
+        _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "
+                       f"hypotheses, {r.rows} rows, {r.agents_per_s:,.0f} agents/s")
+        return
+    if tracks is not None:
+        raise FdInputError(f"--tracks is for trajectron runs; {run} is not one")
+
     if out is not None:  # a folder out gets <method>.parquet, like futuredet.infer does
         target = out if out.suffix == ".parquet" else \
             out / f"{method or Path(run).resolve().name}.parquet"
