@@ -44,7 +44,7 @@ SETS = [a for s in SMALL for a in ("--set", s)]
 
 def fd(*args, timeout: float = 120, check: bool = False) -> subprocess.CompletedProcess:
     proc = subprocess.run([*FD, *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, check=False)
     if check:
         assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
@@ -449,7 +449,7 @@ def test_corrupt_parquet_untouched_by_query_and_report(world, tmp_path):
 
 def test_truncated_scene_is_rebuilt_on_rerun(world, tmp_path):
     ws = shutil.copytree(world.tables, tmp_path / "ws")
-    victim = sorted((ws / "samples").glob("*.parquet"))[0]
+    victim = min((ws / "samples").glob("*.parquet"))
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
     proc = fd("prepare", "--dataroot", world.ds, "--version", "v1.0-synth", "--out", ws,
               "--nsweeps", "2")
@@ -467,7 +467,7 @@ def mount(tmp_path):
         p.mkdir()
         opts = f"size={size}" + (",ro" if ro else "")
         r = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(p)],
-                           capture_output=True, text=True)
+                           capture_output=True, text=True, check=False)
         if r.returncode != 0:
             pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode})")
         mounted.append(p)
@@ -475,7 +475,7 @@ def mount(tmp_path):
 
     yield make
     for p in reversed(mounted):
-        subprocess.run(["umount", str(p)], capture_output=True)
+        subprocess.run(["umount", str(p)], capture_output=True, check=False)
 
 
 def fill(folder: Path) -> None:
@@ -611,7 +611,7 @@ def test_outputs_follow_the_umask(command, world, toy, tmp_path):
                          ws / "predictions" / "simdet-baselines.parquet", "--out", tmp_path / "o"],
             "train": ["train", "--data", toy, "--out", tmp_path / "o", "--max-steps", "1", *SETS]}
     proc = subprocess.run([*FD, *map(str, args[command])], capture_output=True, text=True,
-                          preexec_fn=lambda: os.umask(0o022), timeout=120)
+                          preexec_fn=lambda: os.umask(0o022), timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     modes = {str(p): oct(p.stat().st_mode & 0o777) for p in (tmp_path / "o").rglob("*")
              if p.is_file()}
@@ -661,7 +661,7 @@ def test_kill_evaluate_then_rerun(delay_s, world, tmp_path):
     for f in EVAL_FILES:
         assert (ws / "eval" / f).read_bytes() == (world.ws / "eval" / f).read_bytes(), f
     a, b = (json.loads((p / "eval" / "evaluate.json").read_text()) for p in (ws, world.ws))
-    assert a["config"] == b["config"] if "config" in a else True
+    assert a["config"] == b["config"]
     assert not temp_leftovers(ws), temp_leftovers(ws)
 
 
@@ -677,8 +677,8 @@ def test_kill_second_evaluation_leaves_a_whole_set(delay_s, world, tmp_path):
                          "--out", ws / "eval"), after(delay_s))
     now = {f: (ws / "eval" / f).read_bytes() for f in EVAL_FILES}
     assert now in sets, "a mixed set of old and new evaluation files"
-    k = json.loads((ws / "eval" / "evaluate.json").read_text())
-    assert json.dumps(k, sort_keys=True).count('"ks"') <= 1
+    ks = json.loads((ws / "eval" / "evaluate.json").read_text())["config"].get("ks")
+    assert ks == [[1, 5], [1]][sets.index(now)]  # evaluate.json belongs to the same set
     r = fd("report", "--table", "results", "--workspace", ws, "--k", "1")
     assert r.returncode == 0, r.stderr
 
@@ -687,7 +687,7 @@ def _weights(run: Path) -> dict:
     import torch
 
     state = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
-    model = state["model"] if "model" in state else state
+    model = state.get("model", state)
     return {k: v.clone() for k, v in model.items()}
 
 
