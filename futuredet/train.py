@@ -224,8 +224,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                         for k in ("epoch", "step_in_epoch", "global_step")}
         except (KeyError, TypeError, ValueError) as exc:
             raise FdInputError(f"checkpoint {ckpt_path} holds no training position") from exc
-        if (out / TRAIN_LOG_FILE).exists():
-            log_rows = read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
+        if (out / TRAIN_LOG_FILE).exists():  # rows of steps after the checkpoint are redone
+            log_rows = [r for r in read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
+                        if r["step"] <= position["global_step"]]
     net = model
     if world > 1:
         if dev.type == "cuda":  # batch statistics over all GPUs (same state-dict keys)
@@ -252,9 +253,11 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     samples_seen = 0
 
     def checkpoint() -> None:
+        # The log first: a kill between the two writes leaves a log ahead of the checkpoint,
+        # whose extra rows a resume drops (below), never a checkpoint ahead of its log.
         if main:
-            save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
             write_parquet_atomic(_log_table(log_rows), out / TRAIN_LOG_FILE)
+            save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
 
     def log(split: str, metric: str, value: float | None, note: str | None = None) -> None:
         log_rows.append({"epoch": position["epoch"], "step": position["global_step"],

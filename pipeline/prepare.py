@@ -481,16 +481,23 @@ def prepare_workspace(dataroot: Path | str, version: str, out: Path | str, *,
     tables = build_tables(nusc, todo, label, config) if todo else None
 
     check_writable_dir(out_dir)
-    if overwrite:
+    created = not out_dir.exists()
+    try:
+        if overwrite:
+            for t in DATASET_TABLES:
+                shutil.rmtree(out_dir / t, ignore_errors=True)
+            (out_dir / PREPARE_CONFIG).unlink(missing_ok=True)
+        write_json_atomic({"fingerprint": fingerprint, "config": config}, out_dir / PROGRESS_FILE)
         for t in DATASET_TABLES:
-            shutil.rmtree(out_dir / t, ignore_errors=True)
-        (out_dir / PREPARE_CONFIG).unlink(missing_ok=True)
-    write_json_atomic({"fingerprint": fingerprint, "config": config}, out_dir / PROGRESS_FILE)
-    for t in DATASET_TABLES:
-        (out_dir / t).mkdir(parents=True, exist_ok=True)
-
-    if tables is not None:
-        _write_scenes(out_dir, tables, [s["name"] for s in todo], config.workers, progress)
+            (out_dir / t).mkdir(parents=True, exist_ok=True)
+        if tables is not None:
+            _write_scenes(out_dir, tables, [s["name"] for s in todo], config.workers, progress)
+    except OSError:
+        # A write the system refused (full disk): a folder this run created and in which no
+        # scene finished goes again; finished scenes stay for the rerun to resume from.
+        if created and not any((out_dir / "samples").glob("*.parquet")):
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
 
     counts, missing_total = _final_check(out_dir, nusc, scene_recs)
     for w in warnings:

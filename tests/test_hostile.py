@@ -527,7 +527,7 @@ def test_read_only_output_location(command, world, tmp_path, mount):
     assert snapshot(ws) == before and not any(ro.iterdir())
 
 
-@pytest.mark.parametrize("command", ["export", "import", "run-baselines", "evaluate"])
+@pytest.mark.parametrize("command", ["export", "import", "run-baselines", "prepare", "evaluate"])
 def test_full_output_location(command, world, tmp_path, mount):
     full = mount("full", "256k")
     ws = _fault_ws(world, tmp_path)
@@ -697,7 +697,7 @@ def _train_log(run: Path) -> list:
             if r["metric"] not in ("samples_per_s", "data_share")]
 
 
-@pytest.mark.parametrize("point", ["config", "gt-database"])
+@pytest.mark.parametrize("point", ["config", "gt-database", "first-checkpoint"])
 def test_kill_train_then_rerun(point, toy, trained, tmp_path):
     import torch
 

@@ -186,8 +186,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                         for k in ("epoch", "step_in_epoch", "global_step")}
         except (KeyError, TypeError, ValueError) as exc:
             raise FdInputError(f"checkpoint {ckpt_path} holds no training position") from exc
-        if (out / TRAIN_LOG_FILE).exists():
-            log_rows = read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
+        if (out / TRAIN_LOG_FILE).exists():  # rows of steps after the checkpoint are redone
+            log_rows = [r for r in read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
+                        if r["step"] <= position["global_step"]]
     tensors = agent_tensors(train_agents, dev)
 
     t_start = time.perf_counter()
@@ -199,10 +200,10 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                          "split": split, "metric": metric, "value": float(value),
                          "wall_s": time.perf_counter() - t_start})
 
-    def checkpoint() -> None:
-        save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
+    def checkpoint() -> None:  # the log first: a resume drops rows past the checkpoint
         write_parquet_atomic(pa.Table.from_pylist(log_rows, schema=TRAIN_LOG),
                              out / TRAIN_LOG_FILE)
+        save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
 
     sigint = {"hit": False}
     old_handler = None
