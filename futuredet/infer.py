@@ -27,6 +27,7 @@ from futuredet.frames import BOX_COLUMNS, Frame, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
 from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
+from pipeline.checkpoints import first_line, load_checkpoint, load_state, resolve_device
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir, read_json, write_parquet_atomic
 from pipeline.schemas import (
@@ -64,10 +65,6 @@ def cpu_has_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def prepare_model(model: Detector, device: torch.device) -> Detector:
     model = model.to(device)
     return model.to(memory_format=torch.channels_last)
@@ -81,7 +78,7 @@ def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Det
         raise FdInputError(f"{run} is not a training run folder (needs {CONFIG_FILE} and "
                            f"{CHECKPOINT}); run `fd train --out {run}` first")
     cfg = read_run_config(cfg_path)
-    device = device or default_device()
+    device = device or resolve_device(None)
     state = load_checkpoint(ckpt, device)
     model = build_model(cfg)
     load_state(model.load_state_dict, state, "model", ckpt)
@@ -96,36 +93,7 @@ def read_run_config(path: Path) -> Config:
     try:
         return config_from_json(record, str(path))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise FdInputError(f"run config {path} is malformed: {_first_line(exc)}") from exc
-
-
-def load_checkpoint(path: Path, device: torch.device) -> dict:
-    """torch.load(weights_only=True) of a checkpoint; a truncated or corrupt file (torch
-    raises RuntimeError, EOFError, UnpicklingError, …) → FdInputError naming it."""
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except OSError:
-        raise
-    except Exception as exc:
-        raise FdInputError(f"cannot read checkpoint {path}: {_first_line(exc)}") from exc
-    if not isinstance(state, dict) or "model" not in state:
-        raise FdInputError(f"checkpoint {path} holds no model state")
-    return state
-
-
-def load_state(load, state: dict, key: str, path: Path) -> None:
-    """`load(state[key])` (a module's / optimizer's load_state_dict); a missing or mismatched
-    entry → FdInputError naming the checkpoint."""
-    try:
-        load(state[key])
-    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-        raise FdInputError(f"checkpoint {path} does not fit this model ({key}): "
-                           f"{_first_line(exc)}") from exc
-
-
-def _first_line(exc: BaseException) -> str:
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+        raise FdInputError(f"run config {path} is malformed: {first_line(exc)}") from exc
 
 
 def next_batch(it):
@@ -137,7 +105,7 @@ def next_batch(it):
     except (StopIteration, KeyboardInterrupt, FdInputError):
         raise
     except Exception as exc:
-        raise FdInputError(f"loading the data failed: {_first_line(exc)}") from exc
+        raise FdInputError(f"loading the data failed: {first_line(exc)}") from exc
 
 
 @torch.no_grad()
@@ -332,7 +300,7 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
             check_method_name(Path(run).resolve().name)
         except FdInputError as exc:
             raise FdInputError(f"{exc} (the run folder's name; pass --method)") from None
-    dev = torch.device(device) if device else default_device()
+    dev = resolve_device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
     cfg, model = load_run(Path(run), dev)

@@ -14,8 +14,6 @@ uninterrupted one.
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import os
 import signal
@@ -25,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
@@ -38,10 +35,7 @@ from futuredet.infer import (
     CHECKPOINT,
     CONFIG_FILE,
     autocast_dtype,
-    default_device,
     detections_table,
-    load_checkpoint,
-    load_state,
     next_batch,
     predict,
     predictions_table,
@@ -50,17 +44,22 @@ from futuredet.infer import (
 )
 from futuredet.losses import detection_loss
 from futuredet.model import build_model
+from pipeline.checkpoints import (
+    load_checkpoint,
+    load_state,
+    resolve_device,
+    resumed_log_rows,
+    training_position,
+    write_run_state,
+)
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
 from pipeline.io import (
     check_writable_dir,
-    read_table,
     to_jsonable,
-    write_bytes_atomic,
     write_json_atomic,
-    write_parquet_atomic,
 )
-from pipeline.schemas import HORIZON_STEPS, TRAIN_LOG
+from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
 
 TRAIN_LOG_FILE = "train_log.parquet"
@@ -98,18 +97,6 @@ def init_distributed(device: torch.device) -> None:
     """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-
-
-def save_checkpoint(path: Path, model, optimizer, scheduler, position: dict, cfg: Config) -> None:
-    buf = io.BytesIO()
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "position": position,
-                "config": json.dumps(config_to_json(cfg), sort_keys=True)}, buf)
-    write_bytes_atomic(buf.getvalue(), path)
-
-
-def _log_table(rows: list[dict]) -> pa.Table:
-    return pa.Table.from_pylist(rows, schema=TRAIN_LOG)
 
 
 @dataclass(frozen=True)
@@ -163,7 +150,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     resume: continue from out/checkpoints/last.pt with the run's saved config (cfg may be
     None). max_steps: stop (with a checkpoint) after this many optimizer steps in total."""
     out = Path(out)
-    dev = torch.device(device) if device else default_device()
+    dev = resolve_device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
     ckpt_path, cfg_path = out / CHECKPOINT, out / CONFIG_FILE
@@ -219,14 +206,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         load_state(model.load_state_dict, state, "model", ckpt_path)
         load_state(optimizer.load_state_dict, state, "optimizer", ckpt_path)
         load_state(scheduler.load_state_dict, state, "scheduler", ckpt_path)
-        try:
-            position = {k: int(state["position"][k])
-                        for k in ("epoch", "step_in_epoch", "global_step")}
-        except (KeyError, TypeError, ValueError) as exc:
-            raise FdInputError(f"checkpoint {ckpt_path} holds no training position") from exc
-        if (out / TRAIN_LOG_FILE).exists():  # rows of steps after the checkpoint are redone
-            log_rows = [r for r in read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
-                        if r["step"] <= position["global_step"]]
+        position = training_position(state, ckpt_path)
+        log_rows = resumed_log_rows(out / TRAIN_LOG_FILE, position["global_step"])
     net = model
     if world > 1:
         if dev.type == "cuda":  # batch statistics over all GPUs (same state-dict keys)
@@ -253,11 +234,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     samples_seen = 0
 
     def checkpoint() -> None:
-        # The log first: a kill between the two writes leaves a log ahead of the checkpoint,
-        # whose extra rows a resume drops (below), never a checkpoint ahead of its log.
         if main:
-            write_parquet_atomic(_log_table(log_rows), out / TRAIN_LOG_FILE)
-            save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
+            write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer,
+                            scheduler, dict(position), config_to_json(cfg))
 
     def log(split: str, metric: str, value: float | None, note: str | None = None) -> None:
         log_rows.append({"epoch": position["epoch"], "step": position["global_step"],

@@ -32,6 +32,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import torch
 
+from pipeline.checkpoints import load_checkpoint, load_state, resolve_device
 from pipeline.errors import FdInputError
 from pipeline.io import read_json, read_table, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import (
@@ -60,19 +61,6 @@ def _tracks_schema() -> pa.Schema:
     return TRACKS
 
 
-def resolve_device(device: str | None) -> torch.device:
-    """None → cuda if available, else cpu; "cuda…" without CUDA → FdInputError."""
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise FdInputError(f"--device {device!r}: not a device (cpu, cuda, cuda:N)") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise FdInputError("--device cuda requested but CUDA is not available")
-    return dev
-
-
 def read_run_config(path: Path) -> Config:
     """RUN/config.json of a trajectron run; another model's run, a malformed or missing
     record → FdInputError."""
@@ -81,30 +69,6 @@ def read_run_config(path: Path) -> Config:
         return config_from_json(record, str(path))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise FdInputError(f"run config {path} is malformed: {type(exc).__name__}: {exc}") \
-            from exc
-
-
-def load_checkpoint(path: Path, device: torch.device) -> dict:
-    """torch.load(weights_only=True); an unreadable or corrupt file → FdInputError."""
-    if not Path(path).is_file():
-        raise FdInputError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # truncated / corrupt: RuntimeError, EOFError, UnpicklingError…
-        first = (str(exc).strip().splitlines() or [""])[0]
-        raise FdInputError(f"cannot read checkpoint {path}: {type(exc).__name__}: {first}") \
-            from exc
-    if not isinstance(state, dict) or "model" not in state:
-        raise FdInputError(f"checkpoint {path} holds no model state")
-    return state
-
-
-def load_state(load, state: dict, key: str, path: Path) -> None:
-    try:
-        load(state[key])
-    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-        first = (str(exc).strip().splitlines() or [""])[0]
-        raise FdInputError(f"checkpoint {path} does not fit this model ({key}): {first}") \
             from exc
 
 

@@ -15,8 +15,6 @@ uninterrupted one. DDP is not implemented (the model trains in minutes on 2 CPU 
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import signal
 import threading
@@ -25,20 +23,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import torch
 from tqdm import tqdm
 
+from pipeline.checkpoints import (
+    load_checkpoint,
+    load_state,
+    resolve_device,
+    resumed_log_rows,
+    training_position,
+    write_run_state,
+)
 from pipeline.errors import FdInputError
 from pipeline.io import (
     check_writable_dir,
-    read_table,
     to_jsonable,
-    write_bytes_atomic,
     write_json_atomic,
-    write_parquet_atomic,
 )
-from pipeline.schemas import TRAIN_LOG
 from pipeline.workspace import Workspace
 from trajectron.config import Config, config_to_json
 from trajectron.history import Agents, gt_agents
@@ -46,10 +47,7 @@ from trajectron.infer import (
     CHECKPOINT,
     CONFIG_FILE,
     agent_tensors,
-    load_checkpoint,
-    load_state,
     read_run_config,
-    resolve_device,
 )
 from trajectron.model import Trajectron
 
@@ -85,14 +83,6 @@ def load_agents(ws: Workspace, cfg: Config, split: str) -> Agents:
 
 def _step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(step))
-
-
-def save_checkpoint(path: Path, model, optimizer, scheduler, position: dict, cfg: Config) -> None:
-    buf = io.BytesIO()
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "position": position,
-                "config": json.dumps(config_to_json(cfg), sort_keys=True)}, buf)
-    write_bytes_atomic(buf.getvalue(), path)
 
 
 @torch.no_grad()
@@ -181,14 +171,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         load_state(model.load_state_dict, state, "model", ckpt_path)
         load_state(optimizer.load_state_dict, state, "optimizer", ckpt_path)
         load_state(scheduler.load_state_dict, state, "scheduler", ckpt_path)
-        try:
-            position = {k: int(state["position"][k])
-                        for k in ("epoch", "step_in_epoch", "global_step")}
-        except (KeyError, TypeError, ValueError) as exc:
-            raise FdInputError(f"checkpoint {ckpt_path} holds no training position") from exc
-        if (out / TRAIN_LOG_FILE).exists():  # rows of steps after the checkpoint are redone
-            log_rows = [r for r in read_table(out / TRAIN_LOG_FILE, "train log").to_pylist()
-                        if r["step"] <= position["global_step"]]
+        position = training_position(state, ckpt_path)
+        log_rows = resumed_log_rows(out / TRAIN_LOG_FILE, position["global_step"])
     tensors = agent_tensors(train_agents, dev)
 
     t_start = time.perf_counter()
@@ -200,10 +184,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                          "split": split, "metric": metric, "value": float(value),
                          "wall_s": time.perf_counter() - t_start})
 
-    def checkpoint() -> None:  # the log first: a resume drops rows past the checkpoint
-        write_parquet_atomic(pa.Table.from_pylist(log_rows, schema=TRAIN_LOG),
-                             out / TRAIN_LOG_FILE)
-        save_checkpoint(ckpt_path, model, optimizer, scheduler, dict(position), cfg)
+    def checkpoint() -> None:
+        write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer, scheduler,
+                        dict(position), config_to_json(cfg))
 
     sigint = {"hit": False}
     old_handler = None

@@ -27,9 +27,11 @@ Model = enum.Enum("Model", {m.name: m.value for m in Method} | {"TRAJECTRON": TR
 
 
 def _run_method(run: Path) -> str | None:
-    """The `method` recorded in RUN/config.json (None when the run has none yet)."""
+    """The `method` recorded in RUN/config.json (None when the run has none yet, or the record
+    is no JSON object: the model's own loader then reports what is wrong with it)."""
     path = Path(run) / "config.json"
-    return read_json(path, "run config").get("method") if path.is_file() else None
+    record = read_json(path, "run config") if path.is_file() else None
+    return record.get("method") if isinstance(record, dict) else None
 
 _console = Console()
 

@@ -1,0 +1,97 @@
+"""Run folders of the learned methods (`futuredet`, `trajectron`): torch checkpoints loaded
+with `weights_only=True`, the training position they hold, and the train_log kept in step
+with them. One set of rules for every model, so `fd train --resume` and `fd infer` fail and
+resume alike.
+
+Write order: the train_log first, then the checkpoint (`write_run_state`), so a kill between
+the two leaves a log ahead of its checkpoint, whose extra rows `resumed_log_rows` drops.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import pyarrow as pa
+import torch
+
+from pipeline.errors import FdInputError
+from pipeline.io import read_table, write_bytes_atomic, write_parquet_atomic
+from pipeline.schemas import TRAIN_LOG
+
+POSITION_KEYS = ("epoch", "step_in_epoch", "global_step")
+
+
+def resolve_device(device: str | None) -> torch.device:
+    """None → cuda if available, else cpu; "cuda…" without CUDA → FdInputError."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise FdInputError(f"--device {device!r}: not a device (cpu, cuda, cuda:N)") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FdInputError("--device cuda requested but CUDA is not available")
+    return dev
+
+
+def first_line(exc: BaseException) -> str:
+    """`Type: first non-empty line of the message` (torch's errors span many lines)."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+def write_run_state(checkpoint: Path, log: Path, log_rows: list[dict], model, optimizer,
+                    scheduler, position: dict, config: dict) -> None:
+    """The train_log (TRAIN_LOG rows), then the checkpoint (model, optimizer, scheduler state,
+    training `position`, the run's `config` as JSON text), each written atomically."""
+    write_parquet_atomic(pa.Table.from_pylist(log_rows, schema=TRAIN_LOG), log)
+    buf = io.BytesIO()
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "position": position,
+                "config": json.dumps(config, sort_keys=True)}, buf)
+    write_bytes_atomic(buf.getvalue(), checkpoint)
+
+
+def load_checkpoint(path: Path, device: torch.device) -> dict:
+    """torch.load(weights_only=True) of a checkpoint; a missing, truncated or corrupt file
+    (torch raises RuntimeError, EOFError, UnpicklingError, …) → FdInputError naming it. An
+    OSError of the system (not the file's content) passes through."""
+    if not Path(path).is_file():
+        raise FdInputError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except OSError:
+        raise
+    except Exception as exc:
+        raise FdInputError(f"cannot read checkpoint {path}: {first_line(exc)}") from exc
+    if not isinstance(state, dict) or "model" not in state:
+        raise FdInputError(f"checkpoint {path} holds no model state")
+    return state
+
+
+def load_state(load, state: dict, key: str, path: Path) -> None:
+    """`load(state[key])` (a module's / optimizer's load_state_dict); a missing or mismatched
+    entry → FdInputError naming the checkpoint."""
+    try:
+        load(state[key])
+    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+        raise FdInputError(f"checkpoint {path} does not fit this model ({key}): "
+                           f"{first_line(exc)}") from exc
+
+
+def training_position(state: dict, path: Path) -> dict[str, int]:
+    """{epoch, step_in_epoch, global_step} of a loaded checkpoint → FdInputError if absent."""
+    try:
+        return {k: int(state["position"][k]) for k in POSITION_KEYS}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FdInputError(f"checkpoint {path} holds no training position") from exc
+
+
+def resumed_log_rows(log: Path, global_step: int) -> list[dict]:
+    """The train_log rows a resume keeps: those up to the checkpoint's step (later ones are
+    redone); [] when there is no log yet."""
+    if not Path(log).exists():
+        return []
+    return [r for r in read_table(log, "train log").to_pylist() if r["step"] <= global_step]
