@@ -27,7 +27,14 @@ from futuredet.frames import BOX_COLUMNS, Frame, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
 from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
-from pipeline.checkpoints import first_line, load_checkpoint, load_state, resolve_device
+from pipeline.checkpoints import (
+    CHECKPOINT,
+    CONFIG_FILE,
+    first_line,
+    load_checkpoint,
+    load_state,
+    resolve_device,
+)
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir, read_json, write_parquet_atomic
 from pipeline.schemas import (
@@ -40,9 +47,6 @@ from pipeline.schemas import (
     with_covered_samples,
 )
 from pipeline.workspace import Workspace
-
-CONFIG_FILE = "config.json"
-CHECKPOINT = "checkpoints/last.pt"
 
 
 def autocast_dtype(cfg: Config, device: torch.device) -> torch.dtype | None:

@@ -32,8 +32,6 @@ from futuredet.copypaste import build_database, load_database, save_database
 from futuredet.data import FrameDataset, collate
 from futuredet.frames import load_frames
 from futuredet.infer import (
-    CHECKPOINT,
-    CONFIG_FILE,
     autocast_dtype,
     detections_table,
     next_batch,
@@ -45,10 +43,14 @@ from futuredet.infer import (
 from futuredet.losses import detection_loss
 from futuredet.model import build_model
 from pipeline.checkpoints import (
+    CHECKPOINT,
+    CONFIG_FILE,
+    TRAIN_LOG_FILE,
     load_checkpoint,
     load_state,
     resolve_device,
     resumed_log_rows,
+    training_config,
     training_position,
     write_run_state,
 )
@@ -56,13 +58,10 @@ from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
 from pipeline.io import (
     check_writable_dir,
-    to_jsonable,
     write_json_atomic,
 )
 from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
-
-TRAIN_LOG_FILE = "train_log.parquet"
 
 
 @dataclass(frozen=True)
@@ -154,19 +153,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
     ckpt_path, cfg_path = out / CHECKPOINT, out / CONFIG_FILE
-    if resume:
-        if not ckpt_path.exists():
-            raise FdInputError(f"--resume: no checkpoint at {ckpt_path}")
-        saved = read_run_config(cfg_path)
-        if cfg is not None and to_jsonable(cfg) != to_jsonable(saved):
-            raise FdInputError(f"--resume: the given config differs from {cfg_path}; resume "
-                               "without --config/--set or start a new run folder")
-        cfg = saved
-    elif ckpt_path.exists():
-        raise FdInputError(f"{out} already holds a run; pass --resume to continue it or choose "
-                           "another --out")
-    if cfg is None:
-        raise FdInputError("no config given")
+    cfg = training_config(cfg, out, resume, read_run_config)
     ws = Workspace(Path(data))
     train_frames = load_frames(ws, cfg, cfg.data.train_split)
     val_frames = []

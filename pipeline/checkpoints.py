@@ -11,15 +11,20 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
 import torch
 
 from pipeline.errors import FdInputError
-from pipeline.io import read_table, write_bytes_atomic, write_parquet_atomic
+from pipeline.io import read_table, to_jsonable, write_bytes_atomic, write_parquet_atomic
 from pipeline.schemas import TRAIN_LOG
 
+CONFIG_FILE = "config.json"  # RUN/config.json: the resolved config (its `method` names the model)
+CHECKPOINT = "checkpoints/last.pt"
+TRAIN_LOG_FILE = "train_log.parquet"
 POSITION_KEYS = ("epoch", "step_in_epoch", "global_step")
 
 
@@ -40,6 +45,27 @@ def first_line(exc: BaseException) -> str:
     """`Type: first non-empty line of the message` (torch's errors span many lines)."""
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+def training_config(cfg, run: Path, resume: bool, read_run_config: Callable[[Path], Any]):
+    """The config a training run in folder `run` uses: with `resume`, the run's own
+    (`read_run_config(RUN/config.json)`; a different `cfg` given too is an error); else `cfg`,
+    and the folder must not hold a run yet. Raises FdInputError."""
+    ckpt_path, cfg_path = Path(run) / CHECKPOINT, Path(run) / CONFIG_FILE
+    if resume:
+        if not ckpt_path.exists():
+            raise FdInputError(f"--resume: no checkpoint at {ckpt_path}")
+        saved = read_run_config(cfg_path)
+        if cfg is not None and to_jsonable(cfg) != to_jsonable(saved):
+            raise FdInputError(f"--resume: the given config differs from {cfg_path}; resume "
+                               "without --config/--set or start a new run folder")
+        return saved
+    if ckpt_path.exists():
+        raise FdInputError(f"{run} already holds a run; pass --resume to continue it or choose "
+                           "another --out")
+    if cfg is None:
+        raise FdInputError("no config given")
+    return cfg
 
 
 def write_run_state(checkpoint: Path, log: Path, log_rows: list[dict], model, optimizer,

@@ -32,7 +32,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import torch
 
-from pipeline.checkpoints import load_checkpoint, load_state, resolve_device
+from pipeline.checkpoints import (
+    CHECKPOINT,
+    CONFIG_FILE,
+    load_checkpoint,
+    load_state,
+    resolve_device,
+)
 from pipeline.errors import FdInputError
 from pipeline.io import read_json, read_table, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import (
@@ -50,8 +56,6 @@ from pipeline.workspace import OutputKind, Workspace, check_output_path
 from trajectron.config import Config, config_from_json, config_to_json
 from trajectron.history import Agents, track_agents
 
-CONFIG_FILE = "config.json"
-CHECKPOINT = "checkpoints/last.pt"
 SCORE_RULE = "hypothesis 0: detection score; j > 0: score × p(z_j|x) / p(z_0|x) × 0.99"
 
 

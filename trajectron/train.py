@@ -27,31 +27,30 @@ import torch
 from tqdm import tqdm
 
 from pipeline.checkpoints import (
+    CHECKPOINT,
+    CONFIG_FILE,
+    TRAIN_LOG_FILE,
     load_checkpoint,
     load_state,
     resolve_device,
     resumed_log_rows,
+    training_config,
     training_position,
     write_run_state,
 )
 from pipeline.errors import FdInputError
 from pipeline.io import (
     check_writable_dir,
-    to_jsonable,
     write_json_atomic,
 )
 from pipeline.workspace import Workspace
 from trajectron.config import Config, config_to_json
 from trajectron.history import Agents, gt_agents
 from trajectron.infer import (
-    CHECKPOINT,
-    CONFIG_FILE,
     agent_tensors,
     read_run_config,
 )
 from trajectron.model import Trajectron
-
-TRAIN_LOG_FILE = "train_log.parquet"
 
 
 @dataclass(frozen=True)
@@ -123,19 +122,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     out = Path(out)
     dev = resolve_device(device)
     ckpt_path, cfg_path = out / CHECKPOINT, out / CONFIG_FILE
-    if resume:
-        if not ckpt_path.exists():
-            raise FdInputError(f"--resume: no checkpoint at {ckpt_path}")
-        saved = read_run_config(cfg_path)
-        if cfg is not None and to_jsonable(cfg) != to_jsonable(saved):
-            raise FdInputError(f"--resume: the given config differs from {cfg_path}; resume "
-                               "without --config/--set or start a new run folder")
-        cfg = saved
-    elif ckpt_path.exists():
-        raise FdInputError(f"{out} already holds a run; pass --resume to continue it or choose "
-                           "another --out")
-    if cfg is None:
-        raise FdInputError("no config given")
+    cfg = training_config(cfg, out, resume, read_run_config)
     cfg = cfg.validate()
     tc = cfg.train
     if tc.threads:
