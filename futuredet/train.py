@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +44,7 @@ from pipeline.checkpoints import (
     CHECKPOINT,
     CONFIG_FILE,
     TRAIN_LOG_FILE,
+    StopRequest,
     load_checkpoint,
     load_state,
     resolve_device,
@@ -232,15 +231,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                          "wall_s": time.perf_counter() - t_start})
 
     stop = False
-    # Ctrl-C: finish the current step, then checkpoint; a second Ctrl-C aborts at once
-    sigint = {"hit": False}
-    old_handler = None
-    if threading.current_thread() is threading.main_thread():
-        def _on_sigint(signum, frame):
-            if sigint["hit"]:
-                raise KeyboardInterrupt
-            sigint["hit"] = True
-        old_handler = signal.signal(signal.SIGINT, _on_sigint)
+    sigint = StopRequest.install()  # Ctrl-C: finish the step, checkpoint; twice: abort at once
     try:
         while position["epoch"] < tc.epochs and not stop:
             epoch = position["epoch"]
@@ -260,7 +251,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 if max_steps is not None and position["global_step"] >= max_steps:
                     stop = True
                     break
-                if sigint["hit"]:
+                if sigint.hit:
                     stop = interrupted = True
                     break
                 t0 = time.perf_counter()
@@ -269,7 +260,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 except StopIteration:
                     break
                 except FdInputError:
-                    if not sigint["hit"]:  # else a loader worker stopped by the same Ctrl-C
+                    if not sigint.hit:  # else a loader worker stopped by the same Ctrl-C
                         raise
                     stop = interrupted = True
                     break
@@ -318,8 +309,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
+        sigint.restore()
     checkpoint()
     return TrainResult(run=out, epochs_done=position["epoch"], global_step=position["global_step"],
                        interrupted=interrupted, last_loss=last_loss, val=val_metrics,

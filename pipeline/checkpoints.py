@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import io
 import json
+import signal
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -45,6 +47,33 @@ def first_line(exc: BaseException) -> str:
     """`Type: first non-empty line of the message` (torch's errors span many lines)."""
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+class StopRequest:
+    """Ctrl-C during training: the first sets `hit` (the loop finishes its step, checkpoints and
+    returns interrupted), a second raises KeyboardInterrupt at once. `install` takes over
+    SIGINT in the main thread only; `restore` gives the previous handler back."""
+
+    def __init__(self) -> None:
+        self.hit = False
+        self._old = None
+
+    @classmethod
+    def install(cls) -> StopRequest:
+        req = cls()
+        if threading.current_thread() is threading.main_thread():
+            req._old = signal.signal(signal.SIGINT, req._on_sigint)
+        return req
+
+    def _on_sigint(self, signum, frame) -> None:
+        if self.hit:
+            raise KeyboardInterrupt
+        self.hit = True
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
 
 
 def training_config(cfg, run: Path, resume: bool, read_run_config: Callable[[Path], Any]):

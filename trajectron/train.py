@@ -16,8 +16,6 @@ uninterrupted one. DDP is not implemented (the model trains in minutes on 2 CPU 
 from __future__ import annotations
 
 import math
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +28,7 @@ from pipeline.checkpoints import (
     CHECKPOINT,
     CONFIG_FILE,
     TRAIN_LOG_FILE,
+    StopRequest,
     load_checkpoint,
     load_state,
     resolve_device,
@@ -175,14 +174,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer, scheduler,
                         dict(position), config_to_json(cfg))
 
-    sigint = {"hit": False}
-    old_handler = None
-    if threading.current_thread() is threading.main_thread():
-        def _on_sigint(signum, frame):
-            if sigint["hit"]:
-                raise KeyboardInterrupt
-            sigint["hit"] = True
-        old_handler = signal.signal(signal.SIGINT, _on_sigint)
+    sigint = StopRequest.install()
     model.train()
     try:
         while position["epoch"] < tc.epochs and not stop:
@@ -195,7 +187,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 if max_steps is not None and position["global_step"] >= max_steps:
                     stop = True
                     break
-                if sigint["hit"]:
+                if sigint.hit:
                     stop = interrupted = True
                     break
                 t0 = time.perf_counter()
@@ -233,8 +225,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
+        sigint.restore()
     checkpoint()
     return TrainResult(run=out, epochs_done=position["epoch"],
                        global_step=position["global_step"], interrupted=interrupted,
