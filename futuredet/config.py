@@ -56,6 +56,13 @@ class CvHypothesis(str, enum.Enum):
     ALWAYS = "always"  # every detection: ranked after its chains, so K = 1 is unchanged
 
 
+class Encoder(str, enum.Enum):
+    """The point encoder in front of the BEV backbone."""
+
+    PILLARS = "pillars"  # PointPillars (`futuredet.pillars`)
+    VOXEL = "voxel"  # mean-of-points voxels + dense 3D convolutions (`futuredet.voxels`)
+
+
 class WarpCarry(str, enum.Enum):
     """What a cell carries on to the next step of FutureDet's warped recurrence."""
 
@@ -114,6 +121,10 @@ class ModelConfig:
     warp_modes: int = 2
     warp_max_code: float = 4.0  # |displacement| clamp, vel_scale_mps · step_dt_s units
     warp_carry: WarpCarry = WarpCarry.STRONGEST
+    encoder: Encoder = Encoder.PILLARS
+    voxel_z_m: float = 1.0  # voxel height (BEV size: grid.pillar_m); z range / this is an integer
+    voxel_channels: tuple[int, ...] = (16, 32)  # Conv3d stack, each halving the height bins
+    map_channel: bool = False  # the drivable-area mask as a BEV input channel (`futuredet.maps`)
 
 
 @dataclass(frozen=True)
@@ -244,6 +255,11 @@ class Config:
         if m.corr_step > 0 and m.time_bins < 2:
             raise FdInputError("model.corr_step > 0 needs model.time_bins ≥ 2 (it correlates "
                                "the newest and the oldest lag bin)")
+        nz = (g.z_max_m - g.z_min_m) / m.voxel_z_m if m.voxel_z_m > 0 else 0.0
+        if nz < 1 or abs(nz - round(nz)) > 1e-6 or not m.voxel_channels \
+                or min(m.voxel_channels) < 1:
+            raise FdInputError("model.voxel_z_m must divide grid.z_max_m − grid.z_min_m into "
+                               "≥ 1 bins and model.voxel_channels be ≥ 1 each")
         if m.recurrent_dilation < 1:
             raise FdInputError("model.recurrent_dilation must be ≥ 1")
         if m.warp_modes < 0 or m.warp_max_code <= 0:
@@ -354,13 +370,17 @@ def apply_inference_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 # Version of the config.json record a run writes. Adding, removing or renaming a field bumps
 # it, with a step in `migrate_config` that turns older records into the new layout (giving
 # an added field the value older runs were trained with).
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2
 
 # Version 0 (no config_version: runs written before it existed): keys those runs may lack, with
 # the values they were trained with (they predate the field, whose default differs)
 _V0_MISSING = {("model", "warp_modes"): 0,  # before the warped recurrence
                ("target", "step0_weight"): 1.0,  # before the step-0 loss weight
                ("model", "warp_carry"): WarpCarry.MEAN.value}  # before the strongest arrival
+# Version 1 → 2: model.encoder, voxel_z_m, voxel_channels, map_channel added (v1 runs: pillars,
+# no map; the voxel keys are unused by pillars)
+_V1_MISSING = {("model", "encoder"): Encoder.PILLARS.value, ("model", "map_channel"): False,
+               ("model", "voxel_z_m"): 1.0, ("model", "voxel_channels"): [16, 32]}
 
 
 def config_to_json(cfg: Config) -> dict[str, Any]:
@@ -373,7 +393,8 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
 
     Version 0 (unversioned): the keys of `_V0_MISSING` it lacks (in the sections it has) get
     the values those runs were trained with; every other key it lacks gets its dataclass
-    default, as the unversioned reader did. Raises FdInputError for an unknown version."""
+    default, as the unversioned reader did. Versions 0 and 1: the keys of `_V1_MISSING` they
+    lack get their values (pillars, no map). Raises FdInputError for an unknown version."""
     version = record.get("config_version", 0)
     if not isinstance(version, int) or isinstance(version, bool) \
             or not 0 <= version <= CONFIG_VERSION:
@@ -385,6 +406,10 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
             if isinstance(out.get(section), dict) and key not in out[section]:
                 out[section] = {**out[section], key: value}
         out = _with_defaults(out, to_jsonable(Config()))
+    if version <= 1:
+        for (section, key), value in _V1_MISSING.items():
+            if isinstance(out.get(section), dict) and key not in out[section]:
+                out[section] = {**out[section], key: value}
     return out
 
 

@@ -8,11 +8,15 @@ Pasting: per frame, up to `paste_<subclass>` entries of each subclass are drawn,
 a random angle about the sensor (points and all 7 boxes together, so the future moves with
 the object), dropped when any of their boxes at any step overlaps a box already in the frame
 or pasted before (BEV circle test over all step pairs), and the frame's points inside a
-pasted step-0 box are removed. The database is cached as Parquet in the run folder.
+pasted step-0 box are removed. With `on_map` (the map channel on), a pasted car must also
+keep its box centre on the drivable-area mask at every step; pedestrians are not checked (the
+simulated world's mask is the roadway, and pedestrians walk on the sidewalks). The database is
+cached as Parquet in the run folder.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +28,7 @@ from futuredet.augment import GlobalAug
 from futuredet.config import Config
 from futuredet.frames import Frame, load_points
 from pipeline.io import read_table, write_parquet_atomic
-from pipeline.schemas import NUM_STEPS, SUBCLASSES
+from pipeline.schemas import NUM_STEPS, SUBCLASSES, ObjectClass
 
 DB_FILE = "gt_database.parquet"
 DB_POINTS_FILE = "gt_database_points.parquet"
@@ -122,11 +126,13 @@ def _radius(boxes: np.ndarray) -> np.ndarray:
 
 
 def paste(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, db: TrajectoryDB,
-          rng: np.random.Generator, cfg: Config, occupied: np.ndarray | None = None):
+          rng: np.random.Generator, cfg: Config, occupied: np.ndarray | None = None,
+          on_map: Callable[[np.ndarray], np.ndarray] | None = None):
     """Paste sampled trajectories into one frame.
 
     points (N, 5), boxes (M, 7, 9), labels (M,); occupied: (Q, 7, 9) boxes that pasted ones
-    must avoid (default: `boxes`). Returns (points, boxes, labels, pasted (P,) DB entries)."""
+    must avoid (default: `boxes`); on_map: (K, 2) frame x, y → (K,) bool on the drivable
+    area, or None (no map). Returns (points, boxes, labels, pasted (P,) DB entries)."""
     d = cfg.data
     caps = (d.paste_static, d.paste_linear, d.paste_nonlinear)
     picks = []
@@ -148,6 +154,13 @@ def paste(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, db: Traject
     dist = np.linalg.norm(cb[:, None, :2] - occ_flat[None, :, :2], axis=-1)
     hit = (dist < _radius(cb)[:, None] + _radius(occ_flat)[None, :]).any(1)
     ok = ~hit.reshape(len(cand), NUM_STEPS).any(1)
+    if on_map is not None and ObjectClass.CAR in d.classes:
+        cars = db.labels[cand] == d.classes.index(ObjectClass.CAR)
+        centres = cand_boxes[cars, :, :2]
+        finite = np.isfinite(centres[..., 0])
+        on = np.ones(finite.shape, bool)
+        on[finite] = on_map(centres[finite])
+        ok[cars] &= on.all(1)
     # collisions among candidates: greedy in draw order (at most ~12 candidates)
     keep = []
     for i in np.flatnonzero(ok):

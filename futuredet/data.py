@@ -1,6 +1,6 @@
-"""The torch Dataset of the learned models: frames (`futuredet.frames`) → points and, for
-training, copy-paste and global augmentation and the CenterPoint targets; and the collate
-function that batches them."""
+"""The torch Dataset of the learned models: frames (`futuredet.frames`) → points (and, with
+`model.map_channel`, the map raster) and, for training, copy-paste and global augmentation and
+the CenterPoint targets; and the collate function that batches them."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from futuredet.augment import GlobalAug
 from futuredet.config import Config
 from futuredet.copypaste import TrajectoryDB, paste
 from futuredet.frames import Frame, load_points
+from futuredet.maps import bev_raster, frame_layer, lidar_to_global_xy
 from futuredet.targets import build_targets
 
 
@@ -31,17 +32,24 @@ class FrameDataset(torch.utils.data.Dataset):
         frame = self.frames[i]
         pts = load_points(frame, self.cfg)
         boxes, labels = frame.boxes, frame.labels
+        aug = None
+        layer = frame_layer(frame, self.cfg.grid) if self.cfg.model.map_channel else None
         if self.train:
             keep = frame.num_lidar_pts >= self.cfg.data.min_lidar_pts
             boxes, labels = boxes[keep], labels[keep]
             if self.cfg.data.augment and self.cfg.data.copy_paste and self.database is not None:
                 rng = np.random.default_rng([self.seed, self.epoch, i, 1])
+                on_map = None if layer is None else \
+                    (lambda xy: layer.lookup(lidar_to_global_xy(xy, frame.lidar_to_global)))
                 pts, boxes, labels, _ = paste(pts, boxes, labels, self.database, rng, self.cfg,
-                                              occupied=frame.boxes)
+                                              occupied=frame.boxes, on_map=on_map)
             if self.cfg.data.augment:
                 aug = GlobalAug.sample(np.random.default_rng([self.seed, self.epoch, i]), self.cfg)
                 pts, boxes = aug.points(pts), aug.boxes(boxes)
         item = {"index": i, "points": torch.from_numpy(pts)}
+        if layer is not None:  # (1, ny, nx), transformed like the points
+            item["map"] = torch.from_numpy(bev_raster(layer, frame.lidar_to_global, self.cfg.grid,
+                                                      None if aug is None else aug.matrix()))
         if self.train:
             item.update({k: torch.from_numpy(v) for k, v in
                          build_targets(boxes, labels, self.cfg).items()})

@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from futuredet.config import Config
+from futuredet.maps import sample_map_files
 from pipeline.errors import FdInputError
 from pipeline.geometry import invert_rigid
 from pipeline.schemas import NUM_STEPS, mat44
@@ -40,6 +41,7 @@ class Frame:
     num_lidar_pts: np.ndarray  # (M,) int64 at step 0
     instance_tokens: tuple[str, ...]
     subclass: tuple[str | None, ...] = ()  # prepared motion subclass (None: incomplete future)
+    map_file: Path | None = None  # its scene's map PNG (with model.map_channel, else None)
 
 
 # --- geometry -------------------------------------------------------------------------------
@@ -70,7 +72,7 @@ def load_frames(ws: Workspace, cfg: Config, split: str | None) -> list[Frame]:
     """Frames of `split` (all samples when None), ordered by scene and frame index.
 
     Raises FdInputError for an empty split or missing point files (sweeps: unless
-    `cfg.data.allow_missing_sweeps`)."""
+    `cfg.data.allow_missing_sweeps`), or, with `cfg.model.map_channel`, a missing map."""
     ws.require_dataset()
     dataroot = ws.dataroot
     samples = ws.read("samples")
@@ -125,11 +127,13 @@ def load_frames(ws: Workspace, cfg: Config, split: str | None) -> list[Frame]:
             raise FdInputError(f"keyframe point file missing: {p[0]} (sample {tokens[i]})")
 
     boxes, labels, npts, inst, sub = _load_boxes(ws, cfg, index, l2g)
+    maps = sample_map_files(ws, _col(samples, "scene_token").astype(str), cfg.grid) \
+        if cfg.model.map_channel else [None] * n
     return [
         Frame(sample_token=tokens[i], lidar_to_global=l2g[i], paths=tuple(paths[i]),
               sweep_to_keyframe=np.stack(mats[i]), dt_s=np.asarray(dts[i]),
               boxes=boxes[i], labels=labels[i], num_lidar_pts=npts[i],
-              instance_tokens=inst[i], subclass=sub[i])
+              instance_tokens=inst[i], subclass=sub[i], map_file=maps[i])
         for i in range(n)
     ]
 

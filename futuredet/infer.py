@@ -71,7 +71,11 @@ def cpu_has_bf16() -> bool:
 
 def prepare_model(model: Detector, device: torch.device) -> Detector:
     model = model.to(device)
-    return model.to(memory_format=torch.channels_last)
+    for mod in model.modules():  # channels-last weights (a voxel encoder's Conv3d: its 3D form)
+        fmt = torch.channels_last_3d if isinstance(mod, torch.nn.Conv3d) else torch.channels_last
+        if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d, torch.nn.Conv3d)):
+            mod.to(memory_format=fmt)
+    return model
 
 
 def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Detector]:
@@ -138,7 +142,8 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
         tb = time.perf_counter()
         pts = batch["points"].to(device)
         with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            hm, code, flow = model(pts, batch["batch_size"])
+            hm, code, flow = model(pts, batch["batch_size"],
+                                   batch["map"].to(device) if "map" in batch else None)
         if device.type == "cuda":
             torch.cuda.synchronize()
         tc = time.perf_counter()

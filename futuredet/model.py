@@ -1,4 +1,5 @@
-"""The network: PointPillars + BEV backbone/neck + CenterPoint heads, one head set per step
+"""The network: PointPillars (or voxels, `model.encoder`) + BEV backbone/neck + CenterPoint
+heads, one head set per step
 (t only for the detector and FaF*, t … t+6 for FutureDet). Losses: `futuredet.losses`; the
 warped recurrence's operators: `futuredet.warp`.
 
@@ -15,9 +16,11 @@ import math
 import torch
 from torch import nn
 
-from futuredet.config import Config, Method
+from futuredet.config import Config, Encoder, Method
+from futuredet.maps import MAP_CHANNELS
 from futuredet.pillars import PillarEncoder
 from futuredet.targets import code_dim
+from futuredet.voxels import VoxelEncoder
 from futuredet.warp import constant_velocity_base, warp_step
 
 # CenterPoint uses 0.01 for ~100k-step schedules; short CPU schedules need faster statistics
@@ -159,19 +162,27 @@ class StepHeads(nn.Module):
 
 
 class Detector(nn.Module):
-    """(N, 6) batched points (batch index first) → (hm, code, flow) head outputs."""
+    """(N, 6) batched points (batch index first) → (hm, code, flow) head outputs; with
+    `model.map_channel`, the (B, 1, ny, nx) map raster is concatenated to the encoder's BEV."""
 
     def __init__(self, cfg: Config):
         super().__init__()
         self.cfg = cfg
         m = cfg.model
-        self.encoder = PillarEncoder(cfg.grid, m.pfn_channels, m.time_bins, m.time_bin_s,
-                                     m.corr_step, m.corr_radius, m.time_min_z_m)
-        self.backbone = Backbone(self.encoder.out_channels, cfg)
+        self.encoder = VoxelEncoder(cfg.grid, m) if m.encoder is Encoder.VOXEL else \
+            PillarEncoder(cfg.grid, m.pfn_channels, m.time_bins, m.time_bin_s,
+                          m.corr_step, m.corr_radius, m.time_min_z_m)
+        self.map_channels = MAP_CHANNELS if m.map_channel else 0
+        self.backbone = Backbone(self.encoder.out_channels + self.map_channels, cfg)
         self.heads = StepHeads(self.backbone.out_channels, cfg)
 
-    def forward(self, points: torch.Tensor, batch_size: int):
-        bev = self.encoder(points, batch_size).contiguous(memory_format=torch.channels_last)
+    def forward(self, points: torch.Tensor, batch_size: int, map_bev: torch.Tensor | None = None):
+        bev = self.encoder(points, batch_size)
+        if self.map_channels:
+            if map_bev is None:
+                raise ValueError("model.map_channel is on: pass the batch's map raster")
+            bev = torch.cat([bev, map_bev.to(bev.dtype)], 1)
+        bev = bev.contiguous(memory_format=torch.channels_last)
         return self.heads(self.backbone(bev))
 
 

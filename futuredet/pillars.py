@@ -101,6 +101,16 @@ def time_bin(lag_s: torch.Tensor, bin_s: float, bins: int) -> torch.Tensor:
     return torch.floor(lag_s / bin_s + 0.25).long().clamp(0, bins - 1)
 
 
+def lag_counts(points: torch.Tensor, cell: torch.Tensor, n: int, bins: int, bin_s: float,
+               min_z_m: float) -> torch.Tensor:
+    """(N, 6) points inside the grid and their (N,) flat cell in [0, n) → (n, bins) float32
+    log(1 + number of points above `min_z_m`) per cell and lag bin (`time_bin`)."""
+    above = points[:, 3] >= min_z_m  # ground returns look alike at every lag
+    tb = time_bin(points[above, 5].float(), bin_s, bins)
+    counts = torch.bincount(cell[above] * bins + tb, minlength=n * bins)
+    return torch.log1p(counts.view(n, bins).float())
+
+
 def motion_correlation(counts: torch.Tensor, step: int, radius: int) -> torch.Tensor:
     """Correlation of the newest and the oldest time bin over a grid of BEV shifts.
 
@@ -157,12 +167,9 @@ class PillarEncoder(nn.Module):
         occupied = torch.bincount(cell, minlength=n) > 0
         canvas = torch.where(occupied[:, None], x, torch.zeros((), dtype=x.dtype))
         if self.time_bins > 0:
-            kp = points[keep]
-            above = kp[:, 3] >= self.time_min_z_m  # ground returns look alike at every lag
-            tb = time_bin(kp[above, 5].float(), self.time_bin_s, self.time_bins)
-            counts = torch.bincount(cell[above] * self.time_bins + tb,
-                                    minlength=n * self.time_bins)
-            canvas = torch.cat([canvas, torch.log1p(counts.view(n, self.time_bins).to(x.dtype))], 1)
+            counts = lag_counts(points[keep], cell, n, self.time_bins, self.time_bin_s,
+                                self.time_min_z_m)
+            canvas = torch.cat([canvas, counts.to(x.dtype)], 1)
         canvas = canvas.view(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
         if self.n_corr:
             bins = canvas[:, canvas.shape[1] - self.time_bins:]

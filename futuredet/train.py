@@ -268,7 +268,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
                 with torch.autocast(dev.type, dtype=dtype or torch.float32,
                                     enabled=dtype is not None):
-                    hm, code, flow = net(batch["points"], batch["batch_size"])
+                    hm, code, flow = net(batch["points"], batch["batch_size"], batch.get("map"))
                 loss, parts = detection_loss(hm, code, batch, cfg, flow)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
