@@ -48,8 +48,9 @@ from tests.toyworld import make_toy_workspace
 
 
 def bench(method: Method, preset: Preset, ws: Path, steps: int, nsweeps: int,
-          device: torch.device) -> dict:
-    cfg = apply_overrides(make_config(method, preset), [f"nsweeps={nsweeps}", "batch_size=1"])
+          device: torch.device, overrides: tuple[str, ...] = ()) -> dict:
+    cfg = apply_overrides(make_config(method, preset),
+                          [f"nsweeps={nsweeps}", "batch_size=1", *overrides])
     frames = load_frames(Workspace(ws), cfg, "train")
     ds = FrameDataset(frames, cfg, train=True)
     torch.manual_seed(0)
