@@ -11,30 +11,21 @@ encoder is the preset's. "infer" is per frame: loading, network, decoding and th
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 from pathlib import Path
 
 import torch
 
-from benchmarks.model import bench
+from benchmarks.model import bench, bench_parser, bench_workspace
 from futuredet.config import Encoder, Method, Preset
-from tests.toyworld import make_toy_workspace
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", nargs="+", default=["cpu", "nuscenes"])
-    ap.add_argument("--methods", nargs="+", default=["futuredet"])
-    ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--nsweeps", type=int, default=10)
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    args = ap.parse_args()
+    args = bench_parser(__doc__, ["futuredet"]).parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
     with tempfile.TemporaryDirectory() as tmp:
-        ws = make_toy_workspace(Path(tmp), frames=max(args.steps + 1, 2), nsweeps=args.nsweeps,
-                                cars=10, pedestrians=5, extent_m=40, ground_points=33000)
+        ws = bench_workspace(Path(tmp), args.steps, args.nsweeps)
         print(f"{'method':10} {'preset':9} {'grid':8} {'prec':5} {'step ms pillars':>16} "
               f"{'voxel':>8} {'ratio':>6} {'infer ms pillars':>17} {'voxel':>8} {'ratio':>6}")
         for m in args.methods:

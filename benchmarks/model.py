@@ -159,16 +159,28 @@ def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dic
             "assoc_share": t_ours / total}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", type=Path, help="a trained FutureDet run folder")
-    ap.add_argument("--data", type=Path, help="the workspace of --run's frames")
-    ap.add_argument("--frames", type=int, default=20)
+def bench_parser(doc: str, methods: list[str]) -> argparse.ArgumentParser:
+    """The options of the toy-world benchmarks (this one and `benchmarks.encoder`)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["cpu", "nuscenes"])
-    ap.add_argument("--methods", nargs="+", default=["detector"])
+    ap.add_argument("--methods", nargs="+", default=methods)
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--nsweeps", type=int, default=10)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    return ap
+
+
+def bench_workspace(root: Path, steps: int, nsweeps: int) -> Path:
+    """The toy world `bench` reads: ~34k points per sweep (nuScenes-like density)."""
+    return make_toy_workspace(root, frames=max(steps + 1, 2), nsweeps=nsweeps, cars=10,
+                              pedestrians=5, extent_m=40, ground_points=33000)
+
+
+def main() -> None:
+    ap = bench_parser(__doc__, ["detector"])
+    ap.add_argument("--run", type=Path, help="a trained FutureDet run folder")
+    ap.add_argument("--data", type=Path, help="the workspace of --run's frames")
+    ap.add_argument("--frames", type=int, default=20)
     args = ap.parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
@@ -180,8 +192,7 @@ def main() -> None:
                                                 device).items()}))
         return
     with tempfile.TemporaryDirectory() as tmp:
-        ws = make_toy_workspace(Path(tmp), frames=max(args.steps + 1, 2), nsweeps=args.nsweeps,
-                                cars=10, pedestrians=5, extent_m=40, ground_points=33000)
+        ws = bench_workspace(Path(tmp), args.steps, args.nsweeps)
         print(f"{'method':10} {'preset':9} {'grid':8} {'points':>7} {'prec':5} "
               f"{'data ms':>8} {'step ms':>8} {'data %':>7} {'infer ms':>9} {'inf data %':>10} "
               f"{'decode %':>9} {'table/assoc %':>13}")
