@@ -1,7 +1,6 @@
 """The network: PointPillars (or voxels, `model.encoder`) + BEV backbone/neck + CenterPoint
-heads, one head set per step
-(t only for the detector and FaF*, t … t+6 for FutureDet). Losses: `futuredet.losses`; the
-warped recurrence's operators: `futuredet.warp`.
+heads, one head set per step (t only for the detector and FaF*, t … t+6 for FutureDet).
+Losses: `futuredet.losses`; the warped recurrence's operators: `futuredet.warp`.
 
 Outputs: hm (B, S, C, H, W) heatmap logits, code (B, S, C, D, H, W) regression codes
 (see `futuredet.targets`) and, with FutureDet's warped recurrence, flow (B, S−1, M, 3, H, W):
