@@ -37,62 +37,99 @@ from futuredet.infer import (
     class_gates,
     detections_table,
     load_run,
+    memory_format,
     predict,
     predictions_table,
     prepare_model,
+    workspace_point_cache,
 )
 from futuredet.losses import detection_loss
-from futuredet.model import build_model
+from futuredet.model import build_model, compile_dense
 from pipeline.workspace import Workspace
 from tests.toyworld import make_toy_workspace
 
+# the code paths compared side by side: the previous default (channels_last, sweeps read from
+# their files, eager) and the current default (layout by CPU, the point cache)
+VARIANTS = {"before": ["train.memory_format=channels_last", "data.point_cache=false"],
+            "after": []}
+STAGES = ("data", "forward", "loss", "backward", "optimizer")
 
-def bench(method: Method, preset: Preset, ws: Path, steps: int, nsweeps: int,
-          device: torch.device) -> dict:
-    cfg = apply_overrides(make_config(method, preset), [f"nsweeps={nsweeps}", "batch_size=1"])
+
+def _variant(method: Method, preset: Preset, ws: Path, nsweeps: int, overrides: list[str],
+             device: torch.device, frames_used: int):
+    cfg = apply_overrides(make_config(method, preset), [f"nsweeps={nsweeps}", *overrides])
     frames = load_frames(Workspace(ws), cfg, "train")
-    ds = FrameDataset(frames, cfg, train=True)
+    cache = workspace_point_cache(cfg, ws)
+    ds = FrameDataset(frames, cfg, train=True, point_cache=cache)
     torch.manual_seed(0)
     model = prepare_model(build_model(cfg), device)
-    opt = torch.optim.AdamW(model.parameters(), 1e-4)
+    if cfg.train.compile:
+        compile_dense(model)
+    if cache is not None:  # a warm cache, as in every epoch after the first
+        for f in frames[:frames_used]:
+            cache.load(f, cfg)
+    return cfg, frames, ds, model, torch.optim.AdamW(model.parameters(), 1e-4)
+
+
+def _train_step(v, batch_ids, device, times: dict) -> None:
+    cfg, _, ds, model, opt = v
     dtype = autocast_dtype(cfg, device)
-    t_data = t_step = 0.0
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    model.train()
+    t = [time.perf_counter()]
+    batch = collate([ds[i] for i in batch_ids])
+    batch = {k: x.to(device) if torch.is_tensor(x) else x for k, x in batch.items()}
+    t.append(time.perf_counter())
+    with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        hm, code, flow = model(batch["points"], batch["batch_size"])
+    sync()
+    t.append(time.perf_counter())
+    loss, _ = detection_loss(hm, code, batch, cfg, flow)
+    sync()
+    t.append(time.perf_counter())
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    sync()
+    t.append(time.perf_counter())
+    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+    opt.step()
+    sync()
+    t.append(time.perf_counter())
+    for k, a, b in zip(STAGES, t, t[1:]):
+        times[k] += b - a
+
+
+def bench(method: Method, preset: Preset, ws: Path, steps: int, nsweeps: int,
+          device: torch.device, variants: dict[str, list[str]], batch_size: int = 2) -> dict:
+    """Training-step stages and inference latency of each variant on the same frames; the
+    variants' steps are interleaved, so a load change on the machine hits them alike."""
+    built = {name: _variant(method, preset, ws, nsweeps, ov, device, (steps + 1) * batch_size)
+             for name, ov in variants.items()}
+    n = len(next(iter(built.values()))[1])
+    times = {name: dict.fromkeys(STAGES, 0.0) for name in built}
     for i in range(steps + 1):
+        ids = [(i * batch_size + j) % n for j in range(batch_size)]
+        for name, v in built.items():
+            scratch = dict.fromkeys(STAGES, 0.0)
+            _train_step(v, ids, device, scratch if i == 0 else times[name])  # 0: warm-up
+    out = {}
+    for name, (cfg, frames, _, model, _) in built.items():
+        k = min(len(frames), steps)
+        predict(model, frames[:1], cfg, batch_size=1, device=device,
+                point_cache=workspace_point_cache(cfg, ws))  # warm-up
+        res, tm = predict(model, frames[:k], cfg, batch_size=1, device=device,
+                          point_cache=workspace_point_cache(cfg, ws))
         t0 = time.perf_counter()
-        batch = collate([ds[i % len(ds)]])
-        t1 = time.perf_counter()
-        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            hm, code, flow = model(batch["points"], 1)
-        loss, _ = detection_loss(hm, code, batch, cfg, flow)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t2 = time.perf_counter()
-        if i:  # first iteration is warm-up
-            t_data += t1 - t0
-            t_step += t2 - t1
-    _, tm = predict(model, frames[:1], cfg, batch_size=1, device=device)  # warm-up
-    n = min(len(frames), steps)
-    res, tm = predict(model, frames[:n], cfg, batch_size=1, device=device)
-    t0 = time.perf_counter()
-    if method is Method.DETECTOR:
-        detections_table(frames[:n], res, cfg, "bench")
-    else:
-        predictions_table(frames[:n], res, cfg, "bench")
-    tm["assoc_s"] = time.perf_counter() - t0
-    tm["total_s"] += tm["assoc_s"]
-    return {"method": method.value, "preset": preset.value,
-            "grid": f"{cfg.grid.nx}x{cfg.grid.ny}", "points": len(ds[0]["points"]),
-            "precision": str(dtype).replace("torch.", "") if dtype else "fp32",
-            "data_ms": 1e3 * t_data / steps, "train_step_ms": 1e3 * t_step / steps,
-            "data_share_train": t_data / (t_data + t_step),
-            "infer_ms": 1e3 * tm["total_s"] / n,
-            "infer_data_share": tm["data_s"] / tm["total_s"],
-            "infer_decode_share": tm["decode_s"] / tm["total_s"],
-            "infer_assoc_share": tm["assoc_s"] / tm["total_s"]}
+        (detections_table if method is Method.DETECTOR else predictions_table)(
+            frames[:k], res, cfg, "bench")
+        table_s = time.perf_counter() - t0
+        step = sum(times[name].values()) / steps
+        out[name] = {"step_ms": 1e3 * step, "infer_ms": 1e3 * (tm["total_s"] + table_s) / k,
+                     "points": len(built[name][2][0]["points"]), "grid": f"{cfg.grid.nx}x{cfg.grid.ny}",
+                     "precision": str(autocast_dtype(cfg, device) or "fp32").replace("torch.", ""),
+                     "layout": str(memory_format(cfg, device)).replace("torch.", ""),
+                     **{f"{s}_share": times[name][s] / steps / step for s in STAGES}}
+    return out
 
 
 def naive_associate(res: list[dict], cfg) -> list[tuple[int, ...]]:
@@ -161,13 +198,17 @@ def bench_run(run: Path, data: Path, frames_n: int, device: torch.device) -> dic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, help="a trained FutureDet run folder")
-    ap.add_argument("--data", type=Path, help="the workspace of --run's frames")
+    ap.add_argument("--data", type=Path, help="the workspace of --run's frames (without --run: "
+                    "train frames to time instead of a toy world)")
     ap.add_argument("--frames", type=int, default=20)
-    ap.add_argument("--presets", nargs="+", default=["cpu", "nuscenes"])
-    ap.add_argument("--methods", nargs="+", default=["detector"])
+    ap.add_argument("--presets", nargs="+", default=["cpu"])
+    ap.add_argument("--methods", nargs="+", default=["detector", "faf", "futuredet"])
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--nsweeps", type=int, default=10)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the current default with train.compile=true")
     args = ap.parse_args()
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
@@ -178,20 +219,25 @@ def main() -> None:
                           for k, v in bench_run(args.run, args.data, args.frames,
                                                 device).items()}))
         return
+    variants = {k: v for k, v in VARIANTS.items() if k in args.variants}
+    if args.compile:
+        variants["after+compile"] = ["train.compile=true"]
     with tempfile.TemporaryDirectory() as tmp:
-        ws = make_toy_workspace(Path(tmp), frames=max(args.steps + 1, 2), nsweeps=args.nsweeps,
-                                cars=10, pedestrians=5, extent_m=40, ground_points=33000)
-        print(f"{'method':10} {'preset':9} {'grid':8} {'points':>7} {'prec':5} "
-              f"{'data ms':>8} {'step ms':>8} {'data %':>7} {'infer ms':>9} {'inf data %':>10} "
-              f"{'decode %':>9} {'table/assoc %':>13}")
+        ws = args.data or make_toy_workspace(Path(tmp), frames=max(2 * args.steps + 2, 2),
+                                             nsweeps=args.nsweeps, cars=10, pedestrians=5,
+                                             extent_m=40, ground_points=33000)
+        print(f"{'method':10} {'preset':9} {'variant':14} {'layout':14} {'prec':5} "
+              f"{'step ms':>8} {'ratio':>6} " + " ".join(f"{s[:5] + ' %':>7}" for s in STAGES)
+              + f" {'infer ms':>9} {'ratio':>6}")
         for m in args.methods:
             for p in args.presets:
-                r = bench(Method(m), Preset(p), ws, args.steps, args.nsweeps, device)
-                print(f"{r['method']:10} {r['preset']:9} {r['grid']:8} {r['points']:7d} "
-                      f"{r['precision']:5} {r['data_ms']:8.1f} {r['train_step_ms']:8.1f} "
-                      f"{100 * r['data_share_train']:6.1f}% {r['infer_ms']:9.1f} "
-                      f"{100 * r['infer_data_share']:9.1f}% {100 * r['infer_decode_share']:8.1f}% "
-                      f"{100 * r['infer_assoc_share']:12.1f}%")
+                res = bench(Method(m), Preset(p), ws, args.steps, args.nsweeps, device, variants)
+                ref = next(iter(res.values()))
+                for name, r in res.items():
+                    print(f"{m:10} {p:9} {name:14} {r['layout']:14} {r['precision']:5} "
+                          f"{r['step_ms']:8.0f} {ref['step_ms'] / r['step_ms']:5.2f}x "
+                          + " ".join(f"{100 * r[s + '_share']:6.1f}%" for s in STAGES)
+                          + f" {r['infer_ms']:9.0f} {ref['infer_ms'] / r['infer_ms']:5.2f}x")
 
 
 if __name__ == "__main__":

@@ -39,6 +39,14 @@ class Precision(str, enum.Enum):
     BF16 = "bf16"
 
 
+class MemoryFormat(str, enum.Enum):
+    """Tensor layout of the BEV feature maps (the numbers are the same; the speed is not)."""
+
+    AUTO = "auto"  # channels_last with bf16 autocast or on CUDA, else contiguous
+    CHANNELS_LAST = "channels_last"  # NHWC: oneDNN's fast path with bf16 / AVX-512 / AMX
+    CONTIGUOUS = "contiguous"  # NCHW: ~2× faster convolution backward in fp32 on AVX2 CPUs
+
+
 class RankMode(str, enum.Enum):
     """How a FutureDet trajectory is scored from its per-step detection scores."""
 
@@ -121,6 +129,7 @@ class DataConfig:
     classes: tuple[ObjectClass, ...] = (ObjectClass.CAR, ObjectClass.PEDESTRIAN)
     nsweeps: int = 10  # keyframe included
     allow_missing_sweeps: bool = False  # proceed with the sweeps whose files exist
+    point_cache: bool = True  # accumulated sweeps cached in W/.fd-cache (`futuredet.pointcache`)
     train_split: str = "train"
     val_split: str = "val"
     min_lidar_pts: int = 1  # training targets need at least this many points at step 0
@@ -174,7 +183,13 @@ class TrainConfig:
     grad_clip: float = 35.0
     seed: int = 0
     precision: Precision = Precision.AUTO
-    num_workers: int = 1
+    memory_format: MemoryFormat = MemoryFormat.AUTO
+    # torch.compile (inductor) the backbone and head convolutions for training; needs a C++
+    # compiler (without one: a warning, then eager). Off: slower on 2-core AVX2 CPUs
+    compile: bool = False
+    # DataLoader worker processes. 0 on the 2-core CPU preset: with the point cache a sample
+    # loads in ~30 ms, and a worker process would take that core from the compute threads
+    num_workers: int = 0
     log_every: int = 5
     validate: bool = True  # evaluate AP_det on the val split after every epoch
     val_max_samples: int = 0  # 0 = the whole val split
@@ -320,9 +335,10 @@ _FIXED = ("method", "preset")  # chosen by make_config, not by key=value overrid
 # Settings that `fd infer --set` may change on a trained run: the network's weights do not
 # depend on them. decode.*: peak decoding, association and ranking; data.nsweeps,
 # data.allow_missing_sweeps, data.remove_close_m: which LiDAR returns are read (sweep files the
-# data has, returns off its own ego vehicle); train.precision: autocast at inference.
+# data has, returns off its own ego vehicle); data.point_cache, train.precision,
+# train.memory_format: how they are read, autocast and tensor layout (same numbers).
 INFERENCE_KEYS = ("decode.*", "data.nsweeps", "data.allow_missing_sweeps", "data.remove_close_m",
-                  "train.precision")
+                  "data.point_cache", "train.precision", "train.memory_format")
 
 
 def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
@@ -354,13 +370,17 @@ def apply_inference_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 # Version of the config.json record a run writes. Adding, removing or renaming a field bumps
 # it, with a step in `migrate_config` that turns older records into the new layout (giving
 # an added field the value older runs were trained with).
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2
 
 # Version 0 (no config_version: runs written before it existed): keys those runs may lack, with
 # the values they were trained with (they predate the field, whose default differs)
 _V0_MISSING = {("model", "warp_modes"): 0,  # before the warped recurrence
                ("target", "step0_weight"): 1.0,  # before the step-0 loss weight
                ("model", "warp_carry"): WarpCarry.MEAN.value}  # before the strongest arrival
+# Version 1 → 2: keys added, with the values version-1 runs were trained with
+_V1_ADDED = {("train", "memory_format"): MemoryFormat.CHANNELS_LAST.value,
+             ("train", "compile"): False,
+             ("data", "point_cache"): False}
 
 
 def config_to_json(cfg: Config) -> dict[str, Any]:
@@ -371,20 +391,29 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     """A run's config record of any version → the current layout, without config_version.
 
-    Version 0 (unversioned): the keys of `_V0_MISSING` it lacks (in the sections it has) get
-    the values those runs were trained with; every other key it lacks gets its dataclass
-    default, as the unversioned reader did. Raises FdInputError for an unknown version."""
+    Versions 0 and 1: the keys of `_V1_ADDED` they lack get the values those runs were
+    trained with. Version 0 (unversioned) also: the keys of `_V0_MISSING` likewise, and every
+    other key it lacks its dataclass default, as the unversioned reader did. Raises
+    FdInputError for an unknown version."""
     version = record.get("config_version", 0)
     if not isinstance(version, int) or isinstance(version, bool) \
             or not 0 <= version <= CONFIG_VERSION:
         raise FdInputError(f"config_version {version!r}: this fd reads run configs of version "
                            f"0 … {CONFIG_VERSION} only")
     out = {k: v for k, v in record.items() if k != "config_version"}
+    if version <= 1:
+        out = _with_missing(out, _V1_ADDED)
     if version == 0:
-        for (section, key), value in _V0_MISSING.items():
-            if isinstance(out.get(section), dict) and key not in out[section]:
-                out[section] = {**out[section], key: value}
-        out = _with_defaults(out, to_jsonable(Config()))
+        out = _with_defaults(_with_missing(out, _V0_MISSING), to_jsonable(Config()))
+    return out
+
+
+def _with_missing(record: dict[str, Any], values: dict[tuple[str, str], Any]) -> dict[str, Any]:
+    """`record` with each (section, key) of `values` it lacks (in the sections it has) set."""
+    out = dict(record)
+    for (section, key), value in values.items():
+        if isinstance(out.get(section), dict) and key not in out[section]:
+            out[section] = {**out[section], key: value}
     return out
 
 

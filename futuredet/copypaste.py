@@ -23,6 +23,7 @@ from tqdm import tqdm
 from futuredet.augment import GlobalAug
 from futuredet.config import Config
 from futuredet.frames import Frame, load_points
+from futuredet.pointcache import PointCache
 from pipeline.io import read_table, write_parquet_atomic
 from pipeline.schemas import NUM_STEPS, SUBCLASSES
 
@@ -60,8 +61,10 @@ def points_in_moving_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
             & (np.abs(points[:, 2] - box[2]) <= box[5] / 2))
 
 
-def build_database(frames: list[Frame], cfg: Config, progress: bool = False) -> TrajectoryDB:
-    """Collect the trajectories of `frames` (see the module doc)."""
+def build_database(frames: list[Frame], cfg: Config, progress: bool = False,
+                   point_cache: PointCache | None = None) -> TrajectoryDB:
+    """Collect the trajectories of `frames` (see the module doc), reading their points
+    through `point_cache` when given."""
     boxes, labels, subs, pts = [], [], [], []
     for frame in tqdm(frames, desc="copy-paste database", unit="frame", disable=not progress):
         ok = [i for i in range(len(frame.labels))
@@ -70,7 +73,7 @@ def build_database(frames: list[Frame], cfg: Config, progress: bool = False) -> 
               and i < len(frame.subclass) and frame.subclass[i] in SUBCLASSES]
         if not ok:
             continue
-        p = load_points(frame, cfg)
+        p = point_cache.load(frame, cfg) if point_cache is not None else load_points(frame, cfg)
         for i in ok:
             m = points_in_moving_box(p, frame.boxes[i, 0])
             if not m.any():

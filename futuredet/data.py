@@ -11,17 +11,20 @@ from futuredet.augment import GlobalAug
 from futuredet.config import Config
 from futuredet.copypaste import TrajectoryDB, paste
 from futuredet.frames import Frame, load_points
+from futuredet.pointcache import PointCache
 from futuredet.targets import build_targets
 
 
 class FrameDataset(torch.utils.data.Dataset):
     """Frames → model inputs and targets. Augmentation is seeded by (seed, epoch, index), so
-    a resumed run sees the same samples as an uninterrupted one."""
+    a resumed run sees the same samples as an uninterrupted one. Points come through
+    `point_cache` when given (bit-identical to `load_points`)."""
 
     def __init__(self, frames: list[Frame], cfg: Config, train: bool, seed: int = 0,
-                 database: TrajectoryDB | None = None):
+                 database: TrajectoryDB | None = None, point_cache: PointCache | None = None):
         self.frames, self.cfg, self.train, self.seed = frames, cfg, train, seed
         self.database = database
+        self.point_cache = point_cache
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -29,7 +32,8 @@ class FrameDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         frame = self.frames[i]
-        pts = load_points(frame, self.cfg)
+        pts = (self.point_cache.load(frame, self.cfg) if self.point_cache is not None
+               else load_points(frame, self.cfg))
         boxes, labels = frame.boxes, frame.labels
         if self.train:
             keep = frame.num_lidar_pts >= self.cfg.data.min_lidar_pts

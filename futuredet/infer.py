@@ -17,6 +17,7 @@ from futuredet.association import Trajectories, associate, integrate_faf
 from futuredet.config import (
     Config,
     CvHypothesis,
+    MemoryFormat,
     Method,
     Precision,
     apply_inference_overrides,
@@ -25,6 +26,7 @@ from futuredet.config import (
 from futuredet.data import FrameDataset, collate
 from futuredet.frames import BOX_COLUMNS, Frame, load_frames, transform_boxes
 from futuredet.model import Detector, build_model
+from futuredet.pointcache import PointCache
 from futuredet.rollout import mode_beam
 from futuredet.targets import decode_displacements, decode_step
 from pipeline.checkpoints import (
@@ -69,9 +71,26 @@ def cpu_has_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
+def memory_format(cfg: Config, device: torch.device) -> torch.memory_format:
+    """The BEV feature-map layout of `cfg.train.memory_format` on `device` (auto:
+    channels_last on CUDA or with bf16 autocast, else contiguous NCHW)."""
+    f = cfg.train.memory_format
+    if f is MemoryFormat.AUTO:
+        fast_nhwc = device.type == "cuda" or autocast_dtype(cfg, device) is not None
+        f = MemoryFormat.CHANNELS_LAST if fast_nhwc else MemoryFormat.CONTIGUOUS
+    return torch.channels_last if f is MemoryFormat.CHANNELS_LAST else torch.contiguous_format
+
+
+def workspace_point_cache(cfg: Config, workspace: Path) -> PointCache | None:
+    """The point cache of `workspace` when `cfg.data.point_cache` is on, else None."""
+    return PointCache.of_workspace(workspace) if cfg.data.point_cache else None
+
+
 def prepare_model(model: Detector, device: torch.device) -> Detector:
-    model = model.to(device)
-    return model.to(memory_format=torch.channels_last)
+    """`model` on `device` in the layout of `memory_format(model.cfg, device)`."""
+    fmt = memory_format(model.cfg, device)
+    model.set_memory_format(fmt)
+    return model.to(device).to(memory_format=fmt)
 
 
 def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Detector]:
@@ -115,12 +134,13 @@ def next_batch(it):
 @torch.no_grad()
 def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: int = 2,
             device: torch.device | None = None, num_workers: int = 0,
-            progress: bool = False) -> tuple[list[list[dict]], dict]:
+            progress: bool = False,
+            point_cache: PointCache | None = None) -> tuple[list[list[dict]], dict]:
     """Decoded peaks for every frame and step: out[frame][step] = dict(boxes (N, 9) in the
     keyframe LiDAR frame, scores, labels, code) as numpy. Also returns timings (s)."""
     device = device or next(model.parameters()).device
     model.eval()
-    ds = FrameDataset(frames, cfg, train=False)
+    ds = FrameDataset(frames, cfg, train=False, point_cache=point_cache)
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False,
                                          num_workers=num_workers, collate_fn=collate)
     dtype = autocast_dtype(cfg, device)
@@ -319,7 +339,8 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
         out = out / f"{method}.parquet"
     check_writable_dir(out.parent)
     results, timings = predict(model, frames, cfg, batch_size=batch_size, device=dev,
-                               num_workers=num_workers, progress=progress)
+                               num_workers=num_workers, progress=progress,
+                               point_cache=workspace_point_cache(cfg, ws.root))
     t0 = time.perf_counter()
     table = (detections_table if kind == "detections" else predictions_table)(
         frames, results, cfg, method)

@@ -11,6 +11,9 @@ logit) at every cell, else None. S steps, C classes, H × W the output grid.
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import warnings
 
 import torch
 from torch import nn
@@ -88,6 +91,7 @@ class StepHeads(nn.Module):
         self.warp_max_code = m.warp_max_code
         self.warp_carry = m.warp_carry
         self.code_to_cells = cfg.target.vel_scale_mps * cfg.data.step_dt_s / cfg.out_cell_m
+        self.memory_format = torch.contiguous_format  # of the warped features (Detector sets it)
         if self.recurrent:
             for _ in range(1, self.num_steps):
                 rc, d = m.recurrent_channels, m.recurrent_dilation
@@ -148,7 +152,8 @@ class StepHeads(nn.Module):
                 flows.append(fl)
                 prev, objectness, carried_code = warp_step(
                     prev, fl, objectness, max_code=self.warp_max_code,
-                    code_to_cells=self.code_to_cells, carry=self.warp_carry)
+                    code_to_cells=self.code_to_cells, carry=self.warp_carry,
+                    memory_format=self.memory_format)
             feats.append(self.step_conv[i](torch.cat([shared, prev], 1)))
         return feats, hms, codes, (torch.stack(flows, 1) if flows else None)
 
@@ -169,10 +174,39 @@ class Detector(nn.Module):
                                      m.corr_step, m.corr_radius, m.time_min_z_m)
         self.backbone = Backbone(self.encoder.out_channels, cfg)
         self.heads = StepHeads(self.backbone.out_channels, cfg)
+        self.set_memory_format(torch.contiguous_format)
+
+    def set_memory_format(self, fmt: torch.memory_format) -> None:
+        """Layout of the BEV feature maps (`futuredet.infer.memory_format`); the parameters
+        follow with `.to(memory_format=fmt)`."""
+        self.memory_format = self.heads.memory_format = fmt
 
     def forward(self, points: torch.Tensor, batch_size: int):
-        bev = self.encoder(points, batch_size).contiguous(memory_format=torch.channels_last)
+        bev = self.encoder(points, batch_size).contiguous(memory_format=self.memory_format)
         return self.heads(self.backbone(bev))
+
+
+def has_cxx_compiler() -> bool:
+    """Whether inductor's CPU backend finds a C++ compiler ($CXX, g++, c++ or clang++)."""
+    cxx = os.environ.get("CXX")
+    return any(shutil.which(c) for c in ([cxx] if cxx else []) + ["g++", "c++", "clang++"])
+
+
+def compile_dense(model: Detector) -> bool:
+    """torch.compile, in place (state-dict keys unchanged), the parts of `model` with fixed
+    shapes: the backbone and every head conv block (the encoder's point count and the warp's
+    moving cells vary per batch). Returns False, with one warning, where no C++ compiler is
+    found: the model then runs eager."""
+    if not has_cxx_compiler():
+        warnings.warn("train.compile: no C++ compiler found (inductor's CPU backend needs one); "
+                      "training eager", stacklevel=2)
+        return False
+    import torch._inductor.config as inductor_config
+    inductor_config.layout_optimization = False  # keep the model's memory format (see infer)
+    h = model.heads
+    for module in [model.backbone, h.shared, *h.heads, *h.rec, *h.step_conv]:
+        module.compile()
+    return True
 
 
 def build_model(cfg: Config) -> Detector:
@@ -181,4 +215,4 @@ def build_model(cfg: Config) -> Detector:
     return Detector(cfg)
 
 
-__all__ = ["Backbone", "Detector", "StepHeads", "build_model"]
+__all__ = ["Backbone", "Detector", "StepHeads", "build_model", "compile_dense", "has_cxx_compiler"]

@@ -37,9 +37,10 @@ from futuredet.infer import (
     predictions_table,
     prepare_model,
     read_run_config,
+    workspace_point_cache,
 )
 from futuredet.losses import detection_loss
-from futuredet.model import build_model
+from futuredet.model import build_model, compile_dense
 from pipeline.checkpoints import (
     CHECKPOINT,
     CONFIG_FILE,
@@ -113,7 +114,8 @@ def validate(model, cfg: Config, data: Path, frames, gt=None) -> Validation:
     """Metrics on `frames` via the evaluator's API (paper profile, thresholds averaged):
     AP_det/<class> (all subclasses, K=1) and mAP_det over classes; for FutureDet / FaF*
     also mAP_f/<class>/K1 and /K5 (mean over motion subclasses)."""
-    results, _ = predict(model, frames, cfg, batch_size=cfg.train.batch_size)
+    results, _ = predict(model, frames, cfg, batch_size=cfg.train.batch_size,
+                         point_cache=workspace_point_cache(cfg, data))
     forecasting = cfg.method is not Method.DETECTOR
     table = (predictions_table if forecasting else detections_table)(frames, results, cfg, "val")
     classes = [c.value for c in cfg.data.classes]
@@ -177,6 +179,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     tc = cfg.train
     torch.manual_seed(tc.seed)
     model = prepare_model(build_model(cfg), dev)
+    if tc.compile:
+        compile_dense(model)
     steps_per_epoch = len(epoch_order(len(train_frames), 0, tc.seed, 0, world, tc.batch_size)) \
         // tc.batch_size
     total_steps = max(1, tc.epochs * steps_per_epoch)
@@ -201,14 +205,17 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dev.index] if dev.type == "cuda" else None)
     dtype = autocast_dtype(cfg, dev)
+    cache = workspace_point_cache(cfg, Path(data))
     database = None
     if cfg.data.augment and cfg.data.copy_paste:
         if main and load_database(out) is None:
-            save_database(build_database(train_frames, cfg, progress=progress), out)
+            save_database(build_database(train_frames, cfg, progress=progress,
+                                         point_cache=cache), out)
         if world > 1:
             dist.barrier()
         database = load_database(out)
-    dataset = FrameDataset(train_frames, cfg, train=True, seed=tc.seed, database=database)
+    dataset = FrameDataset(train_frames, cfg, train=True, seed=tc.seed, database=database,
+                           point_cache=cache)
     gt = None
     if main and val_frames:
         gt = GroundTruth.from_workspace(Path(data))

@@ -95,14 +95,15 @@ def strongest_arrival(score: torch.Tensor, code: torch.Tensor,
 
 
 def warp_step(prev: torch.Tensor, flow: torch.Tensor, objectness: torch.Tensor, *,
-              max_code: float, code_to_cells: float,
-              carry: WarpCarry) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              max_code: float, code_to_cells: float, carry: WarpCarry,
+              memory_format: torch.memory_format = torch.contiguous_format,
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One warped step: recurrent features prev (B, F, H, W), flow (B, M, 3, H, W) (the
     displacement codes and mode logit of each mode), objectness (B, H, W) of the cells.
     Codes are clamped to ±max_code and are code_to_cells cells per unit. Returns the moved
     features (B, F + 3, H, W) — splatted features, the objectness and the carried
-    displacement code at each destination — that objectness (B, H, W) and the carried code
-    (B, 2, H, W), detached: the next step's constant-velocity base."""
+    displacement code at each destination, in `memory_format` — that objectness (B, H, W)
+    and the carried code (B, 2, H, W), detached: the next step's constant-velocity base."""
     m = flow.shape[1]
     code = flow[:, :, :2].clamp(-max_code, max_code)
     prob = torch.softmax(flow[:, :, 2], 1)  # (B, M, H, W)
@@ -124,5 +125,5 @@ def warp_step(prev: torch.Tensor, flow: torch.Tensor, objectness: torch.Tensor, 
         arrived = (moved[:, -2:] / mass[:, None].clamp(min=1e-3)
                    * (mass > CARRY_MIN_OBJECTNESS)[:, None])
         objectness = mass.clamp(max=1.0)
-    out = moved.to(prev.dtype).contiguous(memory_format=torch.channels_last)
+    out = moved.to(prev.dtype).contiguous(memory_format=memory_format)
     return out, objectness, arrived.detach()

@@ -19,6 +19,7 @@ from futuredet.config import (
     CONFIG_VERSION,
     Config,
     GridConfig,
+    MemoryFormat,
     Method,
     Precision,
     Preset,
@@ -157,7 +158,7 @@ def test_generic_settings_overrides_and_strict_records():
 def test_config_json_round_trip():
     cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
     record = config_to_json(cfg)
-    assert record["config_version"] == CONFIG_VERSION == 1
+    assert record["config_version"] == CONFIG_VERSION == 2
     assert config_from_json(record) == cfg
 
 
@@ -178,9 +179,9 @@ def test_unknown_or_missing_config_keys_are_errors_naming_them():
     record["model"]["warp_carry"] = "median"
     with pytest.raises(FdInputError, match="model.warp_carry = 'median' is not one of"):
         config_from_json(record)
-    with pytest.raises(FdInputError, match="config_version 2: this fd reads run configs of "
-                       "version 0 … 1 only"):
-        config_from_json({**config_to_json(make_config()), "config_version": 2})
+    with pytest.raises(FdInputError, match="config_version 3: this fd reads run configs of "
+                       "version 0 … 2 only"):
+        config_from_json({**config_to_json(make_config()), "config_version": 3})
 
 
 # --- geometry / augmentation ----------------------------------------------------------------
@@ -698,9 +699,30 @@ def test_old_run_config_loads_to_the_values_it_loaded_to_before():
     old = json.loads(V0_CONFIG.read_text())
     assert "config_version" not in old
     cfg = config_from_json(old)
-    assert to_jsonable(cfg) == old
+    # plus the keys added since, with the values those runs ran with
+    later = {"train": {"memory_format": "channels_last", "compile": False},
+             "data": {"point_cache": False}}
+    assert to_jsonable(cfg) == {k: {**v, **later.get(k, {})} if isinstance(v, dict) else v
+                                for k, v in old.items()}
     assert cfg.method is Method.FUTUREDET and cfg.grid.pillar_m == 0.2
     assert (cfg.model.warp_modes, cfg.model.warp_carry) == (2, WarpCarry.STRONGEST)
+
+
+def test_version_1_run_configs_load_with_the_layout_and_loader_they_ran_with():
+    """Version 1 (before train.memory_format, train.compile, data.point_cache): channels_last,
+    eager, sweeps read from their files — what those runs did; version 2 records are kept."""
+    v1 = config_to_json(make_config(Method.FUTUREDET))
+    v1["config_version"] = 1
+    for section, key in [("train", "memory_format"), ("train", "compile"),
+                         ("data", "point_cache")]:
+        del v1[section][key]
+    cfg = config_from_json(v1)
+    assert cfg.train.memory_format is MemoryFormat.CHANNELS_LAST
+    assert (cfg.train.compile, cfg.data.point_cache) == (False, False)
+    assert config_from_json(config_to_json(make_config())).train.memory_format is \
+        MemoryFormat.AUTO
+    unversioned = json.loads(V0_CONFIG.read_text())
+    assert config_from_json(unversioned).train.memory_format is MemoryFormat.CHANNELS_LAST
 
 
 def test_old_run_configs_lacking_later_keys_load_as_trained():

@@ -272,7 +272,7 @@ def test_infer_accepts_only_inference_keys(toy, tmp_path):
     assert r.rows == 4 * 2 * 3  # every frame: 3 peaks per class above a zero threshold
     # the run's own record is unchanged
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert saved["config_version"] == 1 and saved["decode"]["max_per_class"] == 100
+    assert saved["config_version"] == 2 and saved["decode"]["max_per_class"] == 100
 
 
 def test_cli_infer_rejects_a_network_key(toy, tmp_path, capsys):
