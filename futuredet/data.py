@@ -12,17 +12,20 @@ from futuredet.config import Config
 from futuredet.copypaste import TrajectoryDB, paste
 from futuredet.frames import Frame, load_points
 from futuredet.maps import bev_raster, frame_layer, lidar_to_global_xy
+from futuredet.pointcache import PointCache
 from futuredet.targets import build_targets
 
 
 class FrameDataset(torch.utils.data.Dataset):
     """Frames → model inputs and targets. Augmentation is seeded by (seed, epoch, index), so
-    a resumed run sees the same samples as an uninterrupted one."""
+    a resumed run sees the same samples as an uninterrupted one. Points come through
+    `point_cache` when given (bit-identical to `load_points`)."""
 
     def __init__(self, frames: list[Frame], cfg: Config, train: bool, seed: int = 0,
-                 database: TrajectoryDB | None = None):
+                 database: TrajectoryDB | None = None, point_cache: PointCache | None = None):
         self.frames, self.cfg, self.train, self.seed = frames, cfg, train, seed
         self.database = database
+        self.point_cache = point_cache
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -30,7 +33,8 @@ class FrameDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         frame = self.frames[i]
-        pts = load_points(frame, self.cfg)
+        pts = (self.point_cache.load(frame, self.cfg) if self.point_cache is not None
+               else load_points(frame, self.cfg))
         boxes, labels = frame.boxes, frame.labels
         aug = None
         layer = frame_layer(frame, self.cfg.grid) if self.cfg.model.map_channel else None

@@ -294,6 +294,8 @@ def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
     now = to_jsonable(cfg)
     for key in ("encoder", "map_channel", "voxel_z_m", "voxel_channels"):
         del now["model"][key]
+    assert (now["train"].pop("memory_format"), now["train"].pop("compile"),
+            now["data"].pop("point_cache")) == ("channels_last", False, False)
     assert now == {k: v for k, v in old.items() if k != "config_version"}
     run = tmp_path / "old"
     train(cfg, map_world, run, max_steps=1, progress=False)
