@@ -16,6 +16,7 @@ import typer
 
 from fd.commands.data import prepare_command, synth_command
 from fd.commands.demo import demo_command
+from fd.commands.experiment import app as experiment_app
 from fd.commands.detections import detect_command, run_baselines_command, track_command
 from fd.commands.models import infer_command, train_command
 from fd.commands.results import query_command, report_command
@@ -70,6 +71,8 @@ _COMMANDS = [
 ]
 for _name, _fn, _help in _COMMANDS:
     app.command(_name, help=_help)(_fn)
+app.add_typer(experiment_app, name="experiment",
+              help="A TOML grid of runs and decodings → one evaluation and a report (resumable).")
 
 
 EXIT_INPUT = 2  # bad input: options, paths, files given by the user

@@ -5,7 +5,7 @@ frame."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ from futuredet.config import (
     Precision,
     apply_inference_overrides,
     config_from_json,
+    config_to_json,
 )
 from futuredet.data import FrameDataset, collate
 from futuredet.frames import BOX_COLUMNS, Frame, load_frames, transform_boxes
@@ -284,6 +285,7 @@ class InferResult:
     rows: int
     frames_per_s: float
     timings: dict
+    config: dict = field(default_factory=dict)  # the resolved config (`config_to_json`)
 
 
 def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None = "val",
@@ -330,4 +332,5 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
     write_parquet_atomic(table, out)
     fps = len(frames) / max(timings["total_s"], 1e-9)
     return InferResult(out=out, kind=kind, method=method, frames=len(frames), rows=table.num_rows,
-                       frames_per_s=fps, timings=timings)
+                       frames_per_s=fps, timings=timings,
+                       config=config_to_json(cfg))

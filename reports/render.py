@@ -35,6 +35,7 @@ SQL_DIR = Path(__file__).resolve().parent / "sql"
 class ReportTable(str, enum.Enum):
     BREAKDOWN = "breakdown"
     RESULTS = "results"
+    ABLATION = "ablation"  # metrics ⋈ method_settings: needs a workspace (fd experiment's E)
 
 
 class ReportFormat(str, enum.Enum):
@@ -222,19 +223,35 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
 
 def report_table(table: ReportTable, *, eval_dir: Path | None = None,
                  workspace: Path | None = None, fmt: ReportFormat = ReportFormat.MARKDOWN,
-                 k: int = 1, cls: str = "car") -> str:
-    """The rendered report `table` for one class and K, from W/eval or an eval folder."""
+                 k: int = 1, cls: str = "car", base: str | None = None,
+                 noise: str | None = None) -> str:
+    """The rendered report `table` for one class and K, from W/eval or an eval folder.
+    `k` must be one of the evaluated K (also for the tables that show K=1 and K=5).
+    Ablation: `base` / `noise` methods (default: those `methods` records with role base /
+    noise); it reads `method_settings`, so it needs the workspace."""
     report = load_report(table)
     tables = eval_tables(eval_dir, workspace)
-    result = run_report(report, tables, {"class": cls, "k": k})
+    for name in re.findall(r"\bFROM\s+(methods|method_settings)\b", report.sql):
+        if name not in tables:
+            raise FdInputError(f"report {report.name} reads the {name} table: give --workspace "
+                               f"W with W/{name}/ (fd experiment's --out, or a workspace whose "
+                               "commands recorded their methods)")
+    con = connect(tables)
+    try:
+        have = execute(con, 'SELECT DISTINCT "class", k FROM metrics ORDER BY ALL').to_pylist()
+    finally:
+        con.close()
+    avail = ", ".join(f"{r['class']}/k={r['k']}" for r in have) or "none"
+    if k not in {r["k"] for r in have}:
+        raise FdInputError(f"K={k} was not evaluated (available: {avail})")
+    result = run_report(report, tables, {"class": cls, "k": k, "base": base, "noise": noise})
     if result.num_rows == 0:
-        con = connect(tables)
-        try:
-            have = execute(con, 'SELECT DISTINCT "class", k FROM metrics ORDER BY ALL').to_pylist()
-        finally:
-            con.close()
-        avail = ", ".join(f"{r['class']}/k={r['k']}" for r in have) or "none"
-        raise FdInputError(f"no metrics for class {cls!r}, k={k} (available: {avail})")
+        what = f"no metrics for class {cls!r}, k={k}"
+        if table is ReportTable.ABLATION:
+            what = (f"no ablation rows for class {cls!r} (a base method "
+                    f"{'' if base is None else repr(base) + ' '}with metrics and settings is "
+                    "needed: --base, or a methods row with role base)")
+        raise FdInputError(f"{what} (available: {avail})")
     if workspace is not None:
         ws = Path(workspace)
     else:  # E = W/eval, or E = W/eval/metrics.parquet

@@ -24,7 +24,7 @@ it.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -188,6 +188,8 @@ class InferResult:
     hypotheses: int
     seconds: float
     agents_per_s: float
+    config: dict = field(default_factory=dict)  # the run's config (`config_to_json`)
+    tracks: Path | None = None  # the tracks file forecast
 
 
 def infer(run: Path, data: Path, tracks: str | Path, out: Path | None = None, *,
@@ -244,4 +246,5 @@ def infer(run: Path, data: Path, tracks: str | Path, out: Path | None = None, *,
     secs = time.perf_counter() - t0
     return InferResult(path=out, method=name, agents=len(agents), rows=preds.num_rows,
                        hypotheses=fc["prob"].shape[1], seconds=secs,
-                       agents_per_s=len(agents) / max(secs, 1e-9))
+                       agents_per_s=len(agents) / max(secs, 1e-9), config=config_to_json(cfg),
+                       tracks=path)

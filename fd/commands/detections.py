@@ -13,6 +13,8 @@ from baselines.constant import BaselineConfig, parse_baselines, write_baselines
 from baselines.tracking import TrackerConfig, write_tracks
 from fd.options import SEED_MAX, output
 from pipeline.errors import FdInputError
+from pipeline.io import read_json
+from pipeline.methods import record_methods
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.workspace import OutputKind
 
@@ -42,6 +44,11 @@ def run_baselines_command(
                                   split=split,
                                   config=BaselineConfig(fallback_dt_s, static_min_iou),
                                   tracks=tracks)
+    record = read_json(path.with_suffix(".json"), "run-baselines record")
+    record_methods(data, preds.column("method").unique().to_pylist(), producer="run-baselines",
+                   kind="predictions", output=path, config=record["config"] | {
+                       "baselines": record["methods"], "split": split},
+                   source=record.get("tracks", record.get("detections")))
     counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
         .aggregate([("detection_id", "count")]).to_pylist()
     for r in sorted(counts, key=lambda r: r["method"]):
@@ -65,6 +72,8 @@ def detect_command(
                            "(or use `fd infer` with a trained model)")
     path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split,
                              config=SimDetConfig(method=method, seed=seed))
+    record_methods(data, [method], producer="detect --simulated", kind="detections",
+                   output=path, config=SimDetConfig(method=method, seed=seed))
     n_fp = det.column("source_instance_token").null_count
     _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "
                    f"{det.num_rows} boxes, {n_fp} false positives")
@@ -96,6 +105,10 @@ def track_command(
     cfg = TrackerConfig(score_threshold, max_dist_car_m, max_dist_pedestrian_m, max_age)
     path, tracks, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
                                          split=split, method=method, config=cfg, oracle=oracle)
+    record = read_json(path.with_suffix(".json"), "track record")
+    record_methods(data, [record["method"]], producer="track", kind="tracks", output=path,
+                   config={"tracker": cfg, "oracle": oracle, "split": split},
+                   source=record["detections"])
     _console.print(f"{summary.detections} detections → {summary.tracks} tracks in "
                    f"{summary.scenes} scene(s); keyframes not covered (tracks broken there): "
                    f"{summary.breaks}")

@@ -19,6 +19,7 @@ from fd.options import device as parse_device
 from futuredet.config import Method, Preset, apply_overrides, make_config
 from pipeline.errors import FdInputError
 from pipeline.io import read_json
+from pipeline.methods import record_methods
 from pipeline.workspace import OutputKind
 
 TRAJECTRON = "trajectron"
@@ -120,6 +121,9 @@ def infer_command(
         r = infer_trajectron(run, data, tracks, output(out, OutputKind.FILE),
                              split=None if split == "all" else split, method=method, k=k,
                              device=device)
+        record_methods(data, [r.method], producer="infer --tracks", kind="predictions",
+                       output=r.path, config={**r.config, "infer": {"k": r.hypotheses}},
+                       source=r.tracks, run=run)
         _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "
                        f"hypotheses, {r.rows} rows, {r.agents_per_s:,.0f} agents/s")
         return
@@ -134,6 +138,8 @@ def infer_command(
 
     r = infer(run, data, out, split=None if split == "all" else split, method=method,
               batch_size=batch_size, device=device, overrides=tuple(set_ or ()))
+    record_methods(data, [r.method], producer="infer", kind=r.kind, output=r.out,
+                   config=r.config, run=run)
     t = Table(title=f"fd infer → {r.out}", show_header=False)
     t.add_row("method", r.method)
     t.add_row("frames", str(r.frames))

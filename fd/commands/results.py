@@ -34,13 +34,19 @@ def report_command(
     method: str = typer.Option(None, "--method", help="Plots: method(s), comma-separated."),
     threshold: float = typer.Option(None, "--threshold", min=0.0, max=100.0,
                                     help="pr: one current-frame threshold (m) [average of all]."),
+    base: str = typer.Option(None, "--base",
+                             help="ablation: the base method [the methods row with role base]."),
+    noise: str = typer.Option(None, "--noise",
+                              help="ablation: the base trained with another seed [role noise]."),
 ) -> None:
     """Paper-style tables (DuckDB SQL over `metrics`) and plots (PR curves, bird's-eye view)."""
     if (table is None) == (plot is None):
-        raise FdInputError("give exactly one of --table breakdown|results or --plot pr|bev")
+        raise FdInputError("give exactly one of --table breakdown|results|ablation or "
+                           "--plot pr|bev")
     output(out, OutputKind.FILE)
     if table is not None:
-        text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls)
+        text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls,
+                            base=base, noise=noise)
         if out is None:
             sys.stdout.write(text)
         else:

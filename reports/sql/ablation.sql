@@ -1,0 +1,77 @@
+-- Ablation table: one row per method that has settings (`method_settings`) and metrics, with
+-- the settings in which it differs from the base as one "Changes" column (key=value, by key;
+-- `key=–` where the method lacks a key the base has): a report's columns are fixed, so the
+-- changed settings are listed, not spread over columns. Then AP_f per subclass and mAP_f
+-- (subclass 'mean') at K=1 and K=5 and the mAP_f difference to the base in points (Δ).
+-- AP in percent, threshold-averaged (threshold_m IS NULL).
+-- Base: $base, else the method the `methods` table records with role 'base'. Noise: $noise,
+-- else the method recorded with role 'noise' (the base trained with another seed); its |Δ| at
+-- each K is the noise, and "Within noise" lists the K at which a row's |Δ| is smaller.
+-- Parameters: $class (e.g. 'car'), $base, $noise (method names or NULL).
+-- @title: Ablation: AP_f against the base
+-- @higher: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f
+-- @decimals 1: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | Δ K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f | Δ K=5 mAP_f
+WITH roles AS (
+    SELECT
+        coalesce($base, (SELECT min(method) FROM methods WHERE role = 'base')) AS base,
+        coalesce($noise, (SELECT min(method) FROM methods WHERE role = 'noise')) AS noise
+),
+s AS (SELECT method, "key", value FROM method_settings),
+base_s AS (SELECT "key", value FROM s WHERE method = (SELECT base FROM roles)),
+keys AS (SELECT DISTINCT "key" FROM s),
+changed AS (
+    SELECT
+        m.method,
+        string_agg(k."key" || '=' || CASE WHEN v."key" IS NULL THEN '–'
+                                         ELSE coalesce(v.value, 'null') END,
+                   ', ' ORDER BY k."key") AS changes
+    FROM (SELECT DISTINCT method FROM s) m
+    CROSS JOIN keys k
+    LEFT JOIN s v ON v.method = m.method AND v."key" = k."key"
+    LEFT JOIN base_s b ON b."key" = k."key"
+    WHERE (v."key" IS NOT NULL OR b."key" IS NOT NULL)
+      AND NOT (v."key" IS NOT NULL AND b."key" IS NOT NULL AND v.value IS NOT DISTINCT FROM b.value)
+    GROUP BY m.method
+),
+ap AS (
+    SELECT
+        method,
+        max(value) FILTER (WHERE k = 1 AND subclass = 'static') AS f1s,
+        max(value) FILTER (WHERE k = 1 AND subclass = 'linear') AS f1l,
+        max(value) FILTER (WHERE k = 1 AND subclass = 'nonlinear') AS f1n,
+        max(value) FILTER (WHERE k = 1 AND subclass = 'mean') AS f1m,
+        max(value) FILTER (WHERE k = 5 AND subclass = 'static') AS f5s,
+        max(value) FILTER (WHERE k = 5 AND subclass = 'linear') AS f5l,
+        max(value) FILTER (WHERE k = 5 AND subclass = 'nonlinear') AS f5n,
+        max(value) FILTER (WHERE k = 5 AND subclass = 'mean') AS f5m
+    FROM metrics
+    WHERE "class" = $class AND threshold_m IS NULL AND metric = 'AP_f'
+    GROUP BY method
+),
+rows AS (
+    SELECT ap.*, c.changes,
+           ap.f1m - b.f1m AS d1, ap.f5m - b.f5m AS d5,
+           abs(n.f1m - b.f1m) AS noise1, abs(n.f5m - b.f5m) AS noise5,
+           ap.method = (SELECT base FROM roles) AS is_base,
+           ap.method = (SELECT noise FROM roles) AS is_noise
+    FROM ap
+    JOIN (SELECT DISTINCT method FROM s) sm USING (method)
+    LEFT JOIN changed c USING (method)
+    JOIN ap b ON b.method = (SELECT base FROM roles)
+    LEFT JOIN ap n ON n.method = (SELECT noise FROM roles)
+)
+SELECT
+    method AS "Method",
+    CASE WHEN is_base THEN '(base)' ELSE coalesce(changes, '(none)') END AS "Changes",
+    round(100 * f1s, 1) AS "K=1 static AP_f", round(100 * f1l, 1) AS "K=1 linear AP_f",
+    round(100 * f1n, 1) AS "K=1 non-linear AP_f", round(100 * f1m, 1) AS "K=1 mAP_f",
+    round(100 * d1, 1) AS "Δ K=1 mAP_f",
+    round(100 * f5s, 1) AS "K=5 static AP_f", round(100 * f5l, 1) AS "K=5 linear AP_f",
+    round(100 * f5n, 1) AS "K=5 non-linear AP_f", round(100 * f5m, 1) AS "K=5 mAP_f",
+    round(100 * d5, 1) AS "Δ K=5 mAP_f",
+    CASE WHEN is_base OR is_noise THEN NULL
+         ELSE nullif(concat_ws(', ', CASE WHEN abs(d1) < noise1 THEN 'K=1' END,
+                                     CASE WHEN abs(d5) < noise5 THEN 'K=5' END), '')
+    END AS "Within noise"
+FROM rows
+ORDER BY NOT is_base, method
