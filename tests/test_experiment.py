@@ -1,0 +1,201 @@
+"""`fd experiment` on a tiny grid (toy world, --max-steps 2, a trained base and a decode-only
+variant): the report's ablation table, the no-op rerun, an interrupted run completed on rerun,
+the methods ⋈ metrics join of `fd query`, and bad TOML as one line with nothing written."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from toyworld import make_toy_workspace
+
+from fd.cli import main
+from fd.experiment import parse_experiment, resolve_experiment
+from pipeline.errors import FdInputError
+from reports.query import query_workspace
+
+TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
+       "car_speed_max_mps": 2.0}
+GRID = """
+[experiment]
+name = "tiny"
+split = "train"
+classes = ["car"]
+tables = ["results", "ablation"]
+
+[base]
+name = "fdet"
+model = "futuredet"
+[base.set]
+grid = { x_min_m = -12.8, x_max_m = 12.8, y_min_m = -12.8, y_max_m = 12.8, pillar_m = 0.8 }
+model = { pfn_channels = [16], layer_nums = [1, 1], layer_strides = [1, 2], layer_channels = [16, 32], up_channels = [32, 32], out_stride = 1, head_channels = 32, head_conv_channels = 16 }
+train = { num_workers = 0, validate = false, epochs = 1, batch_size = 1 }
+data = { val_split = "train", nsweeps = 2 }
+
+[variants.rank_first]
+set = { "decode.rank" = "first" }
+"""
+
+
+def run(argv, capsys) -> tuple[int, str]:
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in argv])
+    return exc.value.code, capsys.readouterr().err
+
+
+def mtimes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def metrics(e: Path) -> list[dict]:
+    return sorted(pq.read_table(e / "eval" / "metrics.parquet").to_pylist(),
+                  key=lambda r: tuple(str(v) for v in r.values()))
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exp")
+    ws = make_toy_workspace(root / "toy", **TOY)
+    toml = root / "tiny.toml"
+    toml.write_text(GRID)
+    e = root / "E"
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "run", str(toml), "--data", str(ws), "--out", str(e),
+              "--max-steps", "2"])
+    assert exc.value.code == 0
+    return ws, toml, e
+
+
+def test_grid_end_to_end_ablation_and_noop_rerun(grid, capsys):
+    ws, toml, e = grid
+    assert (e / "runs" / "fdet" / "checkpoints" / "last.pt").is_file()
+    assert not (e / "runs" / "rank_first").exists()  # decode-only: trained nothing
+    methods = {r["method"]: r for r in pq.read_table(e / "methods").to_pylist()}
+    assert methods["rank_first"]["run"] == str(e / "runs" / "fdet")
+    assert methods["rank_first"]["train_steps"] == methods["fdet"]["train_steps"] == 2
+    assert (methods["fdet"]["role"], methods["rank_first"]["role"]) == ("base", "variant")
+    csv = e.parent / "ablation.csv"
+    code, err = run(["report", "--table", "ablation", "--workspace", e, "--format", "csv",
+                     "--class", "car", "--out", csv], capsys)
+    assert code == 0, err
+    lines = csv.read_text().strip().splitlines()
+    assert lines[0].split(",")[:2] == ["Method", "Changes"]
+    assert "Δ K=1 mAP_f" in lines[0] and "Δ K=5 mAP_f" in lines[0] and \
+        "K=5 non-linear AP_f" in lines[0]
+    rows = [ln.split(",") for ln in lines[1:]]
+    assert [(r[0], r[1]) for r in rows] == [("fdet", "(base)"), ("rank_first", "decode.rank=first")]
+    assert rows[0][lines[0].split(",").index("Δ K=1 mAP_f")] == "0.0"
+    report = (e / "report.md").read_text()
+    assert "## ablation — car" in report and "Smoke run" in report
+    before = mtimes(e)
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2"],
+                    capsys)
+    assert code == 0 and "nothing to do" in err
+    assert mtimes(e) == before  # no file rewritten
+    code, err = run(["experiment", "status", toml, "--out", e], capsys)
+    assert code == 0
+
+
+def test_query_joins_metrics_to_settings(grid):
+    _, _, e = grid
+    sql = ("SELECT s.value AS rank, m.method, m.value FROM metrics m JOIN method_settings s "
+           "USING (method) WHERE s.key = 'decode.rank' AND m.metric = 'AP_f' AND "
+           "m.subclass = 'mean' AND m.k = 1 AND m.threshold_m IS NULL AND m.\"class\" = 'car' "
+           "ORDER BY m.method")
+    out = query_workspace(e, sql, "csv").strip().splitlines()
+    assert out[0] == "rank,method,value"
+    assert [ln.split(",")[:2] for ln in out[1:]] == [["last", "fdet"], ["first", "rank_first"]]
+
+
+def test_report_k_never_evaluated_is_one_line(grid, capsys):
+    _, _, e = grid
+    code, err = run(["report", "--table", "results", "--workspace", e, "--k", "3"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "K=3 was not evaluated" in err
+
+
+def test_interrupted_run_completes_with_identical_metrics(grid, tmp_path, capsys):
+    ws, toml, clean = grid
+    e = tmp_path / "E"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.Popen([sys.executable, "-m", "fd.cli", "experiment", "run", str(toml),
+                             "--data", str(ws), "--out", str(e), "--max-steps", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    marker = e / "state" / "infer-fdet.json"  # the first variant is done
+    deadline = time.monotonic() + 120
+    while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert marker.exists() and not (e / "report.md").exists()
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2"],
+                    capsys)
+    assert code == 0, err
+    assert "train →" not in err  # the base's run was done: not retrained
+    assert metrics(e) == metrics(clean)
+
+
+def test_runs_are_not_reused_past_max_steps_or_changed(grid, tmp_path, capsys):
+    """A run trained past --max-steps is no smoke run; a changed training setting does not
+    reuse the run trained with the old one; both refused with nothing written."""
+    ws, toml, clean = grid
+    e = tmp_path / "E"
+    shutil.copytree(clean, e)
+    before = mtimes(e)
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "1"],
+                    capsys)
+    assert code == 2 and "past --max-steps 1" in err
+    changed = tmp_path / "changed.toml"
+    changed.write_text(GRID.replace("out_stride = 1, head_channels = 32",
+                                    "out_stride = 1, head_channels = 16"))
+    code, err = run(["experiment", "run", changed, "--data", ws, "--out", e, "--max-steps", "2"],
+                    capsys)
+    assert code == 2 and "model.head_channels: 32 → 16" in err, err
+    assert mtimes(e) == before
+
+
+BAD = {
+    "unknown-key": GRID.replace('name = "tiny"', 'name = "tiny"\nepochs = 3'),
+    "unknown-config-key": GRID + '\n[variants.x]\nset = { "decode.nope" = 1 }\n',
+    "overrides-nothing": GRID + "\n[variants.same]\nset = {}\n",
+    "same-value": GRID + '\n[variants.same]\nset = { "decode.rank" = "last" }\n',
+    "duplicate": GRID + '\n[variants.rank_first]\nset = { "decode.rank" = "mean" }\n',
+    "base-name-twice": GRID + '\n[variants.fdet]\nset = { "decode.rank" = "mean" }\n',
+    "syntax": GRID + "\n[variants.x\n",
+    "only-unknown": GRID,
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_toml_one_line_nothing_written(case, grid, tmp_path, capsys):
+    ws = grid[0]
+    toml = tmp_path / "bad.toml"
+    toml.write_text(BAD[case])
+    e = tmp_path / "E"
+    extra = ["--only", "nope"] if case == "only-unknown" else []
+    before = mtimes(ws)
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *extra], capsys)
+    assert code == 2 and err.startswith("fd: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    assert not e.exists() and mtimes(ws) == before
+
+
+def test_parse_resolves_decode_only_and_noise():
+    text = GRID + ('\n[variants.seed1]\nset = { "train.seed" = 1 }\n'
+                   '\n[variants.sweeps1]\nretrain = true\nset = { "data.nsweeps" = 1 }\n')
+    text = text.replace('tables = ["results", "ablation"]',
+                        'tables = ["ablation"]\nnoise = "seed1"')
+    v = {x.name: x for x in resolve_experiment(parse_experiment(text, "t.toml"))}
+    assert (v["fdet"].run, v["rank_first"].run, v["seed1"].run, v["sweeps1"].run) == \
+        ("fdet", "fdet", "seed1", "sweeps1")
+    assert v["seed1"].role == "noise" and "decode.rank=first" in v["rank_first"].inference
+    bad = text.replace('"train.seed" = 1', '"train.seed" = 1, "decode.rank" = "mean"')
+    with pytest.raises(FdInputError, match="train.seed only"):
+        resolve_experiment(parse_experiment(bad, "t.toml"))
