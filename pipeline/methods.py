@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +110,14 @@ def training_record(run: Path) -> tuple[int | None, float | None]:
             total += last
         last = w
     return steps, total + last
+
+
+def methods_recorder(workspace: Path) -> Callable[..., list[Path]]:
+    """`record_methods` bound to `workspace`, once its methods folders are known writable
+    (checked before a command writes its output; creates nothing)."""
+    for sub in (METHODS_DIR, SETTINGS_DIR):
+        check_writable_dir(Path(workspace) / sub)
+    return functools.partial(record_methods, workspace)
 
 
 def record_methods(workspace: Path, methods: Sequence[str], *, producer: str, kind: str,

@@ -14,7 +14,7 @@ from baselines.tracking import TrackerConfig, write_tracks
 from fd.options import SEED_MAX, output
 from pipeline.errors import FdInputError
 from pipeline.io import read_json
-from pipeline.methods import record_methods
+from pipeline.methods import methods_recorder
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.workspace import OutputKind
 
@@ -40,15 +40,16 @@ def run_baselines_command(
 ) -> None:
     """Constant-position / stationary-only / constant-velocity forecasts from detections."""
     chosen = parse_baselines(methods)
+    record = methods_recorder(data)
     path, preds = write_baselines(data, detections, chosen, out=output(out, OutputKind.FILE),
                                   split=split,
                                   config=BaselineConfig(fallback_dt_s, static_min_iou),
                                   tracks=tracks)
-    record = read_json(path.with_suffix(".json"), "run-baselines record")
-    record_methods(data, preds.column("method").unique().to_pylist(), producer="run-baselines",
-                   kind="predictions", output=path, config=record["config"] | {
-                       "baselines": record["methods"], "split": split},
-                   source=record.get("tracks", record.get("detections")))
+    done = read_json(path.with_suffix(".json"), "run-baselines record")
+    record(preds.column("method").unique().to_pylist(), producer="run-baselines",
+           kind="predictions", output=path,
+           config=done["config"] | {"baselines": done["methods"], "split": split},
+           source=done.get("tracks", done.get("detections")))
     counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
         .aggregate([("detection_id", "count")]).to_pylist()
     for r in sorted(counts, key=lambda r: r["method"]):
@@ -70,10 +71,11 @@ def detect_command(
     if not simulated:
         raise FdInputError("only the simulated detector exists so far: pass --simulated "
                            "(or use `fd infer` with a trained model)")
+    record = methods_recorder(data)
     path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split,
                              config=SimDetConfig(method=method, seed=seed))
-    record_methods(data, [method], producer="detect --simulated", kind="detections",
-                   output=path, config=SimDetConfig(method=method, seed=seed))
+    record([method], producer="detect --simulated", kind="detections", output=path,
+           config=SimDetConfig(method=method, seed=seed))
     n_fp = det.column("source_instance_token").null_count
     _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "
                    f"{det.num_rows} boxes, {n_fp} false positives")
@@ -103,12 +105,12 @@ def track_command(
 ) -> None:
     """Detections → tracks (CenterPoint's greedy tracker, or --oracle identities)."""
     cfg = TrackerConfig(score_threshold, max_dist_car_m, max_dist_pedestrian_m, max_age)
+    record = methods_recorder(data)
     path, tracks, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
                                          split=split, method=method, config=cfg, oracle=oracle)
-    record = read_json(path.with_suffix(".json"), "track record")
-    record_methods(data, [record["method"]], producer="track", kind="tracks", output=path,
-                   config={"tracker": cfg, "oracle": oracle, "split": split},
-                   source=record["detections"])
+    done = read_json(path.with_suffix(".json"), "track record")
+    record([done["method"]], producer="track", kind="tracks", output=path,
+           config={"tracker": cfg, "oracle": oracle, "split": split}, source=done["detections"])
     _console.print(f"{summary.detections} detections → {summary.tracks} tracks in "
                    f"{summary.scenes} scene(s); keyframes not covered (tracks broken there): "
                    f"{summary.breaks}")

@@ -19,7 +19,7 @@ from fd.options import device as parse_device
 from futuredet.config import Method, Preset, apply_overrides, make_config
 from pipeline.errors import FdInputError
 from pipeline.io import read_json
-from pipeline.methods import record_methods
+from pipeline.methods import methods_recorder
 from pipeline.workspace import OutputKind
 
 TRAJECTRON = "trajectron"
@@ -111,6 +111,7 @@ def infer_command(
     """Run a trained model → detections (detector) or predictions (FutureDet, FaF*;
     Trajectron from tracks)."""
     device = parse_device(device)
+    record = methods_recorder(data)
     if _run_method(run) == TRAJECTRON:
         if tracks is None:
             raise FdInputError("a trajectron run forecasts tracks: pass --tracks NAME (fd track)")
@@ -121,9 +122,8 @@ def infer_command(
         r = infer_trajectron(run, data, tracks, output(out, OutputKind.FILE),
                              split=None if split == "all" else split, method=method, k=k,
                              device=device)
-        record_methods(data, [r.method], producer="infer --tracks", kind="predictions",
-                       output=r.path, config={**r.config, "infer": {"k": r.hypotheses}},
-                       source=r.tracks, run=run)
+        record([r.method], producer="infer --tracks", kind="predictions", output=r.path,
+               config={**r.config, "infer": {"k": r.hypotheses}}, source=r.tracks, run=run)
         _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "
                        f"hypotheses, {r.rows} rows, {r.agents_per_s:,.0f} agents/s")
         return
@@ -138,8 +138,7 @@ def infer_command(
 
     r = infer(run, data, out, split=None if split == "all" else split, method=method,
               batch_size=batch_size, device=device, overrides=tuple(set_ or ()))
-    record_methods(data, [r.method], producer="infer", kind=r.kind, output=r.out,
-                   config=r.config, run=run)
+    record([r.method], producer="infer", kind=r.kind, output=r.out, config=r.config, run=run)
     t = Table(title=f"fd infer → {r.out}", show_header=False)
     t.add_row("method", r.method)
     t.add_row("frames", str(r.frames))

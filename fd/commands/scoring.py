@@ -16,7 +16,7 @@ from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
 from pipeline.io import read_table, write_parquet_atomic
-from pipeline.methods import record_methods
+from pipeline.methods import methods_recorder
 from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
 from pipeline.workspace import OutputKind, Workspace
 
@@ -108,12 +108,13 @@ def import_command(
         table, summary = read_futuredet_json(file, method)
         kind = "predictions"
     _check_tokens(data, table)
+    record = methods_recorder(data)
     path = output(out if out is not None else Path(data) / kind / f"{method}.parquet",
                   OutputKind.FILE)
     write_parquet_atomic(table, path)
-    record_methods(data, table.column("method").unique().to_pylist() or [method],
-                   producer="import", kind=kind, output=path,
-                   config={"format": format.value, "file": str(file)}, source=file)
+    record(table.column("method").unique().to_pylist() or [method], producer="import",
+           kind=kind, output=path, config={"format": format.value, "file": str(file)},
+           source=file)
     Console().print(f"imported {summary} → {kind} table {path} ({table.num_rows} rows)")
 
 
