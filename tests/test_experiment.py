@@ -4,6 +4,8 @@ the methods ⋈ metrics join of `fd query`, and bad TOML as one line with nothin
 
 from __future__ import annotations
 
+import csv
+import io
 import os
 import shutil
 import signal
@@ -199,3 +201,46 @@ def test_parse_resolves_decode_only_and_noise():
     bad = text.replace('"train.seed" = 1', '"train.seed" = 1, "decode.rank" = "mean"')
     with pytest.raises(FdInputError, match="train.seed only"):
         resolve_experiment(parse_experiment(bad, "t.toml"))
+
+
+def test_ablation_sql_deltas_changes_and_noise(tmp_path):
+    """Hand-made metrics and settings: Δ in points against the base, the changed settings,
+    and "Within noise" against the seed variant's |Δ| (2.0 points at K=1, 3.0 at K=5)."""
+    import pyarrow as pa
+
+    from pipeline.io import write_parquet_atomic
+    from pipeline.methods import METHOD_SETTINGS, record_methods
+    from pipeline.schemas import METRICS
+    from reports.render import ReportFormat, ReportTable, report_table
+
+    mean = {"base": (0.50, 0.60), "seed1": (0.52, 0.57), "v1": (0.51, 0.65),
+            "v2": (0.40, 0.58), "nosettings": (0.9, 0.9)}
+    rows = [{"method": m, "class": "car", "subclass": sub, "metric": "AP_f", "k": k,
+             "threshold_m": None, "final_threshold_m": None,
+             "value": v[i] - (0.1 if sub == "static" else 0.0)}
+            for m, v in mean.items() for i, k in enumerate((1, 5))
+            for sub in ("static", "linear", "nonlinear", "mean")]
+    write_parquet_atomic(pa.Table.from_pylist(rows, schema=METRICS),
+                         tmp_path / "eval" / "metrics.parquet")
+    base = {"decode": {"rank": "last"}, "model": {"warp_modes": 2}, "train": {"seed": 0},
+            "extra": {"k": 1}}
+    configs = {"base": base, "seed1": {**base, "train": {"seed": 1}},
+               "v1": {**base, "decode": {"rank": "first"}},
+               "v2": {"decode": {"rank": "last"}, "model": {"warp_modes": 0},
+                      "train": {"seed": 0}}, "detections_only": base}
+    roles = {"base": "base", "seed1": "noise"}
+    for m, cfg in configs.items():
+        record_methods(tmp_path, [m], producer="test", kind="predictions",
+                       output=tmp_path / f"{m}.parquet", config=cfg, role=roles.get(m, "variant"))
+    assert pq.read_table(tmp_path / "method_settings" / "v2.parquet").schema == METHOD_SETTINGS
+    text = report_table(ReportTable.ABLATION, workspace=tmp_path, fmt=ReportFormat.CSV,
+                        cls="car")
+    got = {r["Method"]: r for r in csv.DictReader(io.StringIO(text))}
+    assert list(got) == ["base", "seed1", "v1", "v2"]
+    assert got["base"]["Changes"] == "(base)" and got["seed1"]["Changes"] == "train.seed=1"
+    assert got["v1"]["Changes"] == "decode.rank=first"
+    assert got["v2"]["Changes"] == "extra.k=–, model.warp_modes=0"
+    assert [got[m]["Δ K=1 mAP_f"] for m in got] == ["0.0", "2.0", "1.0", "-10.0"]
+    assert [got[m]["Δ K=5 mAP_f"] for m in got] == ["0.0", "-3.0", "5.0", "-2.0"]
+    assert [got[m]["Within noise"] for m in got] == ["", "", "K=1", "K=5"]
+    assert got["v2"]["K=1 static AP_f"] == "30.0" and got["v1"]["K=5 mAP_f"] == "65.0"
