@@ -34,14 +34,21 @@ import hashlib
 import json
 import math
 import re
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from futuredet.config import INFERENCE_KEYS, Method, Preset, apply_overrides, is_inference_key, \
-    make_config
+import tomllib
+
+from futuredet.config import (
+    INFERENCE_KEYS,
+    Method,
+    Preset,
+    apply_overrides,
+    is_inference_key,
+    make_config,
+)
 from futuredet.config import config_to_json as futuredet_json
 from pipeline.errors import FdInputError
 from pipeline.io import read_json, to_jsonable, write_bytes_atomic, write_json_atomic
@@ -285,7 +292,8 @@ def _resolved_config(v: VariantSpec, where: str) -> dict:
     label = f"{where}: variant {v.name}"
     try:
         if v.model == TRAJECTRON:
-            from trajectron.config import config_to_json, make_config as trajectron_config
+            from trajectron.config import config_to_json
+            from trajectron.config import make_config as trajectron_config
 
             return config_to_json(trajectron_config(v.overrides))
         return futuredet_json(apply_overrides(make_config(Method(v.model), Preset(v.preset)),
@@ -435,6 +443,14 @@ class _Grid:
         rec = self.state.get(stage)
         return key is not None and rec is not None and rec.get("key") == key and \
             all(Path(p).exists() for p in outputs)
+
+    def current_stage(self, stage: str, key: str | None, out: Path, what: str,
+                      echo: Callable[[str], None]) -> bool:
+        """Whether `stage` is done with `key` and its output `out` (said with `what`)."""
+        if self.done(stage, key, out):
+            echo(f"  {what}: {out}")
+            return True
+        return False
 
     def mark(self, stage: str, key: str, **info: Any) -> None:
         rec = {"key": key, **info}
@@ -690,8 +706,7 @@ def _methods(grid: _Grid, v: Variant, names: Sequence[str], *, producer: str, ki
 
 def _infer(grid: _Grid, v: Variant, data: Path, echo: Callable[[str], None]) -> list[str]:
     stage, key, out = f"infer-{v.name}", grid.infer_key(v), grid.output(v)
-    if grid.done(stage, key, out):
-        echo(f"  inferred: {out}")
+    if grid.current_stage(stage, key, out, "inferred", echo):
         return []
     run = grid.run_dir(v)
     split = grid.spec.split
@@ -722,8 +737,7 @@ def _baselines(grid: _Grid, v: Variant, data: Path, echo: Callable[[str], None])
     from baselines.constant import BaselineConfig, parse_baselines, write_baselines
 
     stage, key, out = f"baselines-{v.name}", grid.final_key(v), grid.final_output(v)
-    if grid.done(stage, key, out):
-        echo(f"  forecast: {out}")
+    if grid.current_stage(stage, key, out, "forecast", echo):
         return []
     det = grid.output(v)
     config = BaselineConfig()
@@ -745,7 +759,7 @@ def _track(grid: _Grid, det: Variant, data: Path, echo: Callable[[str], None]) -
     stage, key, out = f"track-{det.name}", grid.track_key(det), grid.tracks_path(det)
     if key is None:
         raise FdInputError(f"tracks of {det.name}: its detections are not inferred yet")
-    if grid.done(stage, key, out):
+    if grid.current_stage(stage, key, out, "tracked", echo):
         return []
     cfg = TrackerConfig()
     write_tracks(data, str(grid.output(det)), out=out, split=grid.spec.split,
@@ -812,18 +826,18 @@ def report_text(grid: _Grid, evaluated: Sequence[str]) -> str:
     base = grid.variants[0]
     noise = next((v for v in grid.variants if v.role == "noise"), None)
     lines = [f"# Experiment {spec.name}", "",
-             f"`{_where(spec.path)}`: {len(grid.variants)} variant(s), {len(evaluated)} "
+             (f"`{_where(spec.path)}`: {len(grid.variants)} variant(s), {len(evaluated)} "
              f"method(s) evaluated on split `{spec.split}`, K = 1 and 5 "
-             "(`E/experiment.json` holds the resolved grid).", ""]
+             "(`E/experiment.json` holds the resolved grid)."), ""]
     if grid.max_steps is not None:
-        lines += [f"**Smoke run**: every run stopped at `--max-steps {grid.max_steps}`; "
-                  "these numbers do not measure the declared schedule.", ""]
+        lines += [(f"**Smoke run**: every run stopped at `--max-steps {grid.max_steps}`; "
+                  "these numbers do not measure the declared schedule."), ""]
     missing = [m for v in grid.variants for m in v.evaluated if m not in evaluated]
     if missing:
         lines += [f"Not evaluated yet: {', '.join(missing)}.", ""]
     if noise is not None:
-        lines += [f"Noise: `{noise.name}` is the base trained with another seed; a difference "
-                  "to the base smaller than theirs is listed under *Within noise*.", ""]
+        lines += [(f"Noise: `{noise.name}` is the base trained with another seed; a difference "
+                  "to the base smaller than theirs is listed under *Within noise*."), ""]
     for table in spec.tables:
         for cls in spec.classes:
             for k in (KS if table == "breakdown" else (1,)):

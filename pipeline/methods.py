@@ -17,9 +17,9 @@ methods row, so a methods row always has its settings.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
-import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -91,8 +91,12 @@ def training_record(run: Path) -> tuple[int | None, float | None]:
     """(optimizer steps of RUN/checkpoints/last.pt, training seconds) of a run folder; the
     seconds are the train_log's `wall_s` summed over the processes that trained it (each
     restarts `wall_s`; up to each one's last logged row). (None, None) without a checkpoint."""
-    from pipeline.checkpoints import CHECKPOINT, TRAIN_LOG_FILE, load_checkpoint, \
-        training_position  # torch: only where there was training
+    from pipeline.checkpoints import (
+        CHECKPOINT,
+        TRAIN_LOG_FILE,
+        load_checkpoint,
+        training_position,  # torch: only where there was training
+    )
 
     ckpt = Path(run) / CHECKPOINT
     if not ckpt.is_file():

@@ -17,8 +17,13 @@ from futuredet.config import Method, apply_overrides, make_config
 from futuredet.train import train
 from pipeline.errors import FdInputError
 from pipeline.io import write_bytes_atomic, write_parquet_atomic
-from pipeline.methods import METHOD_SETTINGS, METHODS, record_methods, settings_rows, \
-    training_record
+from pipeline.methods import (
+    METHOD_SETTINGS,
+    METHODS,
+    record_methods,
+    settings_rows,
+    training_record,
+)
 from pipeline.schemas import TRAIN_LOG
 from reports.query import query_workspace
 from trajectron.config import make_config as trajectron_config

@@ -14,8 +14,15 @@ from fd.options import output
 from pipeline.workspace import OutputKind
 
 app = typer.Typer(help="A TOML grid of training runs and decodings → one evaluation and "
-                       "E/report.md (resumable).", no_args_is_help=True)
+                       "E/report.md (resumable).", invoke_without_command=True)
 _console = Console(stderr=True)
+
+
+@app.callback()
+def _group(ctx: typer.Context) -> None:
+    """A TOML grid of training runs and decodings → one evaluation and E/report.md."""
+    if ctx.invoked_subcommand is None:  # `fd experiment` alone: the help is the answer
+        typer.echo(ctx.get_help())
 
 
 @app.command("run")
