@@ -9,6 +9,7 @@ Workspace layout (one folder per workspace):
     prepare.json                                                          (resolved config)
     detections/<method>.parquet, predictions/<method>.parquet
     eval/metrics.parquet, eval/matches.parquet, eval/evaluate.json        (fd evaluate)
+    methods/<method>.parquet, method_settings/<method>.parquet     (every writer: `pipeline.methods`)
 
 Value rules (`validate`, checked by every writer of `detections` / `predictions` and by every
 reader of them and of submission JSON):

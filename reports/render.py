@@ -164,7 +164,8 @@ def _fmt(v, digits: int | None) -> str:
 
 
 _LATEX_ESC = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
-              "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}", "\\": r"\textbackslash{}"}
+              "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}", "\\": r"\textbackslash{}",
+              "Δ": r"$\Delta$"}
 
 
 def _latex(s: str) -> str:
