@@ -33,17 +33,16 @@ def make_toy_workspace(root: Path, *, scenes: int = 1, frames: int = 4, nsweeps:
                        cars: int = 3, pedestrians: int = 2, seed: int = 0,
                        extent_m: float = 20.0, points_per_object: int = 150,
                        ground_points: int = 2000, split: str = "train",
-                       car_speed_max_mps: float = 8.0,
-                       ego_xy: tuple[float, float] = (5.0, -3.0)) -> Path:
+                       car_speed_max_mps: float = 8.0) -> Path:
     """Write `root`/{samples,sweeps,gt_tracks,gt_boxes}/toy.parquet, prepare.json and point
-    files under `root`/data. Ego at global `ego_xy` with yaw 0.3 rad and z 1.8 m (so the
+    files under `root`/data. Ego at the global origin with yaw 0.3 rad and z 1.8 m (so the
     keyframe LiDAR frame differs from the global frame). Returns root."""
     rng = np.random.default_rng(seed)
     root = Path(root)
     data = root / "data"
     (data / "samples").mkdir(parents=True, exist_ok=True)
     (data / "sweeps").mkdir(parents=True, exist_ok=True)
-    ego_yaw, ego_t = 0.3, np.array([*ego_xy, 1.8])
+    ego_yaw, ego_t = 0.3, np.array([5.0, -3.0, 1.8])
     c, s = np.cos(ego_yaw), np.sin(ego_yaw)
     l2g = np.eye(4)
     l2g[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
@@ -137,25 +136,3 @@ def make_toy_workspace(root: Path, *, scenes: int = 1, frames: int = 4, nsweeps:
     write_json_atomic({"dataroot": str(root), "version": "toy", "nsweeps": nsweeps},
                       root / "prepare.json")
     return root
-
-
-def add_toy_map(root: Path, mask: np.ndarray, scenes: int = 1) -> Path:
-    """Give a toy workspace the nuScenes map tables: `root`/toy/scene.json (scenes scene0 …,
-    one log), `root`/toy/map.json and the semantic-prior PNG `root`/maps/toymap.png of `mask`
-    ((H, W) uint8, 255 = drivable, row 0 = north, 0.1 m/px from the global origin). Returns
-    the PNG's path."""
-    import cv2
-
-    root = Path(root)
-    for sub in ("maps", "toy"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
-    ok, png = cv2.imencode(".png", np.asarray(mask, np.uint8))
-    assert ok
-    (root / "maps" / "toymap.png").write_bytes(png.tobytes())
-    scene = [{"token": f"scene{sc}", "log_token": "toylog", "name": f"toy-{sc:04d}"}
-             for sc in range(scenes)]
-    maps = [{"category": "semantic_prior", "token": "toymap", "filename": "maps/toymap.png",
-             "log_tokens": ["toylog"]}]
-    write_json_atomic(scene, root / "toy" / "scene.json")
-    write_json_atomic(maps, root / "toy" / "map.json")
-    return root / "maps" / "toymap.png"
