@@ -131,12 +131,13 @@ def test_interrupted_run_completes_with_identical_metrics(grid, tmp_path, capsys
                              "--data", str(ws), "--out", str(e), "--max-steps", "2"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     marker = e / "state" / "infer-fdet.json"  # the first variant is done
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # generous: the 2 cores are shared
     while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert marker.exists() and not (e / "report.md").exists()
+    assert marker.exists(), "the first variant did not finish"
+    assert not (e / "report.md").exists(), "the run finished before the kill"
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2"],
                     capsys)
     assert code == 0, err
