@@ -230,4 +230,4 @@ def test_compile_without_a_cxx_compiler_warns_once_and_runs_eager(toy, monkeypat
     batch = _batch(cfg, toy)
     hm, code, flow = model(batch["points"], batch["batch_size"])
     loss, _ = detection_loss(hm, code, batch, cfg, flow)
-    assert float(loss) == _loss(cfg, batch)[0]  # eager: the very same arithmetic
+    assert float(loss.detach()) == _loss(cfg, batch)[0]  # eager: the very same arithmetic

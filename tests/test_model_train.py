@@ -251,7 +251,8 @@ def test_infer_accepts_only_inference_keys(toy, tmp_path):
     a key the trained network depends on is an error naming it and what may be set."""
     train(small("epochs=1", "validate=false"), toy, tmp_path / "run", max_steps=1, progress=False)
     assert INFERENCE_KEYS == ("decode.*", "data.nsweeps", "data.allow_missing_sweeps",
-                              "data.remove_close_m", "train.precision")
+                              "data.remove_close_m", "data.point_cache", "train.precision",
+                              "train.memory_format")
     for key in ["head_channels=8", "model.warp_modes=0", "classes=car", "data.step_dt_s=0.25",
                 "target.vel_scale_mps=2", "train.lr_max=1", "grid.pillar_m=0.4",
                 "augment=false", "data.train_split=val"]:
