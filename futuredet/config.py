@@ -71,6 +71,13 @@ class Encoder(str, enum.Enum):
     VOXEL = "voxel"  # mean-of-points voxels + dense 3D convolutions (`futuredet.voxels`)
 
 
+class PasteLevel(str, enum.Enum):
+    """What copy-paste pastes of a database entry (each with its points at the keyframe)."""
+
+    TRAJECTORY = "trajectory"  # all 7 boxes: the pasted object's future is supervised too
+    OBJECT = "object"  # step 0's box only (CenterPoint's GT sampling): no future boxes
+
+
 class WarpCarry(str, enum.Enum):
     """What a cell carries on to the next step of FutureDet's warped recurrence."""
 
@@ -157,6 +164,7 @@ class DataConfig:
     paste_nonlinear: int = 6
     paste_min_pts: int = 5  # database entries need this many LiDAR points at step 0
     paste_rotate: bool = True  # rotate pasted trajectories about the sensor (whole future)
+    paste_level: PasteLevel = PasteLevel.TRAJECTORY
 
 
 @dataclass(frozen=True)
@@ -386,7 +394,7 @@ def apply_inference_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 # Version of the config.json record a run writes. Adding, removing or renaming a field bumps
 # it, with a step in `migrate_config` that turns older records into the new layout (giving
 # an added field the value older runs were trained with).
-CONFIG_VERSION = 2
+CONFIG_VERSION = 3
 
 # Version 0 (no config_version: runs written before it existed): keys those runs may lack, with
 # the values they were trained with (they predate the field, whose default differs)
@@ -400,6 +408,8 @@ _V1_ADDED = {("model", "encoder"): Encoder.PILLARS.value, ("model", "map_channel
              ("train", "memory_format"): MemoryFormat.CHANNELS_LAST.value,
              ("train", "compile"): False,
              ("data", "point_cache"): False}
+# Version 2 → 3: keys added, with the values version-2 runs were trained with
+_V2_ADDED = {("data", "paste_level"): PasteLevel.TRAJECTORY.value}
 
 
 def config_to_json(cfg: Config) -> dict[str, Any]:
@@ -410,8 +420,8 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     """A run's config record of any version → the current layout, without config_version.
 
-    Versions 0 and 1: the keys of `_V1_ADDED` they lack get the values those runs were
-    trained with. Version 0 (unversioned) also: the keys of `_V0_MISSING` likewise, and every
+    Versions 0 … 2: the keys of `_V2_ADDED` (and for 0 and 1 of `_V1_ADDED`) they lack get the
+    values those runs were trained with. Version 0 (unversioned) also: the keys of `_V0_MISSING` likewise, and every
     other key it lacks its dataclass default, as the unversioned reader did. Raises
     FdInputError for an unknown version."""
     version = record.get("config_version", 0)
@@ -422,6 +432,8 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     out = {k: v for k, v in record.items() if k != "config_version"}
     if version <= 1:
         out = _with_missing(out, _V1_ADDED)
+    if version <= 2:
+        out = _with_missing(out, _V2_ADDED)
     if version == 0:
         out = _with_defaults(_with_missing(out, _V0_MISSING), to_jsonable(Config()))
     return out

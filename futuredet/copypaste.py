@@ -10,8 +10,10 @@ the object), dropped when any of their boxes at any step overlaps a box already 
 or pasted before (BEV circle test over all step pairs), and the frame's points inside a
 pasted step-0 box are removed. With `on_map` (the map channel on), a pasted car must also
 keep its box centre on the drivable-area mask at every step; pedestrians are not checked (the
-simulated world's mask is the roadway, and pedestrians walk on the sidewalks). The database is
-cached as Parquet in the run folder.
+simulated world's mask is the roadway, and pedestrians walk on the sidewalks). With
+`data.paste_level=object` (the standard, object-level sampler) a pasted entry keeps only its
+step-0 box: its future steps are NaN, so they have no targets, and only step 0 is tested for
+overlap. The database is cached as Parquet in the run folder.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from futuredet.augment import GlobalAug
-from futuredet.config import Config
+from futuredet.config import Config, PasteLevel
 from futuredet.frames import Frame, load_points
 from futuredet.pointcache import PointCache
 from pipeline.io import read_table, write_parquet_atomic
@@ -149,6 +151,8 @@ def paste(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, db: Traject
     rots = rng.uniform(-np.pi, np.pi, len(cand)) if d.paste_rotate else np.zeros(len(cand))
     cand_boxes = np.stack([GlobalAug(rot_rad=float(r)).boxes(db.boxes[e])
                            for e, r in zip(cand, rots)]) if len(cand) else np.zeros((0, NUM_STEPS, 9))
+    if d.paste_level is PasteLevel.OBJECT:
+        cand_boxes[:, 1:] = np.nan
     occ = boxes if occupied is None else occupied
     occ_flat = occ.reshape(-1, 9)
     occ_flat = occ_flat[np.isfinite(occ_flat[:, 0])]

@@ -158,7 +158,7 @@ def test_generic_settings_overrides_and_strict_records():
 def test_config_json_round_trip():
     cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
     record = config_to_json(cfg)
-    assert record["config_version"] == CONFIG_VERSION == 2
+    assert record["config_version"] == CONFIG_VERSION == 3
     assert config_from_json(record) == cfg
 
 
@@ -179,9 +179,9 @@ def test_unknown_or_missing_config_keys_are_errors_naming_them():
     record["model"]["warp_carry"] = "median"
     with pytest.raises(FdInputError, match="model.warp_carry = 'median' is not one of"):
         config_from_json(record)
-    with pytest.raises(FdInputError, match="config_version 3: this fd reads run configs of "
-                       "version 0 … 2 only"):
-        config_from_json({**config_to_json(make_config()), "config_version": 3})
+    with pytest.raises(FdInputError, match="config_version 4: this fd reads run configs of "
+                       "version 0 … 3 only"):
+        config_from_json({**config_to_json(make_config()), "config_version": 4})
 
 
 # --- geometry / augmentation ----------------------------------------------------------------
@@ -695,7 +695,8 @@ def test_step0_weight_mixes_the_step_losses():
 def test_old_run_config_loads_to_the_values_it_loaded_to_before():
     """tests/data/futuredet_config_v0.json is the config.json the code before config_version
     wrote for `fd train --config futuredet --max-steps 3` on a toy world (small grid); it
-    loaded to exactly its own values (and, since version 2, the pillar encoder without a map)."""
+    loaded to exactly its own values (and, since version 2, the pillar encoder without a map;
+    since version 3, trajectory-level copy-paste)."""
     old = json.loads(V0_CONFIG.read_text())
     assert "config_version" not in old
     cfg = config_from_json(old)
@@ -706,7 +707,7 @@ def test_old_run_config_loads_to_the_values_it_loaded_to_before():
                      "voxel_channels": [16, 32]}
     # and the loader / layout keys, with the values those runs ran with
     later = {"train": {"memory_format": "channels_last", "compile": False},
-             "data": {"point_cache": False}}
+             "data": {"point_cache": False, "paste_level": "trajectory"}}
     assert now == {k: {**v, **later.get(k, {})} if isinstance(v, dict) else v
                    for k, v in old.items()}
     assert cfg.method is Method.FUTUREDET and cfg.grid.pillar_m == 0.2

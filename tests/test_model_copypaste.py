@@ -119,3 +119,34 @@ def test_empty_database_round_trip(tmp_path, world):
     pts = np.zeros((4, 5), np.float32)
     out = paste(pts, frames[0].boxes, frames[0].labels, back, np.random.default_rng(0), cfg)
     assert len(out[3]) == 0 and out[0] is pts
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_object_level_paste_keeps_step_0_only(world, seed):
+    """`data.paste_level=object`: the same draw as trajectory level, each pasted entry with its
+    rotated step-0 box and NaN future boxes, so targets gain pasted objects at step 0 only."""
+    from futuredet.targets import build_targets
+
+    cfg, frames, db = world
+    cfg_t = apply_overrides(cfg, ["paste_static=2", "paste_linear=3", "paste_nonlinear=6"])
+    cfg_o = apply_overrides(cfg_t, ["paste_level=object"])
+    frame = frames[seed % len(frames)]
+    pts = load_points(frame, cfg)
+    m = len(frame.boxes)
+    _, boxes_t, _, ent_t = paste(pts, frame.boxes, frame.labels, db, np.random.default_rng(seed),
+                                 cfg_t)
+    pts_o, boxes_o, labels_o, ent_o = paste(pts, frame.boxes, frame.labels, db,
+                                            np.random.default_rng(seed), cfg_o)
+    assert len(ent_o) >= len(ent_t) > 0  # only step 0 can collide at object level
+    assert set(ent_t.tolist()) <= set(ent_o.tolist())
+    pasted = boxes_o[m:]
+    assert np.isfinite(pasted[:, 0]).all() and np.isnan(pasted[:, 1:]).all()
+    for b, e in zip(pasted, ent_o):
+        src = db.boxes[e]
+        rot = np.arctan2(b[0, 1], b[0, 0]) - np.arctan2(src[0, 1], src[0, 0])
+        np.testing.assert_allclose(GlobalAug(rot_rad=rot).boxes(src)[0], b[0], atol=1e-6)
+        assert points_in_moving_box(pts_o, b[0]).sum() >= len(db.entry_points(e))
+    plain = build_targets(frame.boxes, frame.labels, cfg_o)["mask"].sum(axis=(1, 2))
+    obj = build_targets(boxes_o, labels_o, cfg_o)["mask"].sum(axis=(1, 2))
+    assert obj[0] == plain[0] + len(ent_o)
+    np.testing.assert_array_equal(obj[1:], plain[1:])
