@@ -1,7 +1,9 @@
 """`fd demo`: the main job, end to end on the embedded default (the simulated world).
 
 synth (default world) → prepare → simulated detector → baselines (cp, cp-static, cv) →
-evaluate (paper profile, K = 1 and 5) → breakdown report (paper Table 1) and plots.
+evaluate (paper profile, K = 1 and 5) → breakdown report (paper Table 1) and plots. The
+detections and predictions get their `methods` rows as `fd detect` / `fd run-baselines` write
+them.
 
 Every stage writes into one workspace folder and is skipped on a rerun when its output is
 already there (each stage's output is written atomically, so "there" means "finished").
@@ -18,8 +20,10 @@ from rich.console import Console
 from rich.table import Table
 
 from baselines.constant import Baseline, write_baselines
+from fd.commands.detections import record_baselines, record_simdet
 from pipeline.evaluate import evaluate_workspace
 from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomic
+from pipeline.methods import methods_recorder
 from pipeline.prepare import prepare_workspace
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.synth import SynthConfig, synthesize
@@ -84,12 +88,21 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
           lambda: synthesize(synth_cfg, dataroot, workers=config.workers))
     stage("prepare", ws / "prepare.json",
           lambda: prepare_workspace(dataroot, synth_cfg.version, ws, workers=config.workers))
-    stage("detect (simulated)", det_path,
-          lambda: write_simdet(ws, det_path, split=config.split,
-                               config=SimDetConfig(seed=config.seed)))
-    stage("baselines", pred_path,
-          lambda: write_baselines(ws, DETECTIONS, [Baseline(b) for b in BASELINES], pred_path,
-                                  split=config.split))
+
+    def detect() -> None:
+        simdet = SimDetConfig(method=DETECTIONS, seed=config.seed)
+        record = methods_recorder(ws)
+        path, _ = write_simdet(ws, det_path, split=config.split, config=simdet)
+        record_simdet(record, path, simdet)
+
+    def baselines() -> None:
+        record = methods_recorder(ws)
+        path, preds = write_baselines(ws, DETECTIONS, [Baseline(b) for b in BASELINES],
+                                      pred_path, split=config.split)
+        record_baselines(record, path, preds, config.split)
+
+    stage("detect (simulated)", det_path, detect)
+    stage("baselines", pred_path, baselines)
     stage("evaluate", eval_dir / "evaluate.json",
           lambda: evaluate_workspace(ws, pred_path, split=config.split, classes=config.classes,
                                      ks=config.ks, out=eval_dir))

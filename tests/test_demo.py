@@ -57,6 +57,24 @@ def test_outputs(demo):
     assert demo.skipped == []
 
 
+def test_methods_rows(demo):
+    """The demo's detections and predictions are traceable like fd detect's and run-baselines'."""
+    con = connect_workspace(demo.out)
+    rows = con.execute("SELECT method, producer, kind, source_method IS NULL FROM methods "
+                       "ORDER BY method").fetchall()
+    assert [r[:3] for r in rows] == [
+        ("simdet", "detect --simulated", "detections"),
+        ("simdet+cp", "run-baselines", "predictions"),
+        ("simdet+cp-static", "run-baselines", "predictions"),
+        ("simdet+cv", "run-baselines", "predictions")]
+    seeds = con.execute("SELECT value FROM method_settings WHERE method = 'simdet' "
+                        "AND key = 'seed'").fetchall()
+    assert seeds == [("0",)]
+    split = con.execute("SELECT value FROM method_settings WHERE method = 'simdet+cv' "
+                        "AND key = 'split'").fetchall()
+    assert split == [("val",)]
+
+
 def test_rerun_reuses_every_stage(tmp_path):
     """A small world of its own (the module's demo is never written to after it is made)."""
     small = DemoConfig(out=tmp_path / "ws", scenes=3, duration_s=6.0)

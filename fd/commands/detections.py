@@ -3,8 +3,10 @@ baselines' forecasts."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.compute as pc
 import typer
 from rich.console import Console
@@ -19,6 +21,23 @@ from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.workspace import OutputKind
 
 _console = Console(stderr=True)
+
+
+def record_simdet(record: Callable[..., list[Path]], path: Path, config: SimDetConfig) -> None:
+    """The methods row of the simulated detections at `path` (`record`: `methods_recorder`)."""
+    record([config.method], producer="detect --simulated", kind="detections", output=path,
+           config=config)
+
+
+def record_baselines(record: Callable[..., list[Path]], path: Path, preds: pa.Table,
+                     split: str | None) -> None:
+    """The methods rows of the baselines' predictions `preds` written to `path`, from the
+    record written beside it."""
+    done = read_json(path.with_suffix(".json"), "run-baselines record")
+    record(preds.column("method").unique().to_pylist(), producer="run-baselines",
+           kind="predictions", output=path,
+           config=done["config"] | {"baselines": done["methods"], "split": split},
+           source=done.get("tracks", done.get("detections")))
 
 
 def run_baselines_command(
@@ -45,11 +64,7 @@ def run_baselines_command(
                                   split=split,
                                   config=BaselineConfig(fallback_dt_s, static_min_iou),
                                   tracks=tracks)
-    done = read_json(path.with_suffix(".json"), "run-baselines record")
-    record(preds.column("method").unique().to_pylist(), producer="run-baselines",
-           kind="predictions", output=path,
-           config=done["config"] | {"baselines": done["methods"], "split": split},
-           source=done.get("tracks", done.get("detections")))
+    record_baselines(record, path, preds, split)
     counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
         .aggregate([("detection_id", "count")]).to_pylist()
     for r in sorted(counts, key=lambda r: r["method"]):
@@ -74,8 +89,7 @@ def detect_command(
     record = methods_recorder(data)
     path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split,
                              config=SimDetConfig(method=method, seed=seed))
-    record([method], producer="detect --simulated", kind="detections", output=path,
-           config=SimDetConfig(method=method, seed=seed))
+    record_simdet(record, path, SimDetConfig(method=method, seed=seed))
     n_fp = det.column("source_instance_token").null_count
     _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "
                    f"{det.num_rows} boxes, {n_fp} false positives")
