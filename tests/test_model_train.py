@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 import futuredet.train as train_mod
 from fd.cli import app, main
-from futuredet.config import INFERENCE_KEYS, Method, apply_overrides, make_config
+from futuredet.config import CONFIG_VERSION, INFERENCE_KEYS, Method, apply_overrides, make_config
 from futuredet.frames import load_frames
 from futuredet.infer import infer, load_run
 from futuredet.train import epoch_order, train
@@ -273,7 +273,7 @@ def test_infer_accepts_only_inference_keys(toy, tmp_path):
     assert r.rows == 4 * 2 * 3  # every frame: 3 peaks per class above a zero threshold
     # the run's own record is unchanged
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert saved["config_version"] == 2 and saved["decode"]["max_per_class"] == 100
+    assert saved["config_version"] == CONFIG_VERSION and saved["decode"]["max_per_class"] == 100
 
 
 def test_cli_infer_rejects_a_network_key(toy, tmp_path, capsys):
