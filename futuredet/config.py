@@ -420,8 +420,8 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     """A run's config record of any version → the current layout, without config_version.
 
-    Versions 0 … 2: the keys of `_V2_ADDED` (and for 0 and 1 of `_V1_ADDED`) they lack get the
-    values those runs were trained with. Version 0 (unversioned) also: the keys of `_V0_MISSING` likewise, and every
+    Versions 0 … 2: the keys of `_V1_ADDED` and `_V2_ADDED` they lack get the values those runs
+    were trained with. Version 0 (unversioned) also: the keys of `_V0_MISSING` likewise, and every
     other key it lacks its dataclass default, as the unversioned reader did. Raises
     FdInputError for an unknown version."""
     version = record.get("config_version", 0)
@@ -430,7 +430,9 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
         raise FdInputError(f"config_version {version!r}: this fd reads run configs of version "
                            f"0 … {CONFIG_VERSION} only")
     out = {k: v for k, v in record.items() if k != "config_version"}
-    if version <= 1:
+    if version <= 2:
+        # version 2 also names the records of the training fast path's commits before the
+        # encoder and map keys were merged in: those were trained with pillars and no map
         out = _with_missing(out, _V1_ADDED)
     if version <= 2:
         out = _with_missing(out, _V2_ADDED)

@@ -23,8 +23,10 @@ from futuredet.config import (
     CONFIG_VERSION,
     Encoder,
     GridConfig,
+    Method,
     apply_overrides,
     config_from_json,
+    config_to_json,
     make_config,
 )
 from futuredet.copypaste import TrajectoryDB, build_database, paste
@@ -280,6 +282,20 @@ def test_cli_train_and_infer_with_the_map_channel(map_world, map_run, tmp_path):
     assert out.exists()
     with pytest.raises(ValueError, match="pass the batch's map raster"):
         model(torch.zeros((1, 6)), 1)
+
+
+def test_version_2_record_without_the_encoder_keys_loads_as_pillars():
+    """The training fast path's commits wrote version 2 before the encoder and map keys were
+    merged in (the default world's 5-epoch FutureDet run of docs/results/training_speed.md is
+    one): such a record loads as pillars without a map and trajectory copy-paste."""
+    record = config_to_json(make_config(Method.FUTUREDET))
+    record["config_version"] = 2
+    for key in ("encoder", "map_channel", "voxel_z_m", "voxel_channels"):
+        del record["model"][key]
+    del record["data"]["paste_level"]
+    cfg = config_from_json(record)
+    assert cfg == make_config(Method.FUTUREDET)
+    assert cfg.model.encoder is Encoder.PILLARS and cfg.model.map_channel is False
 
 
 def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
