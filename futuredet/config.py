@@ -433,9 +433,7 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     if version <= 2:
         # version 2 also names the records of the training fast path's commits before the
         # encoder and map keys were merged in: those were trained with pillars and no map
-        out = _with_missing(out, _V1_ADDED)
-    if version <= 2:
-        out = _with_missing(out, _V2_ADDED)
+        out = _with_missing(out, {**_V1_ADDED, **_V2_ADDED})
     if version == 0:
         out = _with_defaults(_with_missing(out, _V0_MISSING), to_jsonable(Config()))
     return out
