@@ -433,18 +433,9 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     if version <= 2:
         # version 2 also names the records of the training fast path's commits before the
         # encoder and map keys were merged in: those were trained with pillars and no map
-        out = _with_missing(out, {**_V1_ADDED, **_V2_ADDED})
+        out = settings.with_missing(out, {**_V1_ADDED, **_V2_ADDED})
     if version == 0:
-        out = _with_defaults(_with_missing(out, _V0_MISSING), to_jsonable(Config()))
-    return out
-
-
-def _with_missing(record: dict[str, Any], values: dict[tuple[str, str], Any]) -> dict[str, Any]:
-    """`record` with each (section, key) of `values` it lacks (in the sections it has) set."""
-    out = dict(record)
-    for (section, key), value in values.items():
-        if isinstance(out.get(section), dict) and key not in out[section]:
-            out[section] = {**out[section], key: value}
+        out = _with_defaults(settings.with_missing(out, _V0_MISSING), to_jsonable(Config()))
     return out
 
 

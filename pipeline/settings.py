@@ -183,3 +183,13 @@ def _from_json(value: Any, tp: Any, where: str, path: str) -> Any:
 
 def _dotted(path: str, name: str) -> str:
     return f"{path}.{name}" if path else name
+
+
+def with_missing(record: dict[str, Any], values: dict[tuple[str, str], Any]) -> dict[str, Any]:
+    """`record` with each (section, key) of `values` it lacks (in the sections it has) set: the
+    migration step of an older record, `values` being what runs of that version used."""
+    out = dict(record)
+    for (section, key), value in values.items():
+        if isinstance(out.get(section), dict) and key not in out[section]:
+            out[section] = {**out[section], key: value}
+    return out

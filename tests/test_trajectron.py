@@ -322,3 +322,78 @@ def test_drop_parked_switch(toy):
     parked = ((sub["class"] == "car") & (sub["subclass"] == "static")).sum()
     assert len(kept) - len(dropped) == parked
     assert Trajectron(make_config()).x_dim > 0
+
+
+def _random_batch(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    hist = torch.randn(n, 8, 5, generator=g)
+    return {"hist": hist, "hist_mask": torch.ones(n, 8, dtype=torch.bool),
+            "neigh": torch.randn(n, 8, 2, 6, generator=g).abs(),
+            "fut": torch.randn(n, 6, 5, generator=g) * 3,
+            "fut_mask": torch.ones(n, 6, dtype=torch.bool),
+            "cls": torch.tensor([0, 1] * (n // 2) + [0] * (n % 2))}
+
+
+def test_mixture_objective_with_one_latent_value_is_the_sampled_one():
+    """With one value of z the mixture has one component of weight 1 and the Gumbel draw is
+    that value: both objectives are the same function."""
+    batch = _random_batch(6)
+    losses = []
+    for objective in ("mixture", "sample"):
+        torch.manual_seed(0)
+        model = Trajectron(make_config(["latent_values=1", f"objective={objective}"]))
+        loss, parts = model.loss(batch, torch.Generator().manual_seed(1))
+        assert parts["kl"] == pytest.approx(0.0, abs=1e-6)
+        assert parts["mi_p"] == pytest.approx(0.0, abs=1e-6)
+        losses.append(float(loss.detach()))
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)
+
+
+def test_mixture_nll_is_the_log_sum_of_the_components_under_q():
+    """The mixture NLL, recomputed from each value of z decoded alone."""
+    from trajectron.model import base_control, gaussian_nll
+
+    torch.manual_seed(0)
+    cfg = make_config(["latent_values=3", "kl_weight=0", "mutual_info_weight=0",
+                       "free_bits=0"])
+    model = Trajectron(cfg)
+    batch = _random_batch(4, seed=2)
+    loss, parts = model.loss(batch)
+    x = model.encode(batch["hist"], batch["hist_mask"], batch["neigh"], batch["cls"])
+    logq = torch.log_softmax(model.q_logits(x, batch["fut"]), -1)
+    per_z = []
+    for j in range(3):
+        z = torch.nn.functional.one_hot(torch.full((4,), j), 3).float()
+        mean, log_std = model.decode(x, z, 6, base=base_control(batch["hist"], batch["cls"]))
+        out = integrate(mean, log_std, batch["cls"], batch["hist"][:, -1, 2], 0.5, 1e-3)
+        per_z.append(gaussian_nll(batch["fut"][..., :2], out["pos"], out["cov"]))  # (B, T)
+    nll_z = torch.stack(per_z, 1)  # (B, Z, T)
+    want = -torch.logsumexp(logq[:, :, None] - nll_z, 1).sum(1).mean()
+    assert float(loss.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+    assert parts["nll"] == pytest.approx(float(want.detach()), rel=1e-5)
+
+
+def test_mutual_information_hand_cases():
+    from trajectron.model import mutual_information
+
+    two = torch.log(torch.tensor([[1.0, 1e-30], [1e-30, 1.0]]))
+    assert float(mutual_information(two)) == pytest.approx(math.log(2), abs=1e-6)
+    same = torch.log_softmax(torch.tensor([[0.3, 1.2, -0.5]] * 4), -1)
+    assert float(mutual_information(same)) == pytest.approx(0.0, abs=1e-6)
+    mixed = torch.log(torch.tensor([[0.5, 0.5], [1.0, 1e-30]]))  # H(0.75, 0.25) − 0.5 log 2
+    h = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25))
+    assert float(mutual_information(mixed)) == pytest.approx(h - 0.5 * math.log(2), abs=1e-6)
+
+
+def test_version_1_record_loads_with_the_objective_it_was_trained_with():
+    rec = config_to_json(make_config())
+    assert rec["config_version"] == 2 and rec["train"]["objective"] == "mixture"
+    rec["config_version"] = 1
+    del rec["train"]["objective"], rec["train"]["mutual_info_weight"]
+    cfg = config_from_json(rec)
+    assert cfg.train.objective.value == "sample" and cfg.train.mutual_info_weight == 0.0
+    rec["config_version"] = 3
+    with pytest.raises(FdInputError, match="config_version 3"):
+        config_from_json(rec)
+    with pytest.raises(FdInputError, match="choices: mixture, sample"):
+        make_config(["objective=gumbel"])

@@ -10,6 +10,7 @@ refused with one line.
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,8 +21,15 @@ from pipeline.io import to_jsonable
 from trajectron.history import HISTORY_STEPS, Radii
 
 METHOD = "trajectron"
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2
 _FIXED = ("method",)
+
+
+class LatentObjective(str, enum.Enum):
+    """How training takes the decoder's likelihood over the discrete latent z."""
+
+    MIXTURE = "mixture"  # Trajectron++'s: every z decoded, per step log Σ_z q(z|x,y) N(y_t | z)
+    SAMPLE = "sample"  # one straight-through Gumbel-softmax draw of z from q (version-1 runs)
 
 
 @dataclass(frozen=True)
@@ -63,9 +71,11 @@ class TrainConfig:
     lr_min_ratio: float = 0.05
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
+    objective: LatentObjective = LatentObjective.MIXTURE
     kl_weight: float = 1.0
+    mutual_info_weight: float = 1.0  # weight of I(x; z) under p(z | x) in the ELBO (Trajectron++: 1)
     free_bits: float = 0.07  # KL(q ‖ p) floor (nats per agent, batch mean), Trajectron++'s kl_min
-    gumbel_tau: float = 0.5  # Gumbel-softmax temperature (straight-through one-hot)
+    gumbel_tau: float = 0.5  # Gumbel-softmax temperature (objective = sample)
     seed: int = 0
     log_every: int = 10  # optimizer steps between train_log rows
     threads: int = 2  # torch CPU threads (0: torch's default)
@@ -95,7 +105,8 @@ class Config:
                   (t.epochs >= 1 and t.batch_size >= 1, "train.epochs, batch_size must be ≥ 1"),
                   (t.lr > 0 and 0 < t.lr_min_ratio <= 1, "train.lr > 0, 0 < lr_min_ratio ≤ 1"),
                   (t.gumbel_tau > 0, "train.gumbel_tau must be > 0"),
-                  (t.free_bits >= 0 and t.kl_weight >= 0, "free_bits, kl_weight must be ≥ 0"),
+                  (min(t.free_bits, t.kl_weight, t.mutual_info_weight) >= 0,
+                   "free_bits, kl_weight, mutual_info_weight must be ≥ 0"),
                   (t.log_every >= 1 and t.threads >= 0, "log_every ≥ 1, threads ≥ 0")]
         for ok, msg in checks:
             if not ok:
@@ -116,16 +127,24 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
     return {"config_version": CONFIG_VERSION, **to_jsonable(cfg)}
 
 
+# Version 1 → 2: keys added, with the values version-1 runs were trained with
+_V1_ADDED = {("train", "objective"): LatentObjective.SAMPLE.value,
+             ("train", "mutual_info_weight"): 0.0}
+
+
 def config_from_json(record: Any, where: str = "config") -> Config:
-    """Inverse of `config_to_json`; a record of another model or version is one FdInputError."""
+    """Inverse of `config_to_json` (a version-1 record gets the `_V1_ADDED` values); a record
+    of another model or an unknown version is one FdInputError."""
     if not isinstance(record, dict):
         raise FdInputError(f"{where}: not a config record")
     if record.get("method") != METHOD:
         raise FdInputError(f"{where} is a run of {record.get('method')!r}, not {METHOD!r}; "
                            "give a run trained with `fd train --config trajectron`")
     version = record.get("config_version")
-    if version != CONFIG_VERSION:
+    if version not in (1, CONFIG_VERSION) or isinstance(version, bool):
         raise FdInputError(f"{where}: trajectron config_version {version!r}; this fd reads "
-                           f"version {CONFIG_VERSION}")
+                           f"versions 1 … {CONFIG_VERSION}")
     body = {k: v for k, v in record.items() if k != "config_version"}
+    if version == 1:
+        body = settings.with_missing(body, _V1_ADDED)
     return settings.from_jsonable(Config, body, where).validate()

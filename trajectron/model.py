@@ -10,8 +10,7 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
 - x = [h_hist, h_edge, class embedding] (ONE model for both classes, with a class embedding;
   per-class edge encoders and per-class dynamics);
 - p(z | x): an MLP to 25 logits; q(z | x, y): a bidirectional GRU future encoder over the true
-  future states, then an MLP on [x, its final states]; z is discrete (25 values), sampled in
-  training with straight-through Gumbel-softmax from q;
+  future states, then an MLP on [x, its final states]; z is discrete (25 values);
 - decoder: a GRU cell (initial state from [x, z], input [x, z, previous mean control]) that
   emits per step a Gaussian control u_t ~ N(μ_t, diag σ_t²) (2 values), μ_t = base + the
   output (base = the current velocity for pedestrians, 0 for cars; also the first input),
@@ -23,16 +22,20 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
     initial (v, θ) = (forward speed of the current velocity, 0) in the agent frame;
   * pedestrians, single integrator: u = velocity (vx, vy), p_t = p_{t−1} + u_t Δt.
   So every forecast is kinematically plausible (a car cannot move sideways).
-- Loss (per agent, summed over steps t = 1 … T, mean over the batch):
-      L = Σ_t −log N(y_t; m_t, Σ_t) + β · max(KL(q(z|x,y) ‖ p(z|x)), free_bits)
-  with y_t the true future position (agent frame, m), m_t the position of the mean controls
+- Loss (per agent, summed over steps t = 1 … T, mean over the batch), `train.objective`:
+  * mixture (default, Trajectron++'s): every value of z decoded, each a component of a
+    per-step mixture weighted by q(z | x, y):
+      L = Σ_t −log Σ_z q(z|x,y) N(y_t; m_t(z), Σ_t(z)) + β · max(KL(q ‖ p), free_bits) − α · I_p
+  * sample (version-1 runs): one z drawn from q by straight-through Gumbel-softmax:
+      L = Σ_t −log N(y_t; m_t(z), Σ_t(z)) + β · max(KL(q ‖ p), free_bits) − α · I_p
+  with I_p = `mutual_information` of p(z | x) over the batch (Trajectron++ adds it with α = 1
+  so that p uses its values rather than collapsing onto one), y_t the true future position (agent frame, m), m_t the position of the mean controls
   integrated through the dynamics, and Σ_t the 2×2 position covariance from linearised
   propagation of the control noise: the state s = (x, y, θ, v) covariance P_t = F P_{t−1} Fᵀ +
   G diag(σ_t²) Gᵀ (P_0 = 0), F, G the Jacobians of one Euler step at the mean state
   (unicycle: F = I + Δt [[0,0,−v sinθ, cosθ],[0,0,v cosθ, sinθ],0,0], G = [[Δt²/2 cosθ,
   −v Δt²/2 sinθ],[Δt²/2 sinθ, v Δt²/2 cosθ],[0, Δt],[Δt, 0]]; single integrator: F = I,
-  G = Δt [[1,0],[0,1],0,0]), Σ_t = P_t[:2,:2] + floor·I. The NLL term uses one z sampled
-  from q (ELBO style; the −log p(y|x,z) expectation by one sample).
+  G = Δt [[1,0],[0,1],0,0]), Σ_t = P_t[:2,:2] + floor·I.
 Left out: maps (no map encoder), the ego node (the ego vehicle is not an agent), and the
 controls' correlation (diagonal Gaussians); one Gaussian per z rather than a GMM head.
 """
@@ -45,7 +48,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from trajectron.config import Config
+from trajectron.config import Config, LatentObjective
 from trajectron.history import NEIGH_DIM, STATE_DIM
 
 CAR, PEDESTRIAN = 0, 1
@@ -149,6 +152,15 @@ def base_control(hist: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
     return torch.where((cls == PEDESTRIAN)[:, None], v, torch.zeros_like(v))
 
 
+def mutual_information(logp: torch.Tensor) -> torch.Tensor:
+    """I(x; z) of the batch's p(z | x): H(mean_b p(z | x_b)) − mean_b H(p(z | x_b)), nats.
+    logp: (B, Z) log-probabilities → scalar."""
+    p = logp.exp()
+    marginal = p.mean(0)
+    h_marginal = -(marginal * torch.log(marginal.clamp_min(1e-30))).sum()
+    return h_marginal + (p * logp).sum(-1).mean()
+
+
 def _mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_out))
 
@@ -246,31 +258,42 @@ class Trajectron(nn.Module):
     def loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
              ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss (module doc) on a batch of Agents tensors (hist, hist_mask, neigh,
-        fut, fut_mask, cls); Gumbel noise drawn from `generator`."""
+        fut, fut_mask, cls); Gumbel noise (objective = sample) drawn from `generator`."""
         tc = self.cfg.train
-        x = self.encode(batch["hist"], batch["hist_mask"], batch["neigh"], batch["cls"])
-        fut = batch["fut"]
+        hist, cls, fut = batch["hist"], batch["cls"], batch["fut"]
+        x = self.encode(hist, batch["hist_mask"], batch["neigh"], cls)
         logp = torch.log_softmax(self.p_z(x), -1)
         logq = torch.log_softmax(self.q_logits(x, fut), -1)
-        u = torch.rand(logq.shape, generator=generator, dtype=logq.dtype).to(logq.device)
-        g = -torch.log(-torch.log(u.clamp(1e-10, 1 - 1e-7)))
-        soft = torch.softmax((logq + g) / tc.gumbel_tau, -1)
-        hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
-        z = hard - soft.detach() + soft  # straight-through
-        mean, log_std = self.decode(x, z, fut.shape[1], base=base_control(batch["hist"],
-                                                                            batch["cls"]))
-        out = integrate(mean, log_std, batch["cls"], batch["hist"][:, -1, 2],
-                        self.cfg.data.step_dt_s, self.cfg.model.position_var_floor_m2)
-        nll = gaussian_nll(fut[..., :2], out["pos"], out["cov"])
-        mask = batch["fut_mask"].to(nll.dtype)
-        nll = (nll * mask).sum(1).mean()
+        b, nz, steps = x.shape[0], logq.shape[-1], fut.shape[1]
+        base = base_control(hist, cls)
+        dt, floor = self.cfg.data.step_dt_s, self.cfg.model.position_var_floor_m2
+        if tc.objective is LatentObjective.MIXTURE:
+            z = torch.eye(nz, dtype=x.dtype, device=x.device).repeat(b, 1)  # (B·Z, Z)
+            mean, log_std = self.decode(x, z, steps, nz, base)
+            out = integrate(mean, log_std, cls.repeat_interleave(nz),
+                            hist[:, -1, 2].repeat_interleave(nz), dt, floor)
+            nll_z = gaussian_nll(fut[..., :2].repeat_interleave(nz, 0), out["pos"],
+                                 out["cov"]).reshape(b, nz, steps)
+            nll_t = -torch.logsumexp(logq[:, :, None] - nll_z, 1)  # (B, T)
+            pos_q = out["pos"].reshape(b, nz, steps, 2)[torch.arange(b), logq.argmax(-1)]
+        else:
+            u = torch.rand(logq.shape, generator=generator, dtype=logq.dtype).to(logq.device)
+            g = -torch.log(-torch.log(u.clamp(1e-10, 1 - 1e-7)))
+            soft = torch.softmax((logq + g) / tc.gumbel_tau, -1)
+            hard = F.one_hot(soft.argmax(-1), nz).to(soft.dtype)
+            z = hard - soft.detach() + soft  # straight-through
+            mean, log_std = self.decode(x, z, steps, base=base)
+            out = integrate(mean, log_std, cls, hist[:, -1, 2], dt, floor)
+            nll_t = gaussian_nll(fut[..., :2], out["pos"], out["cov"])
+            pos_q = out["pos"]
+        nll = (nll_t * batch["fut_mask"].to(nll_t.dtype)).sum(1).mean()
         kl = (logq.exp() * (logq - logp)).sum(-1).mean()
-        loss = nll + tc.kl_weight * torch.clamp(kl, min=tc.free_bits)
+        mi = mutual_information(logp)
+        loss = nll + tc.kl_weight * torch.clamp(kl, min=tc.free_bits) - tc.mutual_info_weight * mi
         with torch.no_grad():
-            err = torch.linalg.norm(out["pos"] - fut[..., :2], dim=-1)
-            fde = err[:, -1].mean()
+            fde = torch.linalg.norm(pos_q[:, -1] - fut[:, -1, :2], dim=-1).mean()
         return loss, {"loss": float(loss.detach()), "nll": float(nll.detach()),
-                      "kl": float(kl.detach()),
+                      "kl": float(kl.detach()), "mi_p": float(mi.detach()),
                       "fde_q_m": float(fde)}
 
     @torch.no_grad()
