@@ -43,6 +43,7 @@ import tomllib
 
 from futuredet.config import (
     INFERENCE_KEYS,
+    RECURRENCE_KEYS,
     Method,
     Preset,
     apply_overrides,
@@ -304,11 +305,14 @@ def _resolved_config(v: VariantSpec, where: str) -> dict:
 
 def training_settings(model: str, config: dict) -> dict[str, str | None]:
     """The settings a trained network depends on: every flattened key but the inference
-    keys (`futuredet.config.INFERENCE_KEYS`; trajectron has none)."""
+    keys (`futuredet.config.INFERENCE_KEYS`; trajectron has none) and, for the detector, the
+    recurrence's (`RECURRENCE_KEYS`), so that a base's `model.warp_modes` does not make the
+    grid's detector count as changed."""
     rows = dict(settings_rows(config))
     if model == TRAJECTRON:
         return rows
-    return {k: v for k, v in rows.items() if not is_inference_key(k)}
+    unused = RECURRENCE_KEYS if model == Method.DETECTOR.value else ()
+    return {k: v for k, v in rows.items() if not is_inference_key(k) and k not in unused}
 
 
 def _inference_overrides(config: dict) -> tuple[str, ...]:

@@ -365,6 +365,13 @@ INFERENCE_KEYS = ("decode.*", "data.nsweeps", "data.allow_missing_sweeps", "data
                   "data.point_cache", "train.precision", "train.memory_format")
 
 
+# Keys read only by the recurrence between forecast steps (`futuredet.model`'s recurrent
+# blocks, the warp targets of `futuredet.targets`, `futuredet.rollout`): the one-step
+# detector's network and training do not depend on them.
+RECURRENCE_KEYS = ("model.recurrent", "model.recurrent_channels", "model.recurrent_dilation",
+                   "model.warp_modes", "model.warp_max_code", "model.warp_carry")
+
+
 def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     """Apply `key=value` overrides; key is `section.field` or a field name unique across
     sections (`lr_max=3e-4`). Raises FdInputError on unknown keys or unparsable values."""

@@ -245,3 +245,38 @@ def test_ablation_sql_deltas_changes_and_noise(tmp_path):
     assert [got[m]["Δ K=5 mAP_f"] for m in got] == ["0.0", "-3.0", "5.0", "-2.0"]
     assert [got[m]["Within noise"] for m in got] == ["", "", "K=1", "K=5"]
     assert got["v2"]["K=1 static AP_f"] == "30.0" and got["v1"]["K=5 mAP_f"] == "65.0"
+
+
+def test_detector_does_not_read_the_recurrence_keys(grid, tmp_path):
+    """A detector trained with other values of `RECURRENCE_KEYS` is bit-identical, which is why
+    `training_settings` leaves them out for the detector (a base's `model.warp_modes` does
+    not make a grid's detector stale) and keeps them for FutureDet."""
+    import json
+
+    import torch
+
+    from fd.experiment import training_settings
+    from futuredet.config import RECURRENCE_KEYS, Method, apply_overrides, make_config
+    from futuredet.train import train
+
+    ws, _, _ = grid
+    small = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.8",
+             "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
+             "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
+             "num_workers=0", "val_split=train", "validate=false", "batch_size=1", "epochs=1",
+             "nsweeps=2"]
+    other = ["model.recurrent=false", "model.recurrent_channels=8", "model.recurrent_dilation=2",
+             "model.warp_modes=3", "model.warp_max_code=2", "model.warp_carry=mean"]
+    assert sorted(k.split("=")[0] for k in other) == sorted(RECURRENCE_KEYS)
+    runs = []
+    for name, extra in (("a", []), ("b", other)):
+        train(apply_overrides(make_config(Method.DETECTOR), small + extra), ws, tmp_path / name,
+              max_steps=2, progress=False)
+        runs.append(tmp_path / name)
+    wa, wb = (torch.load(r / "checkpoints/last.pt", weights_only=True)["model"] for r in runs)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
+    ca, cb = (json.loads((r / "config.json").read_text()) for r in runs)
+    assert training_settings("detector", ca) == training_settings("detector", cb)
+    assert training_settings("futuredet", ca) != training_settings("futuredet", cb)
