@@ -397,3 +397,5 @@ def test_version_1_record_loads_with_the_objective_it_was_trained_with():
         config_from_json(rec)
     with pytest.raises(FdInputError, match="choices: mixture, sample"):
         make_config(["objective=gumbel"])
+    with pytest.raises(FdInputError, match="mutual_info_weight must be ≥ 0"):
+        make_config(["mutual_info_weight=-1"])
