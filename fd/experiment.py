@@ -308,11 +308,17 @@ def training_settings(model: str, config: dict) -> dict[str, str | None]:
     keys (`futuredet.config.INFERENCE_KEYS`; trajectron has none) and, for the detector, the
     recurrence's (`RECURRENCE_KEYS`), so that a base's `model.warp_modes` does not make the
     grid's detector count as changed."""
-    rows = dict(settings_rows(config))
+    rows = read_settings(model, config)
     if model == TRAJECTRON:
         return rows
+    return {k: v for k, v in rows.items() if not is_inference_key(k)}
+
+
+def read_settings(model: str, config: dict) -> dict[str, str | None]:
+    """The flattened settings of `config` that `model` reads: all but `RECURRENCE_KEYS` for
+    the detector."""
     unused = RECURRENCE_KEYS if model == Method.DETECTOR.value else ()
-    return {k: v for k, v in rows.items() if not is_inference_key(k) and k not in unused}
+    return {k: v for k, v in settings_rows(config) if k not in unused}
 
 
 def _inference_overrides(config: dict) -> tuple[str, ...]:
@@ -728,7 +734,8 @@ def _infer(grid: _Grid, v: Variant, data: Path, echo: Callable[[str], None]) -> 
 
         r = infer(run, data, out, split=split, method=v.name, overrides=v.inference,
                   progress=False)
-        if r.config != v.config:  # the run's config with the variant's inference keys
+        # the run's config with the variant's inference keys
+        if read_settings(v.model, r.config) != read_settings(v.model, v.config):
             raise FdInputError(f"variant {v.name}: {run} does not hold its settings")
         _methods(grid, v, [v.name], producer="experiment infer", kind=v.kind, output=out,
                  config=r.config, run=run)

@@ -280,3 +280,38 @@ def test_detector_does_not_read_the_recurrence_keys(grid, tmp_path):
     ca, cb = (json.loads((r / "config.json").read_text()) for r in runs)
     assert training_settings("detector", ca) == training_settings("detector", cb)
     assert training_settings("futuredet", ca) != training_settings("futuredet", cb)
+
+
+def test_grid_reuses_a_detector_run_whatever_its_recurrence_keys(grid, tmp_path, capsys):
+    """A base with `model.warp_modes = 3` and a detector variant: a detector run trained with
+    the default warp_modes (2) is the grid's detector, trained and inferred as it is."""
+    import torch
+
+    from futuredet.config import Method, apply_overrides, make_config
+    from futuredet.train import train
+
+    ws, _, _ = grid
+    toml = tmp_path / "warp.toml"
+    base = GRID.split("[variants.rank_first]")[0]
+    assert "out_stride = 1," in base
+    toml.write_text(base.replace("out_stride = 1,", "out_stride = 1, warp_modes = 3,")
+                    + '[variants.det]\nmodel = "detector"\nbaselines = ["cv"]\n')
+    e = tmp_path / "E"
+    small = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.8",
+             "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
+             "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
+             "num_workers=0", "val_split=train", "validate=false", "batch_size=1", "epochs=1",
+             "nsweeps=2"]
+    train(apply_overrides(make_config(Method.DETECTOR), small), ws, e / "runs" / "det",
+          max_steps=2, progress=False)
+    ckpt = e / "runs" / "det" / "checkpoints" / "last.pt"
+    before = torch.load(ckpt, weights_only=True)
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--only", "det",
+                     "--max-steps", "2"], capsys)
+    assert code == 0, err
+    after = torch.load(ckpt, weights_only=True)  # trained nothing
+    assert after["position"] == before["position"]
+    for k in before["model"]:
+        torch.testing.assert_close(after["model"][k], before["model"][k], rtol=0, atol=0)
+    assert (e / "detections" / "det.parquet").is_file()
+    assert (e / "predictions" / "det-baselines.parquet").is_file()
