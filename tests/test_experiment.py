@@ -44,6 +44,12 @@ data = { val_split = "train", nsweeps = 2 }
 [variants.rank_first]
 set = { "decode.rank" = "first" }
 """
+# the base's settings of GRID as `key=value` overrides, for a detector trained outside the grid
+DETECTOR_SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8",
+                  "pillar_m=0.8", "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2",
+                  "layer_channels=16,32", "up_channels=32,32", "out_stride=1",
+                  "head_channels=32", "head_conv_channels=16", "num_workers=0",
+                  "val_split=train", "validate=false", "batch_size=1", "epochs=1", "nsweeps=2"]
 
 
 def run(argv, capsys) -> tuple[int, str]:
@@ -260,18 +266,13 @@ def test_detector_does_not_read_the_recurrence_keys(grid, tmp_path):
     from futuredet.train import train
 
     ws, _, _ = grid
-    small = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.8",
-             "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
-             "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
-             "num_workers=0", "val_split=train", "validate=false", "batch_size=1", "epochs=1",
-             "nsweeps=2"]
     other = ["model.recurrent=false", "model.recurrent_channels=8", "model.recurrent_dilation=2",
              "model.warp_modes=3", "model.warp_max_code=2", "model.warp_carry=mean"]
     assert sorted(k.split("=")[0] for k in other) == sorted(RECURRENCE_KEYS)
     runs = []
     for name, extra in (("a", []), ("b", other)):
-        train(apply_overrides(make_config(Method.DETECTOR), small + extra), ws, tmp_path / name,
-              max_steps=2, progress=False)
+        cfg = apply_overrides(make_config(Method.DETECTOR), DETECTOR_SMALL + extra)
+        train(cfg, ws, tmp_path / name, max_steps=2, progress=False)
         runs.append(tmp_path / name)
     wa, wb = (torch.load(r / "checkpoints/last.pt", weights_only=True)["model"] for r in runs)
     assert wa.keys() == wb.keys()
@@ -297,12 +298,7 @@ def test_grid_reuses_a_detector_run_whatever_its_recurrence_keys(grid, tmp_path,
     toml.write_text(base.replace("out_stride = 1,", "out_stride = 1, warp_modes = 3,")
                     + '[variants.det]\nmodel = "detector"\nbaselines = ["cv"]\n')
     e = tmp_path / "E"
-    small = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.8",
-             "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
-             "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
-             "num_workers=0", "val_split=train", "validate=false", "batch_size=1", "epochs=1",
-             "nsweeps=2"]
-    train(apply_overrides(make_config(Method.DETECTOR), small), ws, e / "runs" / "det",
+    train(apply_overrides(make_config(Method.DETECTOR), DETECTOR_SMALL), ws, e / "runs" / "det",
           max_steps=2, progress=False)
     ckpt = e / "runs" / "det" / "checkpoints" / "last.pt"
     before = torch.load(ckpt, weights_only=True)
