@@ -73,7 +73,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     objective: LatentObjective = LatentObjective.MIXTURE
     kl_weight: float = 1.0
-    mutual_info_weight: float = 1.0  # weight of I(x; z) under p(z | x) in the ELBO (Trajectron++: 1)
+    mutual_info_weight: float = 1.0  # weight of I(x; z) of p(z | x) in the ELBO (Trajectron++: 1)
     free_bits: float = 0.07  # KL(q ‖ p) floor (nats per agent, batch mean), Trajectron++'s kl_min
     gumbel_tau: float = 0.5  # Gumbel-softmax temperature (objective = sample)
     seed: int = 0

@@ -29,10 +29,10 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
   * sample (version-1 runs): one z drawn from q by straight-through Gumbel-softmax:
       L = Σ_t −log N(y_t; m_t(z), Σ_t(z)) + β · max(KL(q ‖ p), free_bits) − α · I_p
   with I_p = `mutual_information` of p(z | x) over the batch (Trajectron++ adds it with α = 1
-  so that p uses its values rather than collapsing onto one), y_t the true future position (agent frame, m), m_t the position of the mean controls
-  integrated through the dynamics, and Σ_t the 2×2 position covariance from linearised
-  propagation of the control noise: the state s = (x, y, θ, v) covariance P_t = F P_{t−1} Fᵀ +
-  G diag(σ_t²) Gᵀ (P_0 = 0), F, G the Jacobians of one Euler step at the mean state
+  so that p uses its values rather than collapsing onto one), y_t the true future position
+  (agent frame, m), m_t(z) the position of z's mean controls integrated through the dynamics,
+  and Σ_t(z) the 2×2 position covariance from linearised propagation of the control noise:
+  the state s = (x, y, θ, v) covariance P_t = F P_{t−1} Fᵀ + G diag(σ_t²) Gᵀ (P_0 = 0), F, G the Jacobians of one Euler step at the mean state
   (unicycle: F = I + Δt [[0,0,−v sinθ, cosθ],[0,0,v cosθ, sinθ],0,0], G = [[Δt²/2 cosθ,
   −v Δt²/2 sinθ],[Δt²/2 sinθ, v Δt²/2 cosθ],[0, Δt],[Δt, 0]]; single integrator: F = I,
   G = Δt [[1,0],[0,1],0,0]), Σ_t = P_t[:2,:2] + floor·I.
