@@ -32,10 +32,11 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
   so that p uses its values rather than collapsing onto one), y_t the true future position
   (agent frame, m), m_t(z) the position of z's mean controls integrated through the dynamics,
   and Σ_t(z) the 2×2 position covariance from linearised propagation of the control noise:
-  the state s = (x, y, θ, v) covariance P_t = F P_{t−1} Fᵀ + G diag(σ_t²) Gᵀ (P_0 = 0), F, G the Jacobians of one Euler step at the mean state
-  (unicycle: F = I + Δt [[0,0,−v sinθ, cosθ],[0,0,v cosθ, sinθ],0,0], G = [[Δt²/2 cosθ,
-  −v Δt²/2 sinθ],[Δt²/2 sinθ, v Δt²/2 cosθ],[0, Δt],[Δt, 0]]; single integrator: F = I,
-  G = Δt [[1,0],[0,1],0,0]), Σ_t = P_t[:2,:2] + floor·I.
+  the state s = (x, y, θ, v) covariance P_t = F P_{t−1} Fᵀ + G diag(σ_t²) Gᵀ (P_0 = 0), F, G
+  the Jacobians of one Euler step at the mean state (unicycle: F = I + Δt [[0,0,−v sinθ,
+  cosθ],[0,0,v cosθ, sinθ],0,0], G = [[Δt²/2 cosθ, −v Δt²/2 sinθ],[Δt²/2 sinθ, v Δt²/2 cosθ],
+  [0, Δt],[Δt, 0]]; single integrator: F = I, G = Δt [[1,0],[0,1],0,0]),
+  Σ_t = P_t[:2,:2] + floor·I.
 Left out: maps (no map encoder), the ego node (the ego vehicle is not an agent), and the
 controls' correlation (diagonal Gaussians); one Gaussian per z rather than a GMM head.
 """
