@@ -46,6 +46,8 @@ from pipeline.checkpoints import (
     CONFIG_FILE,
     TRAIN_LOG_FILE,
     StopRequest,
+    dist_info,
+    init_distributed,
     load_checkpoint,
     load_state,
     resolve_device,
@@ -84,18 +86,6 @@ def epoch_order(n: int, epoch: int, seed: int, rank: int, world: int, batch_size
     total = math.ceil(n / per) * per
     perm = np.resize(perm, total)
     return perm[rank::world].tolist()
-
-
-def _dist_info() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def init_distributed(device: torch.device) -> None:
-    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
 
 
 @dataclass(frozen=True)
@@ -166,7 +156,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
             val_frames = val_frames[:cfg.train.val_max_samples]
 
     init_distributed(dev)
-    rank, world = _dist_info()
+    rank, world = dist_info()
     if world > 1 and dev.type == "cuda":
         dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(dev)

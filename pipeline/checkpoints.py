@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import signal
 import threading
 from collections.abc import Callable
@@ -19,6 +20,7 @@ from typing import Any
 
 import pyarrow as pa
 import torch
+import torch.distributed as dist
 
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, to_jsonable, write_bytes_atomic, write_parquet_atomic
@@ -150,3 +152,16 @@ def resumed_log_rows(log: Path, global_step: int) -> list[dict]:
     if not Path(log).exists():
         return []
     return [r for r in read_table(log, "train log").to_pylist() if r["step"] <= global_step]
+
+
+def dist_info() -> tuple[int, int]:
+    """(rank, world size) of this process: (0, 1) outside a process group."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device: torch.device) -> None:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")

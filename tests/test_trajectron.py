@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -399,3 +400,36 @@ def test_version_1_record_loads_with_the_objective_it_was_trained_with():
         make_config(["objective=gumbel"])
     with pytest.raises(FdInputError, match="mutual_info_weight must be ≥ 0"):
         make_config(["mutual_info_weight=-1"])
+
+
+def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
+    import os
+
+    import torch.distributed as dist
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    r = train(make_config(_FAST + ["epochs=1"]), Path(data), Path(out), max_steps=3,
+              progress=False)
+    assert r.global_step == 3
+    dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes(toy, tmp_path):
+    """Two ranks share each step's batch: the run reaches the same step count as one process,
+    and rank 0's checkpoint holds weights that moved from the initialisation."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, str(toy), str(tmp_path / "run")),
+                                nprocs=2, join=True)
+    state = torch.load(tmp_path / "run/checkpoints/last.pt", weights_only=True)
+    assert state["position"]["global_step"] == 3
+    torch.manual_seed(make_config(_FAST).train.seed)
+    init = Trajectron(make_config(_FAST + ["epochs=1"])).state_dict()
+    moved = [not torch.equal(init[k], v) for k, v in state["model"].items()]
+    assert any(moved)
+    assert (tmp_path / "run/train_log.parquet").is_file()

@@ -256,6 +256,11 @@ class Trajectron(nn.Module):
             logs.append(out[:, 2:].clamp(m.min_log_std, m.max_log_std))
         return torch.stack(means, 1), torch.stack(logs, 1)
 
+    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+                ) -> tuple[torch.Tensor, dict[str, float]]:
+        """`loss` (the call DistributedDataParallel wraps)."""
+        return self.loss(batch, generator)
+
     def loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
              ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss (module doc) on a batch of Agents tensors (hist, hist_mask, neigh,

@@ -10,18 +10,22 @@ Data: `history.gt_agents` of `data.train_split` (all agents with a complete futu
 static cars dropped only with `data.drop_parked`). Exact resume: epoch e's order is a
 permutation seeded by (seed, e) and the Gumbel noise of global step s is drawn from a
 generator seeded by (seed, s), so a resumed run replays the remaining steps of an
-uninterrupted one. DDP is not implemented (the model trains in minutes on 2 CPU cores).
+uninterrupted one. Distributed (torchrun, `WORLD_SIZE` > 1): every optimizer step's batch is
+split between the ranks (rank r takes rows r, r + world, …; DDP averages the gradients), and
+rank 0 alone writes the run folder and validates.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from tqdm import tqdm
 
 from pipeline.checkpoints import (
@@ -29,6 +33,8 @@ from pipeline.checkpoints import (
     CONFIG_FILE,
     TRAIN_LOG_FILE,
     StopRequest,
+    dist_info,
+    init_distributed,
     load_checkpoint,
     load_state,
     resolve_device,
@@ -134,9 +140,16 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     splits = set(ws.read("samples", columns=["split"]).column("split").to_pylist())
     val_agents = load_agents(ws, cfg, cfg.data.val_split) \
         if cfg.data.val_split in splits and cfg.data.val_split != cfg.data.train_split else None
-    check_writable_dir(out / "checkpoints")
-    if not resume:
-        write_json_atomic(config_to_json(cfg), cfg_path)
+    init_distributed(dev)
+    rank, world = dist_info()
+    if world > 1 and dev.type == "cuda":
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(dev)
+    main = rank == 0
+    if main:
+        check_writable_dir(out / "checkpoints")
+        if not resume:
+            write_json_atomic(config_to_json(cfg), cfg_path)
 
     torch.manual_seed(tc.seed)
     model = Trajectron(cfg).to(dev)
@@ -160,6 +173,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         position = training_position(state, ckpt_path)
         log_rows = resumed_log_rows(out / TRAIN_LOG_FILE, position["global_step"])
     tensors = agent_tensors(train_agents, dev)
+    net = model if world == 1 else torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
     t_start = time.perf_counter()
     step_time, seen = 0.0, 0
@@ -171,8 +186,11 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                          "wall_s": time.perf_counter() - t_start})
 
     def checkpoint() -> None:
-        write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer, scheduler,
-                        dict(position), config_to_json(cfg))
+        if main:
+            write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer,
+                            scheduler, dict(position), config_to_json(cfg))
+        if world > 1:
+            dist.barrier()
 
     sigint = StopRequest.install()
     model.train()
@@ -181,7 +199,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
             epoch = position["epoch"]
             order = epoch_order(n, epoch, tc.seed, tc.batch_size)
             bar = tqdm(total=steps_per_epoch, initial=position["step_in_epoch"],
-                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step", disable=not progress,
+                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step",
+                       disable=not (progress and main),
                        dynamic_ncols=True)
             while position["step_in_epoch"] < steps_per_epoch:
                 if max_steps is not None and position["global_step"] >= max_steps:
@@ -191,9 +210,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                     stop = interrupted = True
                     break
                 t0 = time.perf_counter()
-                idx = torch.as_tensor(order[position["step_in_epoch"]], device=dev)
+                idx = torch.as_tensor(order[position["step_in_epoch"]][rank::world], device=dev)
                 batch = {k: v[idx] for k, v in tensors.items()}
-                loss, parts = model.loss(batch, _step_generator(tc.seed, position["global_step"]))
+                loss, parts = net(batch, _step_generator(tc.seed, position["global_step"]))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
@@ -217,7 +236,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
             position["epoch"] += 1
             position["step_in_epoch"] = 0
             log("train", "agents_per_s", seen / max(step_time, 1e-9))
-            if val_agents is not None and len(val_agents):
+            if main and val_agents is not None and len(val_agents):
                 val_metrics = evaluate_agents(model, val_agents, cfg, dev)
                 for k, v in val_metrics.items():
                     log("val", k, v)
