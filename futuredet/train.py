@@ -15,7 +15,6 @@ uninterrupted one.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,25 +42,20 @@ from futuredet.losses import detection_loss
 from futuredet.model import build_model, compile_dense
 from pipeline.checkpoints import (
     CHECKPOINT,
-    CONFIG_FILE,
     TRAIN_LOG_FILE,
     StopRequest,
-    dist_info,
     init_distributed,
     load_checkpoint,
     load_state,
     resolve_device,
     resumed_log_rows,
+    start_run,
     training_config,
     training_position,
     write_run_state,
 )
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
-from pipeline.io import (
-    check_writable_dir,
-    write_json_atomic,
-)
 from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
 
@@ -143,7 +137,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     dev = resolve_device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
-    ckpt_path, cfg_path = out / CHECKPOINT, out / CONFIG_FILE
+    ckpt_path = out / CHECKPOINT
     cfg = training_config(cfg, out, resume, read_run_config)
     ws = Workspace(Path(data))
     train_frames = load_frames(ws, cfg, cfg.data.train_split)
@@ -155,16 +149,10 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         if cfg.train.val_max_samples > 0:
             val_frames = val_frames[:cfg.train.val_max_samples]
 
-    init_distributed(dev)
-    rank, world = dist_info()
-    if world > 1 and dev.type == "cuda":
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(dev)
+    dev, rank, world = init_distributed(dev)
     main = rank == 0
     if main:
-        check_writable_dir(out / "checkpoints")
-        if not resume:
-            write_json_atomic(config_to_json(cfg), cfg_path)
+        start_run(out, config_to_json(cfg), resume)
 
     tc = cfg.train
     torch.manual_seed(tc.seed)

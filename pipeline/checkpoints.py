@@ -23,7 +23,14 @@ import torch
 import torch.distributed as dist
 
 from pipeline.errors import FdInputError
-from pipeline.io import read_table, to_jsonable, write_bytes_atomic, write_parquet_atomic
+from pipeline.io import (
+    check_writable_dir,
+    read_table,
+    to_jsonable,
+    write_bytes_atomic,
+    write_json_atomic,
+    write_parquet_atomic,
+)
 from pipeline.schemas import TRAIN_LOG
 
 CONFIG_FILE = "config.json"  # RUN/config.json: the resolved config (its `method` names the model)
@@ -161,7 +168,21 @@ def dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def init_distributed(device: torch.device) -> None:
-    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
+def init_distributed(device: torch.device) -> tuple[torch.device, int, int]:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA).
+    Returns (this rank's device: cuda:LOCAL_RANK on CUDA, rank, world size)."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    rank, world = dist_info()
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    return device, rank, world
+
+
+def start_run(out: Path, record: dict[str, Any], resume: bool) -> None:
+    """Rank 0's start of a training run: `out`/checkpoints writable, and (a new run) the
+    resolved config `record` written as `out`/config.json before the first step."""
+    check_writable_dir(out / "checkpoints")
+    if not resume:
+        write_json_atomic(record, out / CONFIG_FILE)

@@ -18,7 +18,6 @@ rank 0 alone writes the run folder and validates.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,24 +29,19 @@ from tqdm import tqdm
 
 from pipeline.checkpoints import (
     CHECKPOINT,
-    CONFIG_FILE,
     TRAIN_LOG_FILE,
     StopRequest,
-    dist_info,
     init_distributed,
     load_checkpoint,
     load_state,
     resolve_device,
     resumed_log_rows,
+    start_run,
     training_config,
     training_position,
     write_run_state,
 )
 from pipeline.errors import FdInputError
-from pipeline.io import (
-    check_writable_dir,
-    write_json_atomic,
-)
 from pipeline.workspace import Workspace
 from trajectron.config import Config, config_to_json
 from trajectron.history import Agents, gt_agents
@@ -126,7 +120,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     the result says interrupted=True (a second Ctrl-C aborts at once)."""
     out = Path(out)
     dev = resolve_device(device)
-    ckpt_path, cfg_path = out / CHECKPOINT, out / CONFIG_FILE
+    ckpt_path = out / CHECKPOINT
     cfg = training_config(cfg, out, resume, read_run_config)
     cfg = cfg.validate()
     tc = cfg.train
@@ -140,16 +134,10 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     splits = set(ws.read("samples", columns=["split"]).column("split").to_pylist())
     val_agents = load_agents(ws, cfg, cfg.data.val_split) \
         if cfg.data.val_split in splits and cfg.data.val_split != cfg.data.train_split else None
-    init_distributed(dev)
-    rank, world = dist_info()
-    if world > 1 and dev.type == "cuda":
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(dev)
+    dev, rank, world = init_distributed(dev)
     main = rank == 0
     if main:
-        check_writable_dir(out / "checkpoints")
-        if not resume:
-            write_json_atomic(config_to_json(cfg), cfg_path)
+        start_run(out, config_to_json(cfg), resume)
 
     torch.manual_seed(tc.seed)
     model = Trajectron(cfg).to(dev)
