@@ -402,6 +402,11 @@ def test_version_1_record_loads_with_the_objective_it_was_trained_with():
         make_config(["mutual_info_weight=-1"])
 
 
+# a loss that is a mean over agents (no batch-level I(x; z), no free-bits floor): two ranks
+# each on half of every batch, gradients averaged, are the one-process step
+_LINEAR = _FAST + ["epochs=1", "mutual_info_weight=0", "free_bits=0"]
+
+
 def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     import os
 
@@ -410,26 +415,34 @@ def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    r = train(make_config(_FAST + ["epochs=1"]), Path(data), Path(out), max_steps=3,
-              progress=False)
+    r = train(make_config(_LINEAR), Path(data), Path(out), max_steps=3, progress=False)
     assert r.global_step == 3
     dist.destroy_process_group()
 
 
 def test_ddp_two_cpu_processes(toy, tmp_path):
-    """Two ranks share each step's batch: the run reaches the same step count as one process,
-    and rank 0's checkpoint holds weights that moved from the initialisation."""
+    """Two ranks share each step's batch (8 agents each of 16): after 3 steps rank 0's
+    checkpoint holds the weights of the same 3 steps in one process."""
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, str(toy), str(tmp_path / "run")),
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, str(toy), str(tmp_path / "ddp")),
                                 nprocs=2, join=True)
-    state = torch.load(tmp_path / "run/checkpoints/last.pt", weights_only=True)
-    assert state["position"]["global_step"] == 3
-    torch.manual_seed(make_config(_FAST).train.seed)
-    init = Trajectron(make_config(_FAST + ["epochs=1"])).state_dict()
-    moved = [not torch.equal(init[k], v) for k, v in state["model"].items()]
-    assert any(moved)
-    assert (tmp_path / "run/train_log.parquet").is_file()
+    torch.set_num_threads(1)
+    train(make_config(_LINEAR), toy, tmp_path / "one", max_steps=3, progress=False)
+    ddp, one = (torch.load(tmp_path / r / "checkpoints/last.pt", weights_only=True)
+                for r in ("ddp", "one"))
+    assert ddp["position"]["global_step"] == one["position"]["global_step"] == 3
+    torch.manual_seed(make_config(_LINEAR).train.seed)
+    init = Trajectron(make_config(_LINEAR)).state_dict()
+
+    def norm(a, b):
+        return math.sqrt(sum(float(((a[k] - b[k]) ** 2).sum()) for k in b))
+
+    # sums in another order move near-zero AdamW updates elementwise (up to 5e-4 seen), so
+    # the runs are compared as whole: their gap against how far the weights moved
+    moved, gap = norm(one["model"], init), norm(ddp["model"], one["model"])
+    assert moved > 0.1 and gap < 0.01 * moved, (moved, gap)
+    assert (tmp_path / "ddp/train_log.parquet").is_file()
