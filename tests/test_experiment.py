@@ -212,7 +212,9 @@ def test_parse_resolves_decode_only_and_noise():
 
 def test_ablation_sql_deltas_changes_and_noise(tmp_path):
     """Hand-made metrics and settings: Δ in points against the base, the changed settings,
-    and "Within noise" against the seed variant's |Δ| (2.0 points at K=1, 3.0 at K=5)."""
+    and "Within noise" against the seed variant's |Δ| (2.0 points at K=1, 3.0 at K=5). Methods
+    sharing fewer than half of the base's 4 keys (1 and 0 here) are other models: their
+    Changes name the model (its `method` setting, else the producer) and the source."""
     import pyarrow as pa
 
     from pipeline.io import write_parquet_atomic
@@ -221,7 +223,8 @@ def test_ablation_sql_deltas_changes_and_noise(tmp_path):
     from reports.render import ReportFormat, ReportTable, report_table
 
     mean = {"base": (0.50, 0.60), "seed1": (0.52, 0.57), "v1": (0.51, 0.65),
-            "v2": (0.40, 0.58), "nosettings": (0.9, 0.9)}
+            "v2": (0.40, 0.58), "nosettings": (0.9, 0.9), "fcst": (0.3, 0.4),
+            "det+cv": (0.2, 0.2)}
     rows = [{"method": m, "class": "car", "subclass": sub, "metric": "AP_f", "k": k,
              "threshold_m": None, "final_threshold_m": None,
              "value": v[i] - (0.1 if sub == "static" else 0.0)}
@@ -239,11 +242,21 @@ def test_ablation_sql_deltas_changes_and_noise(tmp_path):
     for m, cfg in configs.items():
         record_methods(tmp_path, [m], producer="test", kind="predictions",
                        output=tmp_path / f"{m}.parquet", config=cfg, role=roles.get(m, "variant"))
+    record_methods(tmp_path, ["fcst"], producer="experiment infer --tracks", kind="predictions",
+                   output=tmp_path / "fcst.parquet", source_method="det+track",
+                   config={"method": "trajectron", "train": {"seed": 0, "lr": 0.003}})
+    record_methods(tmp_path, ["det+cv"], producer="experiment run-baselines",
+                   kind="predictions", output=tmp_path / "det+cv.parquet", source_method="det",
+                   config={"baselines": ["cv"], "split": "val"})
     assert pq.read_table(tmp_path / "method_settings" / "v2.parquet").schema == METHOD_SETTINGS
     text = report_table(ReportTable.ABLATION, workspace=tmp_path, fmt=ReportFormat.CSV,
                         cls="car")
     got = {r["Method"]: r for r in csv.DictReader(io.StringIO(text))}
-    assert list(got) == ["base", "seed1", "v1", "v2"]
+    assert list(got) == ["base", "det+cv", "fcst", "seed1", "v1", "v2"]
+    assert got["fcst"]["Changes"] == "model=trajectron, source=det+track"
+    assert got["det+cv"]["Changes"] == "model=run-baselines, source=det"
+    assert got["fcst"]["Δ K=1 mAP_f"] == "-20.0"
+    got = {m: r for m, r in got.items() if m not in ("fcst", "det+cv")}
     assert got["base"]["Changes"] == "(base)" and got["seed1"]["Changes"] == "train.seed=1"
     assert got["v1"]["Changes"] == "decode.rank=first"
     assert got["v2"]["Changes"] == "extra.k=–, model.warp_modes=0"

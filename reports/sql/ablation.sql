@@ -1,7 +1,10 @@
 -- Ablation table: one row per method that has settings (`method_settings`) and metrics, with
 -- the settings in which it differs from the base as one "Changes" column (key=value, by key;
 -- `key=–` where the method lacks a key the base has): a report's columns are fixed, so the
--- changed settings are listed, not spread over columns. Then AP_f per subclass and mAP_f
+-- changed settings are listed, not spread over columns. A method with fewer than half of the
+-- base's setting keys is another model's configuration (a baseline, the forecaster), not a
+-- variant of the base: its Changes are `model=` its `method` setting (else its producer
+-- command) and `source=` the method it was made from. Then AP_f per subclass and mAP_f
 -- (subclass 'mean') at K=1 and K=5 and the mAP_f difference to the base in points (Δ).
 -- AP in percent, threshold-averaged (threshold_m IS NULL).
 -- Base: $base, else the method the `methods` table records with role 'base'. Noise: $noise,
@@ -19,19 +22,41 @@ WITH roles AS (
 s AS (SELECT method, "key", value FROM method_settings),
 base_s AS (SELECT "key", value FROM s WHERE method = (SELECT base FROM roles)),
 keys AS (SELECT DISTINCT "key" FROM s),
+-- methods that share at least half of the base's keys are compared key by key
+variants AS (
+    SELECT s.method
+    FROM s JOIN base_s b USING ("key")
+    GROUP BY s.method
+    HAVING 2 * count(*) >= (SELECT count(*) FROM base_s)
+),
+other_models AS (
+    SELECT
+        m.method,
+        concat_ws(', ',
+                  'model=' || coalesce(
+                      (SELECT min(value) FROM s WHERE s.method = m.method AND "key" = 'method'),
+                      (SELECT min(regexp_replace(producer, '^(experiment|fd) ', ''))
+                       FROM methods t WHERE t.method = m.method)),
+                  (SELECT 'source=' || min(source_method) FROM methods t
+                   WHERE t.method = m.method)) AS changes
+    FROM (SELECT DISTINCT method FROM s) m
+    WHERE m.method NOT IN (SELECT method FROM variants)
+),
 changed AS (
     SELECT
         m.method,
         string_agg(k."key" || '=' || CASE WHEN v."key" IS NULL THEN '–'
                                          ELSE coalesce(v.value, 'null') END,
                    ', ' ORDER BY k."key") AS changes
-    FROM (SELECT DISTINCT method FROM s) m
+    FROM variants m
     CROSS JOIN keys k
     LEFT JOIN s v ON v.method = m.method AND v."key" = k."key"
     LEFT JOIN base_s b ON b."key" = k."key"
     WHERE (v."key" IS NOT NULL OR b."key" IS NOT NULL)
       AND NOT (v."key" IS NOT NULL AND b."key" IS NOT NULL AND v.value IS NOT DISTINCT FROM b.value)
     GROUP BY m.method
+    UNION ALL
+    SELECT method, changes FROM other_models
 ),
 ap AS (
     SELECT
