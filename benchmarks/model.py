@@ -49,9 +49,12 @@ from pipeline.workspace import Workspace
 from tests.toyworld import make_toy_workspace
 
 # the code paths compared side by side: the previous default (channels_last, sweeps read from
-# their files, eager) and the current default (layout by CPU, the point cache)
+# their files, eager), the current default (layout by CPU, the point cache), and the current
+# default with the cheaper heads at the head resolution (1 × 1 step conv, 16-channel per-step
+# head convs: faster, less accurate, docs/results/training_speed.md)
 VARIANTS = {"before": ["train.memory_format=channels_last", "data.point_cache=false"],
-            "after": []}
+            "after": [],
+            "cheap-heads": ["model.step_kernel=1", "model.head_conv_channels=16"]}
 STAGES = ("data", "forward", "loss", "backward", "optimizer")
 
 

@@ -129,6 +129,10 @@ class ModelConfig:
     recurrent: bool = True  # FutureDet: step i's head sees a transform of step i−1's features
     recurrent_channels: int = 32
     recurrent_dilation: int = 1  # > 1: the recurrent block adds a conv of this dilation
+    # kernel of step i's conv over [shared features, step i−1's (warped) recurrent block]: 1
+    # mixes channels only (the warp moves the features, the per-step head conv after it is
+    # 3 × 3) at 1/9 of the FLOPs (docs/results/training_speed.md: faster, less accurate)
+    step_kernel: int = 3
     # > 0 (FutureDet): motion-warped recurrence. A 1×1 conv on step i−1's recurrent block
     # predicts this many per-cell displacement modes to step i (residuals on constant velocity,
     # with mode logits) and the block's output is forward-splatted along them before step i's
@@ -285,6 +289,9 @@ class Config:
                                "≥ 1 bins and model.voxel_channels be ≥ 1 each")
         if m.recurrent_dilation < 1:
             raise FdInputError("model.recurrent_dilation must be ≥ 1")
+        if m.step_kernel < 1 or m.step_kernel % 2 == 0:
+            raise FdInputError(f"model.step_kernel must be an odd kernel size ≥ 1, got "
+                               f"{m.step_kernel}")
         if m.warp_modes < 0 or m.warp_max_code <= 0:
             raise FdInputError("model.warp_modes must be ≥ 0 and model.warp_max_code > 0")
         if self.target.step0_weight <= 0:
@@ -369,6 +376,7 @@ INFERENCE_KEYS = ("decode.*", "data.nsweeps", "data.allow_missing_sweeps", "data
 # blocks, the warp targets of `futuredet.targets`, `futuredet.rollout`): the one-step
 # detector's network and training do not depend on them.
 RECURRENCE_KEYS = ("model.recurrent", "model.recurrent_channels", "model.recurrent_dilation",
+                   "model.step_kernel",
                    "model.warp_modes", "model.warp_max_code", "model.warp_carry")
 
 
@@ -401,7 +409,7 @@ def apply_inference_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 # Version of the config.json record a run writes. Adding, removing or renaming a field bumps
 # it, with a step in `migrate_config` that turns older records into the new layout (giving
 # an added field the value older runs were trained with).
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 
 # Version 0 (no config_version: runs written before it existed): keys those runs may lack, with
 # the values they were trained with (they predate the field, whose default differs)
@@ -417,6 +425,8 @@ _V1_ADDED = {("model", "encoder"): Encoder.PILLARS.value, ("model", "map_channel
              ("data", "point_cache"): False}
 # Version 2 → 3: keys added, with the values version-2 runs were trained with
 _V2_ADDED = {("data", "paste_level"): PasteLevel.TRAJECTORY.value}
+# Version 3 → 4: keys added, with the values version-3 runs were trained with
+_V3_ADDED = {("model", "step_kernel"): 3}
 
 
 def config_to_json(cfg: Config) -> dict[str, Any]:
@@ -427,10 +437,10 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     """A run's config record of any version → the current layout, without config_version.
 
-    Versions 0 … 2: the keys of `_V1_ADDED` and `_V2_ADDED` they lack get the values those runs
-    were trained with. Version 0 (unversioned) also: the keys of `_V0_MISSING` likewise, and every
-    other key it lacks its dataclass default, as the unversioned reader did. Raises
-    FdInputError for an unknown version."""
+    Versions 0 … 3: the keys of `_V1_ADDED`, `_V2_ADDED` and `_V3_ADDED` they lack get the
+    values those runs were trained with. Version 0 (unversioned) also: the keys of
+    `_V0_MISSING` likewise, and every other key it lacks its dataclass default, as the
+    unversioned reader did. Raises FdInputError for an unknown version."""
     version = record.get("config_version", 0)
     if not isinstance(version, int) or isinstance(version, bool) \
             or not 0 <= version <= CONFIG_VERSION:
@@ -441,6 +451,8 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
         # version 2 also names the records of the training fast path's commits before the
         # encoder and map keys were merged in: those were trained with pillars and no map
         out = settings.with_missing(out, {**_V1_ADDED, **_V2_ADDED})
+    if version <= 3:
+        out = settings.with_missing(out, _V3_ADDED)
     if version == 0:
         out = _with_defaults(settings.with_missing(out, _V0_MISSING), to_jsonable(Config()))
     return out

@@ -102,7 +102,7 @@ class StepHeads(nn.Module):
                 self.rec.append(_conv_bn(hc, rc) if d == 1 else
                                 nn.Sequential(_conv_bn(hc, rc), _conv_bn(rc, rc, dilation=d)))
                 extra = 3 if self.warp_modes else 0  # splatted objectness and displacement
-                self.step_conv.append(_conv_bn(hc + rc + extra, hc))
+                self.step_conv.append(_conv_bn(hc + rc + extra, hc, m.step_kernel))
                 if self.warp_modes:
                     out = nn.Conv2d(rc, 3 * self.warp_modes, 1)
                     # small random residuals: constant velocity at first, modes not identical

@@ -271,7 +271,7 @@ def test_dataset_pastes_cars_only_on_the_map(map_world, tmp_path, monkeypatch):
 
 def test_cli_train_and_infer_with_the_map_channel(map_world, map_run, tmp_path):
     saved = json.loads((map_run / "config.json").read_text())
-    assert saved["config_version"] == CONFIG_VERSION == 3
+    assert saved["config_version"] == CONFIG_VERSION == 4
     assert saved["model"]["map_channel"] is True and saved["model"]["encoder"] == "pillars"
     cfg, model = load_run(map_run)
     assert cfg.model.map_channel and model.backbone.blocks[0][0][0].in_channels == 16 + 5 + 1
@@ -290,11 +290,12 @@ def test_version_2_record_without_the_encoder_keys_loads_as_pillars():
     one): such a record loads as pillars without a map and trajectory copy-paste."""
     record = config_to_json(make_config(Method.FUTUREDET))
     record["config_version"] = 2
-    for key in ("encoder", "map_channel", "voxel_z_m", "voxel_channels"):
+    for key in ("encoder", "map_channel", "voxel_z_m", "voxel_channels", "step_kernel"):
         del record["model"][key]
     del record["data"]["paste_level"]
     cfg = config_from_json(record)
-    assert cfg == make_config(Method.FUTUREDET)
+    want = make_config(Method.FUTUREDET)
+    assert cfg == replace(want, model=replace(want.model, step_kernel=3))
     assert cfg.model.encoder is Encoder.PILLARS and cfg.model.map_channel is False
 
 
@@ -310,6 +311,7 @@ def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
     now = to_jsonable(cfg)
     for key in ("encoder", "map_channel", "voxel_z_m", "voxel_channels"):
         del now["model"][key]
+    assert now["model"].pop("step_kernel") == 3
     assert (now["train"].pop("memory_format"), now["train"].pop("compile"),
             now["data"].pop("point_cache"), now["data"].pop("paste_level")) == \
         ("channels_last", False, False, "trajectory")
@@ -320,9 +322,9 @@ def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
     res = CliRunner().invoke(app, ["infer", "--run", str(run), "--data", str(map_world),
                                    "--split", "train", "--out", str(tmp_path / "p.parquet")])
     assert res.exit_code == 0, res.output
-    with pytest.raises(FdInputError, match="config_version 4: this fd reads run configs of "
-                       "version 0 … 3 only"):
-        config_from_json({**old, "config_version": 4})
+    with pytest.raises(FdInputError, match="config_version 5: this fd reads run configs of "
+                       "version 0 … 4 only"):
+        config_from_json({**old, "config_version": 5})
 
 
 def _run_cli(args: list[str], capsys) -> str:

@@ -101,6 +101,9 @@ def test_overrides_are_typed():
                 "recurrent_dilation=0"]:
         with pytest.raises(FdInputError):
             apply_overrides(make_config(), [bad])
+    for bad in ["step_kernel=2", "step_kernel=0"]:
+        with pytest.raises(FdInputError, match="model.step_kernel must be an odd kernel size"):
+            apply_overrides(make_config(), [bad])
 
 
 @dataclass(frozen=True)
@@ -158,8 +161,19 @@ def test_generic_settings_overrides_and_strict_records():
 def test_config_json_round_trip():
     cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
     record = config_to_json(cfg)
-    assert record["config_version"] == CONFIG_VERSION == 3
+    assert record["config_version"] == CONFIG_VERSION == 4
     assert config_from_json(record) == cfg
+
+
+def test_version_3_record_loads_with_the_3x3_step_conv_it_was_trained_with():
+    """Version 3 predates `model.step_kernel`: those runs' step convs are 3 × 3, whatever the
+    current default; a run's recorded kernel is kept."""
+    record = config_to_json(make_config(Method.FUTUREDET))
+    record["config_version"] = 3
+    del record["model"]["step_kernel"]
+    assert config_from_json(record).model.step_kernel == 3
+    record = config_to_json(apply_overrides(make_config(Method.FUTUREDET), ["step_kernel=5"]))
+    assert config_from_json(record).model.step_kernel == 5
 
 
 def test_unknown_or_missing_config_keys_are_errors_naming_them():
@@ -179,9 +193,9 @@ def test_unknown_or_missing_config_keys_are_errors_naming_them():
     record["model"]["warp_carry"] = "median"
     with pytest.raises(FdInputError, match="model.warp_carry = 'median' is not one of"):
         config_from_json(record)
-    with pytest.raises(FdInputError, match="config_version 4: this fd reads run configs of "
-                       "version 0 … 3 only"):
-        config_from_json({**config_to_json(make_config()), "config_version": 4})
+    with pytest.raises(FdInputError, match="config_version 5: this fd reads run configs of "
+                       "version 0 … 4 only"):
+        config_from_json({**config_to_json(make_config()), "config_version": 5})
 
 
 # --- geometry / augmentation ----------------------------------------------------------------
@@ -533,13 +547,16 @@ def test_recurrent_features_path():
     assert len(no_rec.rec) == 0
 
 
-@pytest.mark.parametrize(("dilation", "reach"), [(1, 3), (3, 6)])
-def test_recurrent_dilation_widens_the_step_shift(dilation, reach):
+@pytest.mark.parametrize(("dilation", "kernel", "reach"), [(1, 3, 3), (3, 3, 6), (1, 1, 2),
+                                                           (3, 1, 5)])
+def test_recurrent_dilation_and_step_kernel_set_the_step_shift(dilation, kernel, reach):
     """Step 1's features at a cell see inputs ±reach cells away: shared conv ±1, recurrent
-    block ±1 (one 3×3 conv) or ±(1 + d) (plus a dilated conv), step conv ±1."""
+    block ±1 (one 3×3 conv) or ±(1 + d) (plus a dilated conv), step conv ±1 (3 × 3) or 0
+    (`model.step_kernel=1`)."""
     torch.manual_seed(0)
     cfg = tiny(Method.FUTUREDET)
-    cfg = replace(cfg, model=replace(cfg.model, recurrent_dilation=dilation, warp_modes=0))
+    cfg = replace(cfg, model=replace(cfg.model, recurrent_dilation=dilation, warp_modes=0,
+                                     step_kernel=kernel))
     heads = StepHeads(16, cfg).eval()
     x = torch.randn(1, 16, 21, 21, requires_grad=True)
     heads.run_steps(heads.shared(x))[0][1][0, :, 10, 10].sum().backward()
@@ -696,15 +713,15 @@ def test_old_run_config_loads_to_the_values_it_loaded_to_before():
     """tests/data/futuredet_config_v0.json is the config.json the code before config_version
     wrote for `fd train --config futuredet --max-steps 3` on a toy world (small grid); it
     loaded to exactly its own values (and, since version 2, the pillar encoder without a map;
-    since version 3, trajectory-level copy-paste)."""
+    since version 3, trajectory-level copy-paste; since version 4, the 3 × 3 step conv)."""
     old = json.loads(V0_CONFIG.read_text())
     assert "config_version" not in old
     cfg = config_from_json(old)
     now = to_jsonable(cfg)
     added = {k: now["model"].pop(k) for k in ("encoder", "map_channel", "voxel_z_m",
-                                              "voxel_channels")}
+                                              "voxel_channels", "step_kernel")}
     assert added == {"encoder": "pillars", "map_channel": False, "voxel_z_m": 1.0,
-                     "voxel_channels": [16, 32]}
+                     "voxel_channels": [16, 32], "step_kernel": 3}
     # and the loader / layout keys, with the values those runs ran with
     later = {"train": {"memory_format": "channels_last", "compile": False},
              "data": {"point_cache": False, "paste_level": "trajectory"}}
