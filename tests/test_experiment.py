@@ -280,7 +280,8 @@ def test_detector_does_not_read_the_recurrence_keys(grid, tmp_path):
 
     ws, _, _ = grid
     other = ["model.recurrent=false", "model.recurrent_channels=8", "model.recurrent_dilation=2",
-             "model.warp_modes=3", "model.warp_max_code=2", "model.warp_carry=mean"]
+             "model.step_kernel=1", "model.warp_modes=3", "model.warp_max_code=2",
+             "model.warp_carry=mean"]
     assert sorted(k.split("=")[0] for k in other) == sorted(RECURRENCE_KEYS)
     runs = []
     for name, extra in (("a", []), ("b", other)):
