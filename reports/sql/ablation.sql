@@ -32,15 +32,12 @@ variants AS (
 other_models AS (
     SELECT
         m.method,
-        concat_ws(', ',
-                  'model=' || coalesce(
-                      (SELECT min(value) FROM s WHERE s.method = m.method AND "key" = 'method'),
-                      (SELECT min(regexp_replace(producer, '^(experiment|fd) ', ''))
-                       FROM methods t WHERE t.method = m.method)),
-                  (SELECT 'source=' || min(source_method) FROM methods t
-                   WHERE t.method = m.method)) AS changes
-    FROM (SELECT DISTINCT method FROM s) m
-    WHERE m.method NOT IN (SELECT method FROM variants)
+        concat_ws(', ', 'model=' || coalesce(ms.value,
+                                             regexp_replace(t.producer, '^(experiment|fd) ', '')),
+                  'source=' || t.source_method) AS changes
+    FROM (SELECT DISTINCT method FROM s WHERE method NOT IN (SELECT method FROM variants)) m
+    LEFT JOIN s ms ON ms.method = m.method AND ms."key" = 'method'
+    LEFT JOIN methods t ON t.method = m.method
 ),
 changed AS (
     SELECT
