@@ -325,3 +325,15 @@ def test_grid_reuses_a_detector_run_whatever_its_recurrence_keys(grid, tmp_path,
         torch.testing.assert_close(after["model"][k], before["model"][k], rtol=0, atol=0)
     assert (e / "detections" / "det.parquet").is_file()
     assert (e / "predictions" / "det-baselines.parquet").is_file()
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "experiments").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_shipped_grids_parse_and_resolve(path):
+    variants = resolve_experiment(parse_experiment(path.read_text(), str(path)))
+    names = [v.name for v in variants]
+    assert len(names) == len(set(names)) >= 2 and variants[0].role == "base"
+    if "voxel-map" in names:  # the paper's + Map row on the voxel encoder: both keys, own run
+        vm = {v.name: v for v in variants}["voxel-map"]
+        assert vm.config["model"]["encoder"] == "voxel" and vm.config["model"]["map_channel"]
+        assert vm.run == "voxel-map"
