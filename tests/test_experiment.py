@@ -1,6 +1,7 @@
 """`fd experiment` on a tiny grid (toy world, --max-steps 2, a trained base and a decode-only
 variant): the report's ablation table, the no-op rerun, an interrupted run completed on rerun,
-the methods ⋈ metrics join of `fd query`, and bad TOML as one line with nothing written."""
+the methods ⋈ metrics join of `fd query`, bad TOML as one line with nothing written, and every
+shipped experiments/*.toml resolving."""
 
 from __future__ import annotations
 
