@@ -16,6 +16,7 @@ import shutil
 import warnings
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from futuredet.config import Config, Encoder, Method
@@ -34,6 +35,18 @@ def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1,
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=dilation * (k // 2),
                                    dilation=dilation, bias=False),
                          nn.BatchNorm2d(cout, eps=1e-3, momentum=BN_MOMENTUM), nn.ReLU(inplace=True))
+
+
+class _CatConvBN(nn.Sequential):
+    """`_conv_bn` of cat([a, b], 1), computed as conv(a, W[:, :ca]) + conv(b, W[:, ca:]): the
+    same function (and state-dict keys) without the concatenated copy, which cost ≈ 10 % of
+    the recurrence's step convolutions (forward + backward) on a 2-core AVX2 CPU."""
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        conv, ca = self[0], a.shape[1]
+        y = (F.conv2d(a, conv.weight[:, :ca], None, conv.stride, conv.padding)
+             + F.conv2d(b, conv.weight[:, ca:], None, conv.stride, conv.padding))
+        return self[2](self[1](y))
 
 
 class Backbone(nn.Module):
@@ -102,7 +115,7 @@ class StepHeads(nn.Module):
                 self.rec.append(_conv_bn(hc, rc) if d == 1 else
                                 nn.Sequential(_conv_bn(hc, rc), _conv_bn(rc, rc, dilation=d)))
                 extra = 3 if self.warp_modes else 0  # splatted objectness and displacement
-                self.step_conv.append(_conv_bn(hc + rc + extra, hc, m.step_kernel))
+                self.step_conv.append(_CatConvBN(*_conv_bn(hc + rc + extra, hc, m.step_kernel)))
                 if self.warp_modes:
                     out = nn.Conv2d(rc, 3 * self.warp_modes, 1)
                     # small random residuals: constant velocity at first, modes not identical
@@ -156,7 +169,7 @@ class StepHeads(nn.Module):
                     prev, fl, objectness, max_code=self.warp_max_code,
                     code_to_cells=self.code_to_cells, carry=self.warp_carry,
                     memory_format=self.memory_format)
-            feats.append(self.step_conv[i](torch.cat([shared, prev], 1)))
+            feats.append(self.step_conv[i](shared, prev))
         return feats, hms, codes, (torch.stack(flows, 1) if flows else None)
 
     def forward(self, x: torch.Tensor):
