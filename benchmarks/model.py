@@ -54,6 +54,7 @@ from tests.toyworld import make_toy_workspace
 # head convs: faster, less accurate, docs/results/training_speed.md)
 VARIANTS = {"before": ["train.memory_format=channels_last", "data.point_cache=false"],
             "after": [],
+            "step-kernel-1": ["model.step_kernel=1"],
             "cheap-heads": ["model.step_kernel=1", "model.head_conv_channels=16"]}
 STAGES = ("data", "forward", "loss", "backward", "optimizer")
 
