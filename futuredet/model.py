@@ -44,8 +44,8 @@ class _CatConvBN(nn.Sequential):
 
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         conv, ca = self[0], a.shape[1]
-        y = (F.conv2d(a, conv.weight[:, :ca], None, conv.stride, conv.padding)
-             + F.conv2d(b, conv.weight[:, ca:], None, conv.stride, conv.padding))
+        y = (F.conv2d(a, conv.weight[:, :ca], None, conv.stride, conv.padding, conv.dilation)
+             + F.conv2d(b, conv.weight[:, ca:], None, conv.stride, conv.padding, conv.dilation))
         return self[2](self[1](y))
 
 

@@ -547,21 +547,23 @@ def test_recurrent_features_path():
     assert len(no_rec.rec) == 0
 
 
-@pytest.mark.parametrize("kernel", [1, 3])
-def test_step_conv_equals_the_conv_of_the_concatenation(kernel):
+@pytest.mark.parametrize(("kernel", "stride", "dilation"), [(1, 1, 1), (3, 1, 1), (3, 2, 1),
+                                                            (3, 1, 2)])
+def test_step_conv_equals_the_conv_of_the_concatenation(kernel, stride, dilation):
     """The step conv, computed as two convolutions of its weight's input halves, is the conv-bn-
     relu of cat([shared, prev], 1) it replaced: outputs and every gradient to fp32 rounding,
     and the state-dict keys of the `_conv_bn` it was built from (old runs load)."""
     torch.manual_seed(0)
-    split = _CatConvBN(*_conv_bn(7, 5, kernel))
-    plain = _conv_bn(7, 5, kernel)
+    split = _CatConvBN(*_conv_bn(7, 5, kernel, stride, dilation))
+    plain = _conv_bn(7, 5, kernel, stride, dilation)
     plain.load_state_dict(split.state_dict())
     assert list(split.state_dict()) == list(plain.state_dict())
     a = torch.randn(2, 4, 9, 9, requires_grad=True)
     b = torch.randn(2, 3, 9, 9, requires_grad=True)
     ys = split(a, b)
     yp = plain(torch.cat([a, b], 1))
-    assert ys.shape == (2, 5, 9, 9) and (ys > 0).any()
+    side = 9 if stride == 1 else 5
+    assert ys.shape == (2, 5, side, side) and (ys > 0).any()
     torch.testing.assert_close(ys, yp, rtol=0, atol=1e-5)
     g = torch.randn_like(ys)
     grads_s = torch.autograd.grad(ys, [a, b, split[0].weight, split[1].weight], g)
