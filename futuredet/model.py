@@ -16,7 +16,6 @@ import shutil
 import warnings
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from futuredet.config import Config, Encoder, Method
@@ -44,8 +43,9 @@ class _CatConvBN(nn.Sequential):
 
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         conv, ca = self[0], a.shape[1]
-        y = (F.conv2d(a, conv.weight[:, :ca], None, conv.stride, conv.padding, conv.dilation)
-             + F.conv2d(b, conv.weight[:, ca:], None, conv.stride, conv.padding, conv.dilation))
+        # the conv's own forward with a weight slice: its stride, padding and dilation apply
+        y = (conv._conv_forward(a, conv.weight[:, :ca], None)
+             + conv._conv_forward(b, conv.weight[:, ca:], None))
         return self[2](self[1](y))
 
 
