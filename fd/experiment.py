@@ -3,7 +3,8 @@ inferred, evaluated together and reported, resumable at every stage.
 
 The TOML (README "fd experiment" lists every key):
 
-    [experiment]   name, split, classes, tables (results | breakdown | ablation), noise
+    [experiment]   name, split, classes, tables (results | breakdown | ablation), noise,
+                   max_range_m
     [base]         name, model, preset, set = {key = value, …}, baselines, tracks, k
     [variants.N]   model, preset, set, retrain, baselines, tracks, k
 
@@ -65,7 +66,7 @@ KS = (1, 5)
 RECORD = "experiment.json"
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,60}$")  # no `+`: `<name>+cv`, `<name>+track` stay unique
 
-_EXPERIMENT_KEYS = {"name", "split", "classes", "tables", "noise"}
+_EXPERIMENT_KEYS = {"name", "split", "classes", "tables", "noise", "max_range_m"}
 _BASE_KEYS = {"name", "model", "preset", "set", "baselines", "tracks", "k"}
 _VARIANT_KEYS = _BASE_KEYS - {"name"} | {"retrain"}
 
@@ -98,6 +99,7 @@ class ExperimentSpec:
     classes: tuple[str, ...] = ("car", "pedestrian")
     tables: tuple[str, ...] = ("results",)
     noise: str | None = None  # a variant: the base with another train.seed
+    max_range_m: float | None = None  # evaluation: every class's range capped at this (m)
 
 
 @dataclass(frozen=True)
@@ -271,9 +273,16 @@ def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec
         noise = _string(noise, "experiment.noise", where)
         if noise not in names[1:]:
             raise FdInputError(f"{where}: experiment.noise {noise!r} is not a variant")
+    max_range_m = exp.get("max_range_m")
+    if max_range_m is not None:
+        if isinstance(max_range_m, bool) or not isinstance(max_range_m, (int, float)) \
+                or not math.isfinite(max_range_m) or max_range_m <= 0:
+            raise FdInputError(f"{where}: experiment.max_range_m must be a number of metres "
+                               f"> 0, got {max_range_m!r}")
+        max_range_m = float(max_range_m)
     return ExperimentSpec(name=name, path=str(path), text=text, base=base, variants=variants,
                           split=_string(exp.get("split", "val"), "experiment.split", where),
-                          classes=classes, tables=tables, noise=noise)
+                          classes=classes, tables=tables, noise=noise, max_range_m=max_range_m)
 
 
 def load_experiment(path: Path) -> ExperimentSpec:
@@ -538,9 +547,12 @@ class _Grid:
     def evaluate_key(self, current: list[tuple[Variant, str]]) -> str | None:
         if not current:
             return None
-        return _key({"inputs": sorted((str(self.final_output(v).name), k) for v, k in current),
-                     "split": self.spec.split, "classes": list(self.spec.classes),
-                     "ks": list(KS)})
+        settings = {"inputs": sorted((str(self.final_output(v).name), k) for v, k in current),
+                    "split": self.spec.split, "classes": list(self.spec.classes),
+                    "ks": list(KS)}
+        if self.spec.max_range_m is not None:  # absent: the keys of grids run before it
+            settings["max_range_m"] = self.spec.max_range_m
+        return _key(settings)
 
 
 # --- running ---------------------------------------------------------------------------------
@@ -560,7 +572,7 @@ def experiment_record(spec: ExperimentSpec, variants: Sequence[Variant], data: P
             "data": str(Path(data).resolve()), "workspace_sha256": _workspace_sha(data),
             "max_steps": max_steps, "smoke": max_steps is not None,
             "split": spec.split, "classes": list(spec.classes), "ks": list(KS),
-            "tables": list(spec.tables), "noise": spec.noise,
+            "tables": list(spec.tables), "noise": spec.noise, "max_range_m": spec.max_range_m,
             "variants": [{"name": v.name, "role": v.role, "model": v.model, "run": v.run,
                           "decode_only": not v.trains, "evaluated": list(v.evaluated),
                           "baselines": list(v.spec.baselines) if v.model == "detector" else None,
@@ -805,7 +817,7 @@ def _evaluate(grid: _Grid, data: Path, echo: Callable[[str], None]) -> list[str]
         [t.replace_schema_metadata(None) for t in tables], promote_options="default"), covered)
     echo(f"evaluate {len(current)} variant(s), K = {', '.join(map(str, KS))} → {out}")
     evaluate_workspace(data, table, split=grid.spec.split, classes=grid.spec.classes, ks=KS,
-                       out=out)
+                       max_range_m=grid.spec.max_range_m, out=out)
     grid.mark("evaluate", key, methods=sorted(m for v, _ in current for m in v.evaluated))
     return ["evaluate"]
 

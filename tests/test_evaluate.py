@@ -48,11 +48,11 @@ def world(objs, n_samples=None, **kw):
 
 
 def run(objs, preds, *, profile="paper", ks=(1,), classes=("car",), horizon=6, n_samples=None,
-        allow_subset=True):
+        allow_subset=True, max_range_m=None):
     gt = world(objs, n_samples)
     table = preds if isinstance(preds, pa.Table) else predictions_table(preds)
-    return evaluate(gt, table, make_config(profile, classes, ks, horizon), split="val",
-                    allow_subset=allow_subset)
+    return evaluate(gt, table, make_config(profile, classes, ks, horizon, max_range_m),
+                    split="val", allow_subset=allow_subset)
 
 
 def ap_formula(points, npos):
@@ -297,6 +297,26 @@ def test_range_points_and_box_cap():
     assert res.value("AP_det") == 0.0  # the TP was the 511th by score
 
 
+def test_max_range_caps_every_class_range():
+    cfg = make_config(classes=("car", "pedestrian"), max_range_m=25.6)
+    assert [c.range_m for c in cfg.classes] == [25.6, 25.6]
+    assert [c.range_m for c in make_config(classes=("car", "pedestrian"),
+                                           max_range_m=45).classes] == [45.0, 40.0]
+    # GT at 10 m and 30 m, a TP on each and a lone FP at 28 m: at 25.6 m only the 10 m pair
+    # remains (the 30 m GT and both far detections are dropped, not counted as misses or FPs)
+    objs = [Obj(0, "near", line(10, 0)), Obj(0, "mid", line(30, 0))]
+    preds = [as_prediction(objs[0], 0, 0.9), as_prediction(objs[1], 1, 0.8),
+             Pred(0, 2, line(0, 28), 0.95)]
+    full = run(objs, preds)
+    assert full.summary["ground_truth"]["car"]["positives"]["all"] == 2
+    # FP first, then two TPs: precision 1/2 at recall 1/2, 2/3 at recall 1
+    assert full.value("AP_det") < 1.0
+    capped = run(objs, preds, max_range_m=25.6)
+    assert capped.summary["ground_truth"]["car"]["positives"]["all"] == 1
+    assert capped.summary["predictions"]["car"]["out_of_range"] == 2
+    assert capped.value("AP_det") == pytest.approx(1.0, abs=1e-12)
+
+
 def test_several_methods_in_one_table():
     objs = CARS[:2]
     good = [as_prediction(o, i, 0.9, method="good") for i, o in enumerate(objs)]
@@ -388,6 +408,9 @@ def test_bad_options():
         make_config(horizon_steps=7)
     with pytest.raises(FdInputError, match="k"):
         make_config(ks=(0,))
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "25"):
+        with pytest.raises(FdInputError, match="max-range-m"):
+            make_config(max_range_m=bad)
 
 
 # ----------------------------------------------------------------------------- workspace + CLI
@@ -430,6 +453,17 @@ def test_cli_writes_results_and_fails_cleanly(tmp_path):
               "--split", "test", "--out", str(out2)])
     assert e.value.code == 2
     assert not (out2 / "metrics.parquet").exists()
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", "--data", str(ws), "--predictions", str(ws / "predictions"),
+              "--max-range-m", "0", "--out", str(out2)])
+    assert e.value.code == 2
+    assert not out2.exists() or not any(out2.iterdir())
+    r = CliRunner().invoke(app, ["evaluate", "--data", str(ws), "--predictions",
+                                 str(ws / "predictions"), "--max-range-m", "30", "--out",
+                                 str(out2)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out2 / "evaluate.json").read_text())
+    assert [c["range_m"] for c in doc["config"]["classes"]] == [30.0, 30.0]
 
 
 # ----------------------------------------------------------------------------- properties

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import shutil
 import signal
@@ -171,7 +172,31 @@ def test_runs_are_not_reused_past_max_steps_or_changed(grid, tmp_path, capsys):
     assert mtimes(e) == before
 
 
+def test_max_range_re_evaluates_only(grid, tmp_path, capsys):
+    """experiment.max_range_m reaches fd evaluate; setting it redoes the evaluation and the
+    report, never a training run or an inference."""
+    ws, _, clean = grid
+    e = tmp_path / "E"
+    shutil.copytree(clean, e)
+    capped = tmp_path / "capped.toml"
+    capped.write_text(GRID.replace('name = "tiny"', 'name = "tiny"\nmax_range_m = 6'))
+    kept = {k: v for k, v in mtimes(e).items() if k.startswith(("runs/", "predictions/"))}
+    code, err = run(["experiment", "run", capped, "--data", ws, "--out", e, "--max-steps", "2"],
+                    capsys)
+    assert code == 0, err
+    assert "train →" not in err and "evaluate 2 variant(s)" in err, err
+    assert {k: v for k, v in mtimes(e).items() if k in kept} == kept
+    cfg = json.loads((e / "eval" / "evaluate.json").read_text())["config"]
+    assert [c["range_m"] for c in cfg["classes"]] == [6.0]
+    full = json.loads((clean / "eval" / "evaluate.json").read_text())["summary"]
+    now = json.loads((e / "eval" / "evaluate.json").read_text())["summary"]
+    assert now["ground_truth"]["car"]["positives"]["all"] < \
+        full["ground_truth"]["car"]["positives"]["all"]
+
+
 BAD = {
+    "max-range-zero": GRID.replace('name = "tiny"', 'name = "tiny"\nmax_range_m = 0'),
+    "max-range-text": GRID.replace('name = "tiny"', 'name = "tiny"\nmax_range_m = "25"'),
     "unknown-key": GRID.replace('name = "tiny"', 'name = "tiny"\nepochs = 3'),
     "unknown-config-key": GRID + '\n[variants.x]\nset = { "decode.nope" = 1 }\n',
     "overrides-nothing": GRID + "\n[variants.same]\nset = {}\n",

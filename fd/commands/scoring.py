@@ -33,6 +33,10 @@ def evaluate_command(
                                       help="Forecast horizon in keyframes (0 = detection only)."),
     allow_subset: bool = typer.Option(False, "--allow-subset",
                                       help="Restrict ground truth to the samples predicted."),
+    max_range_m: float | None = typer.Option(
+        None, "--max-range-m",
+        help="Cap every class's range (m): GT and detections at or beyond it are dropped "
+             "[default: the class ranges, car 50, pedestrian 40]."),
     out: Path = typer.Option(..., "--out", help="Output folder for metrics/matches/evaluate.json."),
 ) -> None:
     """Forecasting AP, detection AP, ADE/FDE/MR per class, subclass and K."""
@@ -41,7 +45,7 @@ def evaluate_command(
                                 classes=csv_list(classes, "--classes"),
                                 ks=int_list(k, "--k", 1, MAX_K),
                                 profile=profile, horizon_steps=horizon_steps,
-                                allow_subset=allow_subset, out=out)
+                                allow_subset=allow_subset, max_range_m=max_range_m, out=out)
     console = Console()
     console.width = max(console.width, 150)
     if "subset" in result.summary:

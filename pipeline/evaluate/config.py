@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -86,14 +87,22 @@ MAX_K = 100
 
 def make_config(profile: Profile | str = Profile.PAPER,
                 classes: Sequence[str] = ("car", "pedestrian"),
-                ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS) -> EvalConfig:
-    """The frozen config of a profile. Raises FdInputError for unknown names or bad values."""
+                ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS,
+                max_range_m: float | None = None) -> EvalConfig:
+    """The frozen config of a profile. `max_range_m` caps every class's range (m; None: the
+    class ranges, 50 car / 40 pedestrian). Raises FdInputError for unknown names or bad
+    values."""
     try:
         profile = Profile(profile)
     except ValueError as exc:
         raise FdInputError(f"unknown profile {profile!r}; known: paper, reference") from exc
     if not 0 <= horizon_steps <= HORIZON_STEPS:
         raise FdInputError(f"--horizon-steps must be in 0..{HORIZON_STEPS}, got {horizon_steps}")
+    if max_range_m is not None and not (isinstance(max_range_m, (int, float))
+                                        and not isinstance(max_range_m, bool)
+                                        and math.isfinite(max_range_m) and max_range_m > 0):
+        raise FdInputError(f"--max-range-m must be a finite number of metres > 0, "
+                           f"got {max_range_m!r}")
     ks = tuple(sorted({int(k) for k in ks}))
     if not ks or ks[0] < 1 or ks[-1] > MAX_K:
         raise FdInputError(f"--k values must be in 1..{MAX_K}, got {list(ks)}")
@@ -112,7 +121,8 @@ def make_config(profile: Profile | str = Profile.PAPER,
             spec = _CAR
         else:
             spec = _PED_PAPER if profile is Profile.PAPER else _PED_REFERENCE
-        out.append(ClassConfig(name, spec["current"], spec["final"], spec["range"],
+        range_m = spec["range"] if max_range_m is None else min(spec["range"], float(max_range_m))
+        out.append(ClassConfig(name, spec["current"], spec["final"], range_m,
                                topk_gate_current_m=spec["current"][0],
                                topk_gate_final_m=spec["final"][0]))
     if profile is Profile.PAPER:

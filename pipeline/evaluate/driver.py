@@ -292,6 +292,7 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
                        classes: Sequence[str] = ("car", "pedestrian"),
                        ks: Sequence[int] = (1, 5), profile: Profile | str = Profile.PAPER,
                        horizon_steps: int = HORIZON_STEPS, allow_subset: bool = False,
+                       max_range_m: float | None = None,
                        sample_tokens: Sequence[str] | None = None,
                        out: Path | None = None, gt: GroundTruth | None = None) -> EvalResult:
     """Evaluate a predictions (or detections) table/file/folder against a prepared workspace.
@@ -303,7 +304,7 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
     evaluation folder (only those files). `gt` may be passed to reuse loaded ground truth
     (e.g. per-epoch validation).
     """
-    config = make_config(profile, classes, ks, horizon_steps)
+    config = make_config(profile, classes, ks, horizon_steps, max_range_m)
     if out is not None:
         check_eval_out(Path(out))
     t0 = time.perf_counter()
