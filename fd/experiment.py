@@ -53,6 +53,7 @@ from futuredet.config import (
 )
 from futuredet.config import config_to_json as futuredet_json
 from pipeline.errors import FdInputError
+from pipeline.evaluate.config import check_max_range
 from pipeline.io import read_json, to_jsonable, write_bytes_atomic, write_json_atomic
 from pipeline.methods import record_methods, settings_rows
 from pipeline.schemas import ObjectClass, check_method_name
@@ -273,13 +274,10 @@ def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec
         noise = _string(noise, "experiment.noise", where)
         if noise not in names[1:]:
             raise FdInputError(f"{where}: experiment.noise {noise!r} is not a variant")
-    max_range_m = exp.get("max_range_m")
-    if max_range_m is not None:
-        if isinstance(max_range_m, bool) or not isinstance(max_range_m, (int, float)) \
-                or not math.isfinite(max_range_m) or max_range_m <= 0:
-            raise FdInputError(f"{where}: experiment.max_range_m must be a number of metres "
-                               f"> 0, got {max_range_m!r}")
-        max_range_m = float(max_range_m)
+    try:
+        max_range_m = check_max_range(exp.get("max_range_m"), "experiment.max_range_m")
+    except FdInputError as exc:
+        raise FdInputError(f"{where}: {exc}") from None
     return ExperimentSpec(name=name, path=str(path), text=text, base=base, variants=variants,
                           split=_string(exp.get("split", "val"), "experiment.split", where),
                           classes=classes, tables=tables, noise=noise, max_range_m=max_range_m)

@@ -85,6 +85,17 @@ _PED_REFERENCE = {"current": (0.5, 1.0, 2.0, 4.0), "final": (0.25, 0.5, 1.0, 2.0
 MAX_K = 100
 
 
+def check_max_range(value: object, name: str = "--max-range-m") -> float | None:
+    """`value` as a range cap in metres (None: no cap). Raises FdInputError naming `name`
+    unless it is a finite number > 0."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or value <= 0:
+        raise FdInputError(f"{name} must be a finite number of metres > 0, got {value!r}")
+    return float(value)
+
+
 def make_config(profile: Profile | str = Profile.PAPER,
                 classes: Sequence[str] = ("car", "pedestrian"),
                 ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS,
@@ -98,11 +109,7 @@ def make_config(profile: Profile | str = Profile.PAPER,
         raise FdInputError(f"unknown profile {profile!r}; known: paper, reference") from exc
     if not 0 <= horizon_steps <= HORIZON_STEPS:
         raise FdInputError(f"--horizon-steps must be in 0..{HORIZON_STEPS}, got {horizon_steps}")
-    if max_range_m is not None and not (isinstance(max_range_m, (int, float))
-                                        and not isinstance(max_range_m, bool)
-                                        and math.isfinite(max_range_m) and max_range_m > 0):
-        raise FdInputError(f"--max-range-m must be a finite number of metres > 0, "
-                           f"got {max_range_m!r}")
+    max_range_m = check_max_range(max_range_m)
     ks = tuple(sorted({int(k) for k in ks}))
     if not ks or ks[0] < 1 or ks[-1] > MAX_K:
         raise FdInputError(f"--k values must be in 1..{MAX_K}, got {list(ks)}")
@@ -121,7 +128,7 @@ def make_config(profile: Profile | str = Profile.PAPER,
             spec = _CAR
         else:
             spec = _PED_PAPER if profile is Profile.PAPER else _PED_REFERENCE
-        range_m = spec["range"] if max_range_m is None else min(spec["range"], float(max_range_m))
+        range_m = spec["range"] if max_range_m is None else min(spec["range"], max_range_m)
         out.append(ClassConfig(name, spec["current"], spec["final"], range_m,
                                topk_gate_current_m=spec["current"][0],
                                topk_gate_final_m=spec["final"][0]))
