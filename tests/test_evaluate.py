@@ -310,7 +310,8 @@ def test_max_range_caps_every_class_range():
     full = run(objs, preds)
     assert full.summary["ground_truth"]["car"]["positives"]["all"] == 2
     # FP first, then two TPs: precision 1/2 at recall 1/2, 2/3 at recall 1
-    assert full.value("AP_det") < 1.0
+    assert full.value("AP_det") == pytest.approx(ap_formula([(0, 0), (0.5, 0.5), (1.0, 2 / 3)], 2),
+                                                 abs=1e-12)
     capped = run(objs, preds, max_range_m=25.6)
     assert capped.summary["ground_truth"]["car"]["positives"]["all"] == 1
     assert capped.summary["predictions"]["car"]["out_of_range"] == 2
