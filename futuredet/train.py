@@ -41,18 +41,13 @@ from futuredet.infer import (
 from futuredet.losses import detection_loss
 from futuredet.model import build_model, compile_dense
 from pipeline.checkpoints import (
-    CHECKPOINT,
-    TRAIN_LOG_FILE,
+    RunState,
     StopRequest,
     init_distributed,
-    load_checkpoint,
-    load_state,
     resolve_device,
-    resumed_log_rows,
+    resume_state,
     start_run,
     training_config,
-    training_position,
-    write_run_state,
 )
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
@@ -137,7 +132,6 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     dev = resolve_device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
-    ckpt_path = out / CHECKPOINT
     cfg = training_config(cfg, out, resume, read_run_config)
     ws = Workspace(Path(data))
     train_frames = load_frames(ws, cfg, cfg.data.train_split)
@@ -167,15 +161,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=tc.lr_max, total_steps=total_steps, pct_start=tc.pct_start,
         div_factor=tc.div_factor, base_momentum=0.85, max_momentum=0.95)
-    position = {"epoch": 0, "step_in_epoch": 0, "global_step": 0}
-    log_rows: list[dict] = []
-    if resume:
-        state = load_checkpoint(ckpt_path, dev)
-        load_state(model.load_state_dict, state, "model", ckpt_path)
-        load_state(optimizer.load_state_dict, state, "optimizer", ckpt_path)
-        load_state(scheduler.load_state_dict, state, "scheduler", ckpt_path)
-        position = training_position(state, ckpt_path)
-        log_rows = resumed_log_rows(out / TRAIN_LOG_FILE, position["global_step"])
+    position, log_rows = resume_state(out, dev, model, optimizer, scheduler) if resume \
+        else (None, None)
     net = model
     if world > 1:
         if dev.type == "cuda":  # batch statistics over all GPUs (same state-dict keys)
@@ -198,22 +185,13 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     if main and val_frames:
         gt = GroundTruth.from_workspace(Path(data))
 
-    t_start = time.perf_counter()
+    run = RunState(out, model, optimizer, scheduler, config_to_json(cfg), position=position,
+                   rows=log_rows, main=main, world=world)
+    position, log = run.position, run.log
     last_loss, val_metrics = math.nan, {}
     interrupted = False
     data_time = step_time = 0.0
     samples_seen = 0
-
-    def checkpoint() -> None:
-        if main:
-            write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer,
-                            scheduler, dict(position), config_to_json(cfg))
-
-    def log(split: str, metric: str, value: float | None, note: str | None = None) -> None:
-        log_rows.append({"epoch": position["epoch"], "step": position["global_step"],
-                         "split": split, "metric": metric,
-                         "value": None if value is None else float(value), "note": note,
-                         "wall_s": time.perf_counter() - t_start})
 
     stop = False
     sigint = StopRequest.install()  # Ctrl-C: finish the step, checkpoint; twice: abort at once
@@ -255,22 +233,13 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                                     enabled=dtype is not None):
                     hm, code, flow = net(batch["points"], batch["batch_size"], batch.get("map"))
                 loss, parts = detection_loss(hm, code, batch, cfg, flow)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-                optimizer.step()
-                scheduler.step()
+                run.step(loss, tc.grad_clip)
                 t2 = time.perf_counter()
-                position["step_in_epoch"] += 1
-                position["global_step"] += 1
                 data_time += t1 - t0
                 step_time += t2 - t0
                 samples_seen += batch["batch_size"] * world
                 last_loss = parts["loss"]
-                if position["global_step"] % tc.log_every == 0 or position["step_in_epoch"] == 1:
-                    for k, v in parts.items():
-                        log("train", k, v)
-                    log("train", "lr", scheduler.get_last_lr()[0])
+                run.log_step(parts, tc.log_every)
                 rate = samples_seen / max(step_time, 1e-9)
                 bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}",
                                 fps=f"{rate:.1f}")
@@ -278,9 +247,7 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
             bar.close()
             if stop:
                 break
-            # end of epoch
-            position["epoch"] += 1
-            position["step_in_epoch"] = 0
+            run.end_epoch()
             log("train", "samples_per_s", samples_seen / max(step_time, 1e-9))
             log("train", "data_share", data_time / max(step_time, 1e-9))
             if main and val_frames:
@@ -288,14 +255,12 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 val_metrics = val.values
                 for k, v in val_metrics.items():
                     log("val", k, v, val.reason)
-            checkpoint()
-            if world > 1:
-                dist.barrier()
+            run.checkpoint()
     except KeyboardInterrupt:
         interrupted = True
     finally:
         sigint.restore()
-    checkpoint()
+    run.checkpoint()
     return TrainResult(run=out, epochs_done=position["epoch"], global_step=position["global_step"],
                        interrupted=interrupted, last_loss=last_loss, val=val_metrics,
                        samples_per_s=samples_seen / max(step_time, 1e-9),

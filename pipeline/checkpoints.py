@@ -14,6 +14,7 @@ import json
 import os
 import signal
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -159,6 +160,70 @@ def resumed_log_rows(log: Path, global_step: int) -> list[dict]:
     if not Path(log).exists():
         return []
     return [r for r in read_table(log, "train log").to_pylist() if r["step"] <= global_step]
+
+
+def resume_state(run: Path, device: torch.device, model, optimizer,
+                 scheduler) -> tuple[dict[str, int], list[dict]]:
+    """Load RUN/checkpoints/last.pt into `model`, `optimizer` and `scheduler`; return its
+    training position and the train_log rows up to it. Raises FdInputError naming the file."""
+    ckpt = Path(run) / CHECKPOINT
+    state = load_checkpoint(ckpt, device)
+    load_state(model.load_state_dict, state, "model", ckpt)
+    load_state(optimizer.load_state_dict, state, "optimizer", ckpt)
+    load_state(scheduler.load_state_dict, state, "scheduler", ckpt)
+    position = training_position(state, ckpt)
+    return position, resumed_log_rows(Path(run) / TRAIN_LOG_FILE, position["global_step"])
+
+
+class RunState:
+    """A training loop's bookkeeping: the position, the train_log rows (stamped with it and the
+    wall seconds since construction), the optimizer step that advances it, and the checkpoint
+    that writes both (rank 0 only; every rank then waits at a barrier when distributed)."""
+
+    def __init__(self, run: Path, model, optimizer, scheduler, config: dict[str, Any], *,
+                 position: dict[str, int] | None = None, rows: list[dict] | None = None,
+                 main: bool = True, world: int = 1) -> None:
+        self.run, self.model, self.optimizer, self.scheduler = Path(run), model, optimizer, scheduler
+        self.config, self.main, self.world = config, main, world
+        self.position = dict(position) if position else dict.fromkeys(POSITION_KEYS, 0)
+        self.rows = list(rows or [])
+        self.t_start = time.perf_counter()
+
+    def log(self, split: str, metric: str, value: float | None, note: str | None = None) -> None:
+        self.rows.append({"epoch": self.position["epoch"], "step": self.position["global_step"],
+                          "split": split, "metric": metric,
+                          "value": None if value is None else float(value), "note": note,
+                          "wall_s": time.perf_counter() - self.t_start})
+
+    def step(self, loss: torch.Tensor, grad_clip: float) -> None:
+        """Backward, clip the gradient norm to `grad_clip`, optimizer and scheduler step; the
+        position moves one step on."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.position["step_in_epoch"] += 1
+        self.position["global_step"] += 1
+
+    def log_step(self, parts: dict[str, float], every: int) -> None:
+        """The step's loss parts and learning rate: every `every` steps and an epoch's first."""
+        if self.position["global_step"] % every == 0 or self.position["step_in_epoch"] == 1:
+            for k, v in parts.items():
+                self.log("train", k, v)
+            self.log("train", "lr", self.scheduler.get_last_lr()[0])
+
+    def end_epoch(self) -> None:
+        self.position["epoch"] += 1
+        self.position["step_in_epoch"] = 0
+
+    def checkpoint(self) -> None:
+        if self.main:
+            write_run_state(self.run / CHECKPOINT, self.run / TRAIN_LOG_FILE, self.rows,
+                            self.model, self.optimizer, self.scheduler, dict(self.position),
+                            self.config)
+        if self.world > 1:
+            dist.barrier()
 
 
 def dist_info() -> tuple[int, int]:

@@ -24,22 +24,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from tqdm import tqdm
 
 from pipeline.checkpoints import (
-    CHECKPOINT,
-    TRAIN_LOG_FILE,
+    RunState,
     StopRequest,
     init_distributed,
-    load_checkpoint,
-    load_state,
     resolve_device,
-    resumed_log_rows,
+    resume_state,
     start_run,
     training_config,
-    training_position,
-    write_run_state,
 )
 from pipeline.errors import FdInputError
 from pipeline.workspace import Workspace
@@ -120,7 +114,6 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     the result says interrupted=True (a second Ctrl-C aborts at once)."""
     out = Path(out)
     dev = resolve_device(device)
-    ckpt_path = out / CHECKPOINT
     cfg = training_config(cfg, out, resume, read_run_config)
     cfg = cfg.validate()
     tc = cfg.train
@@ -151,34 +144,17 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         return tc.lr_min_ratio + (1 - tc.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor)
-    position = {"epoch": 0, "step_in_epoch": 0, "global_step": 0}
-    log_rows: list[dict] = []
-    if resume:
-        state = load_checkpoint(ckpt_path, dev)
-        load_state(model.load_state_dict, state, "model", ckpt_path)
-        load_state(optimizer.load_state_dict, state, "optimizer", ckpt_path)
-        load_state(scheduler.load_state_dict, state, "scheduler", ckpt_path)
-        position = training_position(state, ckpt_path)
-        log_rows = resumed_log_rows(out / TRAIN_LOG_FILE, position["global_step"])
+    position, log_rows = resume_state(out, dev, model, optimizer, scheduler) if resume \
+        else (None, None)
     tensors = agent_tensors(train_agents, dev)
     net = model if world == 1 else torch.nn.parallel.DistributedDataParallel(
         model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    t_start = time.perf_counter()
+    run = RunState(out, model, optimizer, scheduler, config_to_json(cfg), position=position,
+                   rows=log_rows, main=main, world=world)
+    position, log = run.position, run.log
     step_time, seen = 0.0, 0
     last_loss, val_metrics, interrupted, stop = math.nan, {}, False, False
-
-    def log(split: str, metric: str, value: float) -> None:
-        log_rows.append({"epoch": position["epoch"], "step": position["global_step"],
-                         "split": split, "metric": metric, "value": float(value),
-                         "wall_s": time.perf_counter() - t_start})
-
-    def checkpoint() -> None:
-        if main:
-            write_run_state(ckpt_path, out / TRAIN_LOG_FILE, log_rows, model, optimizer,
-                            scheduler, dict(position), config_to_json(cfg))
-        if world > 1:
-            dist.barrier()
 
     sigint = StopRequest.install()
     model.train()
@@ -201,41 +177,31 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 idx = torch.as_tensor(order[position["step_in_epoch"]][rank::world], device=dev)
                 batch = {k: v[idx] for k, v in tensors.items()}
                 loss, parts = net(batch, _step_generator(tc.seed, position["global_step"]))
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                position["step_in_epoch"] += 1
-                position["global_step"] += 1
+                run.step(loss, tc.grad_clip)
                 step_time += time.perf_counter() - t0
                 seen += idx.numel()
                 last_loss = parts["loss"]
-                if position["global_step"] % tc.log_every == 0 or position["step_in_epoch"] == 1:
-                    for k, v in parts.items():
-                        log("train", k, v)
-                    log("train", "lr", scheduler.get_last_lr()[0])
+                run.log_step(parts, tc.log_every)
                 bar.set_postfix(loss=f"{last_loss:.3f}", kl=f"{parts['kl']:.2f}",
                                 agents_s=f"{seen / max(step_time, 1e-9):.0f}")
                 bar.update(1)
             bar.close()
             if stop:
                 break
-            position["epoch"] += 1
-            position["step_in_epoch"] = 0
+            run.end_epoch()
             log("train", "agents_per_s", seen / max(step_time, 1e-9))
             if main and val_agents is not None and len(val_agents):
                 val_metrics = evaluate_agents(model, val_agents, cfg, dev)
                 for k, v in val_metrics.items():
                     log("val", k, v)
-            checkpoint()
+            run.checkpoint()
     except KeyboardInterrupt:
         interrupted = True
     finally:
         sigint.restore()
-    checkpoint()
+    run.checkpoint()
     return TrainResult(run=out, epochs_done=position["epoch"],
                        global_step=position["global_step"], interrupted=interrupted,
                        last_loss=last_loss, train_agents=n, val=val_metrics,
                        agents_per_s=seen / max(step_time, 1e-9),
-                       wall_s=time.perf_counter() - t_start)
+                       wall_s=time.perf_counter() - run.t_start)
