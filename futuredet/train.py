@@ -130,8 +130,6 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     None). max_steps: stop (with a checkpoint) after this many optimizer steps in total."""
     out = Path(out)
     dev = resolve_device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise FdInputError("--device cuda requested but CUDA is not available")
     cfg = training_config(cfg, out, resume, read_run_config)
     ws = Workspace(Path(data))
     train_frames = load_frames(ws, cfg, cfg.data.train_split)
