@@ -261,7 +261,32 @@ def test_scatter_ops_hand_case():
     assert scatter_mean(v, idx, 2).tolist() == [[3, 5], [1.5, -0.5]]
 
 
-def test_pillar_encoder_matches_naive_reference():
+def _naive_pillar_canvas(enc: PillarEncoder, pts: torch.Tensor, grid: GridConfig,
+                         batch_size: int) -> torch.Tensor:
+    """PointPillars as written: per pillar, ReLU on every point, then the max; empty → 0."""
+    ref = torch.zeros(batch_size, enc.out_channels, grid.ny, grid.nx)
+    for b in range(batch_size):
+        for iy in range(grid.ny):
+            for ix in range(grid.nx):
+                x0, y0 = grid.x_min_m + ix * grid.pillar_m, grid.y_min_m + iy * grid.pillar_m
+                m = ((pts[:, 0] == b) & (pts[:, 1] >= x0) & (pts[:, 1] < x0 + grid.pillar_m)
+                     & (pts[:, 2] >= y0) & (pts[:, 2] < y0 + grid.pillar_m)
+                     & (pts[:, 3] >= grid.z_min_m) & (pts[:, 3] < grid.z_max_m))
+                if not m.any():
+                    continue
+                p = pts[m]
+                half = grid.pillar_m / 2
+                h = torch.cat([p[:, 1:6], p[:, 1:4] - p[:, 1:4].mean(0),
+                               p[:, 1:3] - torch.tensor([x0 + half, y0 + half])], 1)
+                for layer in enc.layers:
+                    h = torch.relu(layer.norm(layer.linear(h)))
+                    if not layer.last:
+                        h = torch.cat([h, h.max(0).values.expand_as(h)], 1)
+                ref[b, :, iy, ix] = h.max(0).values
+    return ref
+
+
+def _random_pillar_encoder():
     torch.manual_seed(0)
     grid = GridConfig(-2.0, 2.0, -1.0, 1.0, -3.0, 1.0, 0.5)  # 8 × 4 pillars
     enc = PillarEncoder(grid, (6, 4)).eval()
@@ -274,32 +299,35 @@ def test_pillar_encoder_matches_naive_reference():
     pts = torch.cat([torch.randint(0, 2, (n, 1)).float(), torch.rand(n, 1) * 5 - 2.5,
                      torch.rand(n, 1) * 2.6 - 1.3, torch.rand(n, 1) * 5 - 3.5,
                      torch.rand(n, 2)], 1)
+    return grid, enc, pts
+
+
+def test_pillar_encoder_matches_naive_reference():
+    grid, enc, pts = _random_pillar_encoder()
     with torch.no_grad():
         canvas = enc(pts, 2)
+        ref = _naive_pillar_canvas(enc, pts, grid, 2)
     assert canvas.shape == (2, 4, grid.ny, grid.nx)
-    ref = torch.zeros_like(canvas)
-    with torch.no_grad():
-        for b in range(2):
-            for iy in range(grid.ny):
-                for ix in range(grid.nx):
-                    x0, y0 = grid.x_min_m + ix * 0.5, grid.y_min_m + iy * 0.5
-                    m = ((pts[:, 0] == b) & (pts[:, 1] >= x0) & (pts[:, 1] < x0 + 0.5)
-                         & (pts[:, 2] >= y0) & (pts[:, 2] < y0 + 0.5)
-                         & (pts[:, 3] >= -3) & (pts[:, 3] < 1))
-                    if not m.any():
-                        continue
-                    p = pts[m]
-                    f = torch.cat([p[:, 1:6], p[:, 1:4] - p[:, 1:4].mean(0),
-                                   p[:, 1:3] - torch.tensor([x0 + 0.25, y0 + 0.25])], 1)
-                    l0, l1 = enc.layers
-                    h = torch.relu(l0.norm(l0.linear(f)))
-                    h = torch.cat([h, h.max(0).values.expand_as(h)], 1)
-                    h = torch.relu(l1.norm(l1.linear(h)))
-                    ref[b, :, iy, ix] = h.max(0).values
     torch.testing.assert_close(canvas, ref, rtol=1e-5, atol=1e-5)
     keep, cell = pillar_ids(pts, grid)
     assert int((canvas.abs().sum(1) > 0).sum()) == len(torch.unique(cell)) > 10
-    assert keep.sum() < n  # some points fall outside the grid and are dropped
+    assert keep.sum() < len(pts)  # some points fall outside the grid and are dropped
+
+
+def test_pillar_encoder_gradients_match_naive_reference():
+    """The encoder takes the last layer's ReLU after the pillar max (the same function, ReLU
+    being monotone) and leaves empty cells at ReLU(−inf) = 0: its weight gradients are the
+    naive formulation's (fp32: to summation order), with a channel negative nearly everywhere."""
+    grid, enc, pts = _random_pillar_encoder()
+    with torch.no_grad():
+        enc.layers[1].norm.bias[0] = -50.0  # channel 0 ≤ 0 before the ReLU nearly everywhere
+    w = torch.randn(2, 4, grid.ny, grid.nx)
+    params = list(enc.parameters())
+    got = torch.autograd.grad((enc(pts, 2) * w).sum(), params)
+    want = torch.autograd.grad((_naive_pillar_canvas(enc, pts, grid, 2) * w).sum(), params)
+    for g, r in zip(got, want):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-4)
+    assert enc(pts, 2)[:, 0].abs().max() == 0  # the all-negative channel: 0, not −inf
 
 
 def test_time_bins_hand_case():

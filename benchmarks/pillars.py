@@ -1,0 +1,166 @@
+"""The pillar encoder (PointNet over the points, max per pillar, BEV canvas), forward +
+backward on real training batches: the previous implementation (before) against
+`futuredet.pillars.PillarEncoder` (after), side by side in one run, with the ratio and the
+largest difference of the outputs and of the weight gradients.
+
+    python -m benchmarks.pillars --data W [--batches 4] [--repeats 5] [--step] [--set k=v ...]
+
+Run from the repository root. W is a workspace (`fd demo --out W`); the batches are its first
+train frames at the cpu preset (batch 2, all sweeps, no copy-paste). Before: ReLU on every
+point, then the per-pillar max, whose backward gathers with advanced indexing and multiplies
+by a float mask, and the canvas set to 0 where no point fell. After: the per-pillar max, then
+the ReLU on the cells (the same function: ReLU is monotone), gathers by `index_select` and a
+`where`, the empty cells already 0.
+
+With --step, whole FutureDet training steps (network, loss, backward, AdamW; data prepared
+beforehand) are timed instead, the encoder's forward switched between the two at each step,
+in alternating order, with the paired difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from futuredet.config import Method, Preset, apply_overrides, make_config
+from futuredet.data import FrameDataset, collate
+from futuredet.frames import load_frames
+from futuredet.infer import prepare_model
+from futuredet.losses import detection_loss
+from futuredet.model import build_model
+from futuredet.pillars import PillarEncoder, decorate, lag_counts, motion_correlation, pillar_ids
+from pipeline.workspace import Workspace
+
+
+class _BeforeScatterMax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values, index, n):
+        out = values.new_full((n, values.shape[1]), float("-inf"))
+        out = out.scatter_reduce(0, index[:, None].expand_as(values), values, "amax",
+                                 include_self=False)
+        ctx.save_for_backward(values, index, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        values, index, out = ctx.saved_tensors
+        return grad[index] * (values == out[index]).to(grad.dtype), None, None
+
+
+def before_forward(enc: PillarEncoder, points: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """The previous `PillarEncoder.forward`, with `enc`'s weights."""
+    g = enc.grid
+    n = batch_size * g.ny * g.nx
+    keep, cell = pillar_ids(points, g)
+    x = decorate(points[keep].float(), cell, n, g)
+    for layer in enc.layers:
+        h = torch.relu(layer.norm(layer.linear(x)))
+        pooled = _BeforeScatterMax.apply(h, cell, n)
+        x = pooled if layer.last else torch.cat([h, pooled[cell]], 1)
+    occupied = torch.bincount(cell, minlength=n) > 0
+    canvas = torch.where(occupied[:, None], x, torch.zeros((), dtype=x.dtype))
+    if enc.time_bins > 0:
+        counts = lag_counts(points[keep], cell, n, enc.time_bins, enc.time_bin_s,
+                            enc.time_min_z_m)
+        canvas = torch.cat([canvas, counts.to(x.dtype)], 1)
+    canvas = canvas.view(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+    if enc.n_corr:
+        bins = canvas[:, canvas.shape[1] - enc.time_bins:]
+        canvas = torch.cat([canvas, motion_correlation(bins, enc.corr_step, enc.corr_radius)], 1)
+    return canvas
+
+
+def time_steps(cfg, batches: list[dict], repeats: int) -> dict[str, list[float]]:
+    """Seconds of each training step per variant, the variants alternating in order."""
+    torch.manual_seed(0)
+    model = prepare_model(build_model(cfg), torch.device("cpu")).train()
+    opt = torch.optim.AdamW(model.parameters(), 1e-4)
+    after = PillarEncoder.forward
+
+    def step(variant: str, batch: dict) -> float:
+        model.encoder.forward = ((lambda p, b: before_forward(model.encoder, p, b))
+                                 if variant == "before" else after.__get__(model.encoder))
+        t0 = time.perf_counter()
+        hm, code, flow = model(batch["points"], batch["batch_size"], batch.get("map"))
+        loss, _ = detection_loss(hm, code, batch, cfg, flow)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return time.perf_counter() - t0
+
+    for v in ("before", "after"):  # warm-up
+        step(v, batches[0])
+    times: dict[str, list[float]] = {"before": [], "after": []}
+    for r in range(repeats):
+        for batch in batches:
+            for v in (("before", "after") if r % 2 == 0 else ("after", "before")):
+                times[v].append(step(v, batch))
+    return times
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--batches", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--step", action="store_true", help="time whole training steps")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args()
+    cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.CPU), args.overrides)
+    frames = load_frames(Workspace(args.data), cfg, cfg.data.train_split)
+    ds = FrameDataset(frames, cfg, train=True, seed=0, database=None)
+    bs = cfg.train.batch_size
+    full = [collate([ds[(i * bs + j) % len(ds)] for j in range(bs)])
+            for i in range(args.batches)]
+    if args.step:
+        times = time_steps(cfg, full, args.repeats)
+        diff = [a - b for a, b in zip(times["before"], times["after"])]
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; FutureDet training "
+              f"steps, batch {bs}, {len(diff)} pairs")
+        for name, t in times.items():
+            print(f"{name:8s} {statistics.median(t) * 1e3:8.0f} ms a step (median)")
+        print(f"before − after, paired: median {statistics.median(diff) * 1e3:.0f} ms, mean "
+              f"{statistics.mean(diff) * 1e3:.0f} ms; × {statistics.median(times['before']) / statistics.median(times['after']):.3f}")
+        return
+    batches = [b["points"] for b in full]
+    torch.manual_seed(0)
+    enc = build_model(cfg).encoder.train()
+    runs = {"before": lambda p: before_forward(enc, p, bs), "after": lambda p: enc(p, bs)}
+
+    def fwd_bwd(fn, p) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        out = fn(p)
+        grads = torch.autograd.grad(out, list(enc.parameters()), torch.ones_like(out))
+        return out.detach(), list(grads)
+
+    # BN running statistics move with every training forward; both variants see the same
+    # sequence, so the comparison below runs them on one state, restored between them
+    state = {k: v.clone() for k, v in enc.state_dict().items()}
+    outs = {}
+    for name, fn in runs.items():
+        enc.load_state_dict(state)
+        outs[name] = fwd_bwd(fn, batches[0])
+    d_out = (outs["before"][0] - outs["after"][0]).abs().max().item()
+    d_grad = max((a - b).abs().max().item() for a, b in zip(outs["before"][1], outs["after"][1]))
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(args.repeats):
+        for p in batches:
+            for name, fn in runs.items():
+                t0 = time.perf_counter()
+                fwd_bwd(fn, p)
+                times[name].append(time.perf_counter() - t0)
+    n_pts = sum(len(p) for p in batches) / len(batches)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.batches} train "
+          f"batches of {bs} ({n_pts:,.0f} points a batch), forward + backward, median of "
+          f"{args.repeats * args.batches} interleaved")
+    med = {k: sorted(v)[len(v) // 2] * 1e3 for k, v in times.items()}
+    for name, ms in med.items():
+        print(f"{name:8s} {ms:8.1f} ms   × {med['before'] / ms:.2f}")
+    print(f"largest |before − after|: canvas {d_out:.2e}, weight gradients {d_grad:.2e}")
+
+
+if __name__ == "__main__":
+    main()
