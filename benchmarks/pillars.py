@@ -3,16 +3,17 @@ backward on real training batches: the previous implementation (before) against
 `futuredet.pillars.PillarEncoder` (after), side by side in one run, with the ratio and the
 largest difference of the outputs and of the weight gradients.
 
-    python -m benchmarks.pillars --data W [--batches 4] [--repeats 5] [--step] [--set k=v ...]
+    python -m benchmarks.pillars --data W [--method futuredet] [--batches 4] [--repeats 5] [--step]
+                                 [--set k=v ...]
 
 Run from the repository root. W is a workspace (`fd demo --out W`); the batches are its first
-train frames at the cpu preset (batch 2, all sweeps, no copy-paste). Before: ReLU on every
+train frames at `--method`'s cpu preset (batch 2, all sweeps, no copy-paste). Before: ReLU on every
 point, then the per-pillar max, whose backward gathers with advanced indexing and multiplies
 by a float mask, and the canvas set to 0 where no point fell. After: the per-pillar max, then
 the ReLU on the cells (the same function: ReLU is monotone), gathers by `index_select` and a
 `where`, the empty cells already 0.
 
-With --step, whole FutureDet training steps (network, loss, backward, AdamW; data prepared
+With --step, whole training steps of `--method` (network, loss, backward, AdamW; data prepared
 beforehand) are timed instead, the encoder's forward switched between the two at each step,
 in alternating order, with the paired difference.
 """
@@ -105,12 +106,13 @@ def time_steps(cfg, batches: list[dict], repeats: int) -> dict[str, list[float]]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--method", default="futuredet", choices=[m.value for m in Method])
     ap.add_argument("--batches", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--step", action="store_true", help="time whole training steps")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
-    cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.CPU), args.overrides)
+    cfg = apply_overrides(make_config(Method(args.method), Preset.CPU), args.overrides)
     frames = load_frames(Workspace(args.data), cfg, cfg.data.train_split)
     ds = FrameDataset(frames, cfg, train=True, seed=0, database=None)
     bs = cfg.train.batch_size
@@ -119,8 +121,8 @@ def main() -> None:
     if args.step:
         times = time_steps(cfg, full, args.repeats)
         diff = [a - b for a, b in zip(times["before"], times["after"])]
-        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; FutureDet training "
-              f"steps, batch {bs}, {len(diff)} pairs")
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {cfg.method.value} "
+              f"training steps, batch {bs}, {len(diff)} pairs")
         for name, t in times.items():
             print(f"{name:8s} {statistics.median(t) * 1e3:8.0f} ms a step (median)")
         print(f"before − after, paired: median {statistics.median(diff) * 1e3:.0f} ms, mean "
