@@ -33,19 +33,11 @@ from futuredet.frames import load_frames
 from futuredet.infer import prepare_model
 from futuredet.losses import detection_loss
 from futuredet.model import build_model
-from futuredet.pillars import PillarEncoder, decorate, lag_counts, motion_correlation, pillar_ids
+from futuredet.pillars import PillarEncoder, _ScatterMax, decorate, pillar_ids
 from pipeline.workspace import Workspace
 
 
-class _BeforeScatterMax(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, values, index, n):
-        out = values.new_full((n, values.shape[1]), float("-inf"))
-        out = out.scatter_reduce(0, index[:, None].expand_as(values), values, "amax",
-                                 include_self=False)
-        ctx.save_for_backward(values, index, out)
-        return out
-
+class _BeforeScatterMax(_ScatterMax):
     @staticmethod
     def backward(ctx, grad):
         values, index, out = ctx.saved_tensors
@@ -57,22 +49,15 @@ def before_forward(enc: PillarEncoder, points: torch.Tensor, batch_size: int) ->
     g = enc.grid
     n = batch_size * g.ny * g.nx
     keep, cell = pillar_ids(points, g)
-    x = decorate(points[keep].float(), cell, n, g)
+    kept = points[keep]
+    x = decorate(kept.float(), cell, n, g)
     for layer in enc.layers:
         h = torch.relu(layer.norm(layer.linear(x)))
         pooled = _BeforeScatterMax.apply(h, cell, n)
         x = pooled if layer.last else torch.cat([h, pooled[cell]], 1)
     occupied = torch.bincount(cell, minlength=n) > 0
-    canvas = torch.where(occupied[:, None], x, torch.zeros((), dtype=x.dtype))
-    if enc.time_bins > 0:
-        counts = lag_counts(points[keep], cell, n, enc.time_bins, enc.time_bin_s,
-                            enc.time_min_z_m)
-        canvas = torch.cat([canvas, counts.to(x.dtype)], 1)
-    canvas = canvas.view(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
-    if enc.n_corr:
-        bins = canvas[:, canvas.shape[1] - enc.time_bins:]
-        canvas = torch.cat([canvas, motion_correlation(bins, enc.corr_step, enc.corr_radius)], 1)
-    return canvas
+    x = torch.where(occupied[:, None], x, torch.zeros((), dtype=x.dtype))
+    return enc.canvas(x, kept, cell, batch_size)
 
 
 def time_steps(cfg, batches: list[dict], repeats: int) -> dict[str, list[float]]:

@@ -163,16 +163,26 @@ class PillarEncoder(nn.Module):
         g = self.grid
         n = batch_size * g.ny * g.nx
         keep, cell = pillar_ids(points, g)
+        kept = points[keep]
         # the encoder runs in fp32: per-point BN on ~10⁵ points is slower in bf16 on CPU
         with torch.autocast(points.device.type, enabled=False):
-            x = decorate(points[keep].float(), cell, n, g)
+            x = decorate(kept.float(), cell, n, g)
             for layer in self.layers:
                 x = layer(x, cell, n)
-        canvas = x  # empty cells: the last layer's ReLU of the max's −inf, 0
+        # empty cells: the last layer's ReLU of the max's −inf, 0
+        return self.canvas(x, kept, cell, batch_size)
+
+    def canvas(self, pooled: torch.Tensor, points: torch.Tensor, cell: torch.Tensor,
+               batch_size: int) -> torch.Tensor:
+        """Per-cell PointNet features (B·ny·nx, C), the (N, 6) points in the grid and their
+        (N,) cells → the (B, out_channels, ny, nx) canvas: with the lag-bin counts and the
+        motion correlation when configured."""
+        g = self.grid
+        canvas = pooled
         if self.time_bins > 0:
-            counts = lag_counts(points[keep], cell, n, self.time_bins, self.time_bin_s,
+            counts = lag_counts(points, cell, len(pooled), self.time_bins, self.time_bin_s,
                                 self.time_min_z_m)
-            canvas = torch.cat([canvas, counts.to(x.dtype)], 1)
+            canvas = torch.cat([canvas, counts.to(pooled.dtype)], 1)
         canvas = canvas.view(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
         if self.n_corr:
             bins = canvas[:, canvas.shape[1] - self.time_bins:]
