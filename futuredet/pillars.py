@@ -47,7 +47,7 @@ class _ScatterMax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         values, index, out = ctx.saved_tensors
-        # index_select and where: ≈ 2× faster on CPU than advanced indexing and a float mask
+        # index_select and where: faster on CPU than advanced indexing times a float mask
         return (torch.where(values == out.index_select(0, index), grad.index_select(0, index),
                             0.0), None, None)
 
