@@ -7,15 +7,15 @@ largest difference of the outputs and of the weight gradients.
                                  [--set k=v ...]
 
 Run from the repository root. W is a workspace (`fd demo --out W`); the batches are its first
-train frames at `--method`'s cpu preset (batch 2, all sweeps, no copy-paste). Before: ReLU on every
-point, then the per-pillar max, whose backward gathers with advanced indexing and multiplies
+train frames at `--method`'s cpu preset (batch 2, all sweeps, no copy-paste). Before: ReLU on
+every point, then the per-pillar max, whose backward gathers with advanced indexing and multiplies
 by a float mask, and the canvas set to 0 where no point fell. After: the per-pillar max, then
 the ReLU on the cells (the same function: ReLU is monotone), gathers by `index_select` and a
 `where`, the empty cells already 0.
 
-With --step, whole training steps of `--method` (network, loss, backward, AdamW; data prepared
-beforehand) are timed instead, the encoder's forward switched between the two at each step,
-in alternating order, with the paired difference.
+With --step, whole training steps of `--method` are timed instead (`benchmarks.model`'s step:
+network, loss, backward, clipping and AdamW; its data stage left out), the encoder's forward
+switched between the two at each step, in alternating order, with the paired difference.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.model import STAGES, _train_step
 from futuredet.config import Method, Preset, apply_overrides, make_config
 from futuredet.data import FrameDataset, collate
 from futuredet.frames import load_frames
 from futuredet.infer import prepare_model
-from futuredet.losses import detection_loss
 from futuredet.model import build_model
 from futuredet.pillars import PillarEncoder, _ScatterMax, decorate, pillar_ids
 from pipeline.workspace import Workspace
@@ -60,31 +60,29 @@ def before_forward(enc: PillarEncoder, points: torch.Tensor, batch_size: int) ->
     return enc.canvas(x, kept, cell, batch_size)
 
 
-def time_steps(cfg, batches: list[dict], repeats: int) -> dict[str, list[float]]:
-    """Seconds of each training step per variant, the variants alternating in order."""
+def time_steps(cfg, ds: FrameDataset, batch_ids: list[list[int]],
+               repeats: int) -> dict[str, list[float]]:
+    """Seconds of each training step (`benchmarks.model`'s step without its data stage) per
+    variant, the variants alternating in order."""
     torch.manual_seed(0)
     model = prepare_model(build_model(cfg), torch.device("cpu")).train()
     opt = torch.optim.AdamW(model.parameters(), 1e-4)
-    after = PillarEncoder.forward
+    forwards = {"before": lambda p, b: before_forward(model.encoder, p, b),
+                "after": PillarEncoder.forward.__get__(model.encoder)}
 
-    def step(variant: str, batch: dict) -> float:
-        model.encoder.forward = ((lambda p, b: before_forward(model.encoder, p, b))
-                                 if variant == "before" else after.__get__(model.encoder))
-        t0 = time.perf_counter()
-        hm, code, flow = model(batch["points"], batch["batch_size"], batch.get("map"))
-        loss, _ = detection_loss(hm, code, batch, cfg, flow)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return time.perf_counter() - t0
+    def step(variant: str, ids: list[int]) -> float:
+        model.encoder.forward = forwards[variant]
+        stages = dict.fromkeys(STAGES, 0.0)
+        _train_step((cfg, None, ds, model, opt), ids, torch.device("cpu"), stages)
+        return sum(v for k, v in stages.items() if k != "data")
 
-    for v in ("before", "after"):  # warm-up
-        step(v, batches[0])
+    for v in forwards:  # warm-up
+        step(v, batch_ids[0])
     times: dict[str, list[float]] = {"before": [], "after": []}
     for r in range(repeats):
-        for batch in batches:
+        for ids in batch_ids:
             for v in (("before", "after") if r % 2 == 0 else ("after", "before")):
-                times[v].append(step(v, batch))
+                times[v].append(step(v, ids))
     return times
 
 
@@ -101,19 +99,19 @@ def main() -> None:
     frames = load_frames(Workspace(args.data), cfg, cfg.data.train_split)
     ds = FrameDataset(frames, cfg, train=True, seed=0, database=None)
     bs = cfg.train.batch_size
-    full = [collate([ds[(i * bs + j) % len(ds)] for j in range(bs)])
-            for i in range(args.batches)]
+    batch_ids = [[(i * bs + j) % len(ds) for j in range(bs)] for i in range(args.batches)]
     if args.step:
-        times = time_steps(cfg, full, args.repeats)
+        times = time_steps(cfg, ds, batch_ids, args.repeats)
         diff = [a - b for a, b in zip(times["before"], times["after"])]
+        med = {k: statistics.median(t) for k, t in times.items()}
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {cfg.method.value} "
               f"training steps, batch {bs}, {len(diff)} pairs")
-        for name, t in times.items():
-            print(f"{name:8s} {statistics.median(t) * 1e3:8.0f} ms a step (median)")
+        for name, t in med.items():
+            print(f"{name:8s} {t * 1e3:8.0f} ms a step (median)")
         print(f"before − after, paired: median {statistics.median(diff) * 1e3:.0f} ms, mean "
-              f"{statistics.mean(diff) * 1e3:.0f} ms; × {statistics.median(times['before']) / statistics.median(times['after']):.3f}")
+              f"{statistics.mean(diff) * 1e3:.0f} ms; × {med['before'] / med['after']:.3f}")
         return
-    batches = [b["points"] for b in full]
+    batches = [collate([ds[i] for i in ids])["points"] for ids in batch_ids]
     torch.manual_seed(0)
     enc = build_model(cfg).encoder.train()
     runs = {"before": lambda p: before_forward(enc, p, bs), "after": lambda p: enc(p, bs)}
@@ -123,8 +121,7 @@ def main() -> None:
         grads = torch.autograd.grad(out, list(enc.parameters()), torch.ones_like(out))
         return out.detach(), list(grads)
 
-    # BN running statistics move with every training forward; both variants see the same
-    # sequence, so the comparison below runs them on one state, restored between them
+    # a training forward moves the BN running statistics: compare both from one state
     state = {k: v.clone() for k, v in enc.state_dict().items()}
     outs = {}
     for name, fn in runs.items():
