@@ -206,6 +206,26 @@ def _trajectories(tab: pa.Table, keys: list[str]) -> list[np.ndarray]:
     return np.split(xy, cut)
 
 
+def bev_forecasts(preds: pa.Table, method: str, min_score: float) -> tuple[pa.Table, pa.Table]:
+    """Predictions rows (every method, one sample) → (top, other) rows of `method`'s
+    detections scoring ≥ `min_score`: a detection's top hypothesis is its highest
+    `forecast_score` (ties: the lowest `hypothesis`), all its steps. Either may be empty
+    (a learned model's short run rarely scores ≥ 0.3)."""
+    p = preds.filter(pc.and_(pc.equal(preds.column("method"), method),
+                             pc.greater_equal(preds.column("detection_score"), min_score)))
+    h0 = p.filter(pc.equal(p.column("step"), 0)).sort_by(
+        [("detection_id", "ascending"), ("forecast_score", "descending"),
+         ("hypothesis", "ascending")])
+    det = h0.column("detection_id").to_numpy()
+    first = np.r_[True, det[1:] != det[:-1]] if det.size else np.zeros(0, bool)
+    top_det, top_hyp = det[first], h0.column("hypothesis").to_numpy()[first]
+    pd_, ph = p.column("detection_id").to_numpy(), p.column("hypothesis").to_numpy()
+    at = np.minimum(np.searchsorted(top_det, pd_), max(top_det.size - 1, 0))
+    is_top = (top_det[at] == pd_) & (top_hyp[at] == ph) if top_det.size else \
+        np.zeros(p.num_rows, bool)
+    return p.filter(pa.array(is_top)), p.filter(pa.array(~is_top))
+
+
 def plot_bev(workspace: Path, sample: str, *, methods: list[str] | None = None,
              min_score: float = 0.3, range_m: float = 50.0, out: Path | None = None) -> Path:
     """Bird's-eye view of `sample` → PNG (default W/plots/bev_<sample>.png): points grey,
@@ -253,31 +273,22 @@ def plot_bev(workspace: Path, sample: str, *, methods: list[str] | None = None,
         ax.add_collection(LineCollection(gt_box, colors="green", linewidths=1.0))
         ax.add_collection(LineCollection(gt_traj, colors="green", linewidths=1.6,
                                          label="ground truth"))
+        drawn = ""
         if method is not None:
-            p = preds.filter(pc.and_(pc.equal(preds.column("method"), method),
-                                     pc.greater_equal(preds.column("detection_score"),
-                                                      min_score)))
-            h0 = p.filter(pc.equal(p.column("step"), 0))
-            # rank hypotheses of a detection by forecast_score: rank 0 = top forecast
-            top = h0.sort_by([("detection_id", "ascending"), ("forecast_score", "descending"),
-                              ("hypothesis", "ascending")])
-            det_ids = top.column("detection_id").to_numpy()
-            first = np.r_[True, det_ids[1:] != det_ids[:-1]] if det_ids.size else np.zeros(0, bool)
-            top_keys = pa.array([f"{d}/{h}" for d, h in zip(
-                det_ids[first], top.column("hypothesis").to_numpy()[first])])
-            pk = pc.binary_join_element_wise(pc.cast(p.column("detection_id"), pa.string()),
-                                             pc.cast(p.column("hypothesis"), pa.string()), "/")
-            is_top = pc.is_in(pk, value_set=top_keys)
-            others = _trajectories(p.filter(pc.invert(is_top)), ["detection_id", "hypothesis"])
-            tops = p.filter(is_top)
-            ax.add_collection(LineCollection(others, colors="cyan", linewidths=1.0,
-                                             label="other hypotheses"))
+            tops, others = bev_forecasts(preds, method, min_score)
+            ax.add_collection(LineCollection(
+                _trajectories(others, ["detection_id", "hypothesis"]), colors="cyan",
+                linewidths=1.0, label="other hypotheses"))
             ax.add_collection(LineCollection(
                 _trajectories(tops, ["detection_id", "hypothesis"]), colors="blue",
                 linewidths=1.4, label="top forecast"))
             ax.add_collection(LineCollection(
                 _boxes_lines(tops.filter(pc.equal(tops.column("step"), 0))),
                 colors="blue", linewidths=0.8))
+            n_all = len(np.unique(preds.filter(pc.equal(preds.column("method"), method))
+                                  .column("detection_id").to_numpy()))
+            n_top = len(np.unique(tops.column("detection_id").to_numpy()))
+            drawn = f", {n_top} of {n_all} detections"
         ax.plot(*ego, marker="^", color="red", ms=8, ls="", label="ego")
         ax.set_xlim(ego[0] - range_m, ego[0] + range_m)
         ax.set_ylim(ego[1] - range_m, ego[1] + range_m)
@@ -287,7 +298,8 @@ def plot_bev(workspace: Path, sample: str, *, methods: list[str] | None = None,
         note = "" if points is not None else " — LiDAR file not found"
         if method is not None and is_simulated(method, sims):
             note += " — simulated detections"
-        ax.set_title(f"{method or 'ground truth only'} (score ≥ {min_score}){note}", fontsize=10)
+        ax.set_title(f"{method or 'ground truth only'} (score ≥ {min_score}{drawn}){note}",
+                     fontsize=10)
         ax.legend(loc="upper right", fontsize=8)
     fig.suptitle(f"sample {sample} ({srow['scene_name']}, frame {srow['frame_idx']})")
     return _save(fig, out or ws / "plots" / f"bev_{sample}.png")

@@ -27,6 +27,7 @@ from futuredet.train import epoch_order, train
 from pipeline.errors import FdInputError
 from pipeline.schemas import DETECTIONS, PREDICTIONS, TRAIN_LOG
 from pipeline.workspace import Workspace
+from reports.plots import plot_bev
 
 SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
          "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
@@ -222,6 +223,10 @@ def test_forecasting_runs_write_predictions(toy, tmp_path, method):
     assert t.schema.equals(PREDICTIONS) and t.num_rows > 0
     step = t.column("step").to_numpy()
     assert np.bincount(step).tolist() == [t.num_rows // 7] * 7  # every hypothesis has 7 steps
+    # the BEV plot of a learned method (its detections score below the plot's 0.3 after two
+    # steps: an empty selection crashed with ArrowTypeError string vs null)
+    png = plot_bev(ws, "s0f1", out=tmp_path / "bev.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     key = np.stack([t.column("detection_id").to_numpy(), t.column("hypothesis").to_numpy()], 1)
     if method is Method.FAF:
         assert (key[:, 1] == 0).all()

@@ -14,7 +14,7 @@ import pytest
 from baselines.constant import Baseline, write_baselines
 from fd.cli import main
 from pipeline.errors import FdInputError
-from pipeline.schemas import MATCHES, METRICS
+from pipeline.schemas import MATCHES, METRICS, PREDICTIONS
 from pipeline.simdet import write_simdet
 from reports.plots import interpolated_precision, plot_bev, plot_pr
 from reports.query import OutputFormat, query_workspace, workspace_tables
@@ -282,3 +282,69 @@ def test_plot_bev_real_scene(real_workspace, tmp_path):
     assert path == w / "plots" / f"bev_{token}.png" and path.stat().st_size > 50_000
     with pytest.raises(FdInputError, match="not in"):
         plot_bev(w, "nope")
+
+
+def _pred_rows(method: str, det: int, hyp: int, score: float, fscore: float) -> list[dict]:
+    return [{"method": method, "sample_token": "s0f1", "detection_id": det, "hypothesis": hyp,
+             "step": s, "class": "car", "x_m": float(det + s), "y_m": float(hyp), "z_m": 0.0,
+             "w_m": 1.9, "l_m": 4.5, "h_m": 1.6, "yaw_rad": 0.0, "vx_mps": None, "vy_mps": None,
+             "detection_score": score, "forecast_score": fscore} for s in range(7)]
+
+
+def test_bev_forecasts_top_hypothesis_and_empty_selections():
+    """Detection 0: hypothesis 1 has the higher forecast score → top; detection 1 scores
+    below min_score → not drawn; detection 2's two hypotheses tie → the lower index tops."""
+    from reports.plots import bev_forecasts
+
+    rows = (_pred_rows("m", 0, 0, 0.9, 0.4) + _pred_rows("m", 0, 1, 0.9, 0.6)
+            + _pred_rows("m", 1, 0, 0.2, 0.2) + _pred_rows("m", 2, 0, 0.5, 0.5)
+            + _pred_rows("m", 2, 1, 0.5, 0.5) + _pred_rows("other", 0, 0, 0.9, 0.9))
+    preds = pa.Table.from_pylist(rows, schema=PREDICTIONS)
+    tops, others = bev_forecasts(preds, "m", 0.3)
+    key = lambda t: sorted(set(zip(t["detection_id"].to_pylist(), t["hypothesis"].to_pylist())))
+    assert key(tops) == [(0, 1), (2, 0)] and key(others) == [(0, 0), (2, 1)]
+    assert tops.num_rows == 14 and others.num_rows == 14
+    # nothing scores ≥ 0.95 (a short learned run): empty, typed, no error (was ArrowTypeError)
+    tops, others = bev_forecasts(preds, "m", 0.95)
+    assert tops.num_rows == others.num_rows == 0 and tops.schema.equals(preds.schema)
+
+
+@pytest.fixture(scope="module")
+def bev_toy(tmp_path_factory) -> Path:
+    """A toy workspace with every kind of method fd draws: simulated detections + baselines,
+    tracks + baselines, and a learned model's predictions whose detection scores all lie below
+    the plot's 0.3 (as a short training run's do: the crash's cause was that empty selection;
+    `test_model_train.py` draws real FutureDet / FaF* / detector+cv runs)."""
+    from toyworld import make_toy_workspace
+
+    from baselines.tracking import write_tracks
+
+    w = make_toy_workspace(tmp_path_factory.mktemp("bev") / "ws", frames=4, cars=3,
+                           pedestrians=1, extent_m=8)
+    write_simdet(w)
+    write_baselines(w, "simdet", [Baseline.CV, Baseline.CV_MULTI])
+    write_tracks(w, "simdet")
+    write_baselines(w, None, [Baseline.CV], tracks="simdet-track")
+    rows = [r | {"method": "futuredet"} for d in range(3) for h in range(2)
+            for r in _pred_rows("futuredet", d, h, 0.1 + 0.05 * d, 0.1)]
+    learned = pa.Table.from_pylist(rows, schema=PREDICTIONS)
+    pq.write_table(learned, w / "predictions" / "futuredet.parquet")
+    return w
+
+
+@pytest.mark.parametrize("methods", [None, ["simdet+cv"], ["simdet+cv-multi"],
+                                     ["simdet-track+cv"], ["futuredet"]])
+def test_plot_bev_every_method_kind(bev_toy, tmp_path, methods):
+    out = tmp_path / "bev.png"
+    path = plot_bev(bev_toy, "s0f1", methods=methods, out=out)
+    assert path == out and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_plot_bev_learned_method_and_min_score(bev_toy, tmp_path, capsys):
+    """`fd report --plot bev` of a learned method: a PNG, exit 0 (was a 40-line traceback)."""
+    for extra in ([], ["--min-score", "0"]):
+        out = tmp_path / f"bev{len(extra)}.png"
+        assert _run(["report", "--plot", "bev", "--workspace", str(bev_toy), "--sample", "s0f1",
+                     "--method", "futuredet", "--out", str(out), *extra]) == 0
+        assert out.stat().st_size > 10_000
+    assert "Traceback" not in capsys.readouterr().err

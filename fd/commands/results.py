@@ -34,6 +34,8 @@ def report_command(
     method: str = typer.Option(None, "--method", help="Plots: method(s), comma-separated."),
     threshold: float = typer.Option(None, "--threshold", min=0.0, max=100.0,
                                     help="pr: one current-frame threshold (m) [average of all]."),
+    min_score: float = typer.Option(0.3, "--min-score", min=0.0, max=1.0,
+                                    help="bev: draw detections scoring at least this."),
     base: str = typer.Option(None, "--base",
                              help="ablation: the base method [the methods row with role base]."),
     noise: str = typer.Option(None, "--noise",
@@ -60,7 +62,7 @@ def report_command(
     else:
         if sample is None or workspace is None:
             raise FdInputError("--plot bev needs --workspace W and --sample TOKEN")
-        path = plot_bev(workspace, sample, methods=methods, out=out)
+        path = plot_bev(workspace, sample, methods=methods, min_score=min_score, out=out)
     _console.print(f"[green]wrote[/green] {path}")
 
 
