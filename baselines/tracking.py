@@ -1,29 +1,42 @@
-"""`fd track`: detections → tracks, with the rule of CenterPoint's public tracker.
+"""`fd track`: detections → tracks, by CenterPoint's public tracker (`--rule centerpoint`,
+the default) or by fd's own variant of it (`--rule fd`).
 
-Per scene, keyframe by keyframe in time order:
-1. every detection (score ≥ `score_threshold`) is cast back by its own velocity × Δt, the real
-   time since the scene's previous keyframe;
-2. detections, in descending score, each take the nearest live track of the same class whose
-   last centre is within the class's distance (CenterPoint's nuScenes table: car 4 m,
-   pedestrian 1 m; a distance equal to it still matches). Equal scores (CenterPoint leaves
-   them in input order) go nearest-first: the detection closest to a track it may join, then
-   ascending detection_id — so ground truth given as detections (all scores 1) keeps every
-   identity where a new object appears beside a tracked one;
-3. an unmatched detection starts a track;
-4. an unmatched track lives on while its age (keyframes since it was last matched, 1 when
-   matched) is below `max_age`, its centre propagated by its velocity × Δt; a coasting track
-   writes no row, so a track can bridge up to `max_age − 1` missed keyframes.
-A keyframe the detections do not cover (not listed in their covered samples, or without any
-row when the table records no coverage) breaks every track; the summary counts such breaks.
-Velocities are required (NULL velocity is an error).
+Rule `centerpoint` is PubTracker (tianweiy/CenterPoint, tools/nusc_tracking/pub_tracker.py with
+pub_test.py's driver and track_utils.greedy_assignment) rule for rule. Per scene, keyframe by
+keyframe in time order, with Δt the real time since the scene's previous keyframe (0 at the
+scene's first keyframe):
+1. a covered keyframe without detections deletes every track (PubTracker's empty-frame reset);
+2. every detection (score ≥ `score_threshold`) is cast back by its own velocity × Δt; distances
+   to the tracks' centres are taken in float32, as PubTracker does;
+3. detections in the detector's order, score descending then ascending detection_id (the order
+   of its NMS output), each take the nearest live track of the same class whose centre is
+   within the class's gate (`gate_m`, CenterPoint's nuScenes table: car 4 m, pedestrian 1 m; a
+   distance equal to it still matches); equally near tracks go to the earlier track in
+   PubTracker's list order (matched, then new, then coasting);
+4. an unmatched detection starts a track; a matched or new track stores its displacement
+   v × Δt of that keyframe;
+5. an unmatched track lives on while its age (keyframes since it was last matched, 1 when
+   matched) is below `max_age`, moved each coasted keyframe by the displacement stored at its
+   last match — not by the current Δt: a track born at a scene's first keyframe (Δt 0) does
+   not move while it coasts; a coasting track writes no row, so a track can bridge up to
+   `max_age − 1` missed keyframes.
 
-Unlike CenterPoint, a covered keyframe without detections lets tracks coast instead of
-deleting them (CenterPoint resets its tracker on an empty frame).
+Rule `fd` is fd's own variant, kept for comparison: (1) a covered empty keyframe lets tracks
+coast instead of deleting them; (3) equal scores go nearest-first (the detection closest to a
+track it may join, then ascending detection_id), so ground truth given as detections (all
+scores 1) keeps every identity where a new object appears beside a tracked one; (5) a coasting
+track moves by its velocity × the current keyframe's Δt; distances in float64.
+
+Both rules: a keyframe the detections do not cover (not listed in their covered samples, or
+without any row when the table records no coverage) breaks every track (PubTracker has no such
+case: it runs on every keyframe of a scene); the summary counts such breaks. Velocities are
+required (NULL velocity is an error).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 from pathlib import Path
 
 import numpy as np
@@ -53,27 +66,53 @@ TRACKS = pa.schema(list(DETECTIONS) + [
 ])
 
 
+CLASSES = tuple(c.value for c in ObjectClass)  # class codes of the tracker: 0 car, 1 pedestrian
+# CenterPoint's NUSCENE_CLS_VELOCITY_ERROR for fd's classes, m
+CENTERPOINT_GATE_M = {ObjectClass.CAR.value: 4.0, ObjectClass.PEDESTRIAN.value: 1.0}
+
+
+class TrackRule(str, enum.Enum):
+    """Which tracker rules `track` follows (module doc)."""
+
+    CENTERPOINT = "centerpoint"  # PubTracker exactly
+    FD = "fd"  # fd's own variant: coast by the current Δt, ties nearest-first, no empty reset
+
+
+def parse_rule(value: str | TrackRule) -> TrackRule:
+    try:
+        return TrackRule(value)
+    except ValueError:
+        raise FdInputError(f"unknown tracker rule {value!r} (known: "
+                           + ", ".join(r.value for r in TrackRule) + ")") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class TrackerConfig:
     """Options of `track` (recorded beside its output)."""
 
+    rule: TrackRule = TrackRule.CENTERPOINT
     score_threshold: float = 0.0  # detections below it are not tracked (and get no row)
-    max_dist_car_m: float = 4.0
-    max_dist_pedestrian_m: float = 1.0
+    # per class: the largest distance (m) between a cast-back detection and a track it joins
+    gate_m: dict[str, float] = dataclasses.field(
+        default_factory=lambda: dict(CENTERPOINT_GATE_M))
     max_age: int = 3  # CenterPoint's max_age: a track may miss max_age − 1 keyframes
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "rule", parse_rule(self.rule))
         if not self.max_age >= 1:
             raise FdInputError(f"max_age must be ≥ 1, got {self.max_age}")
-        for name in ("max_dist_car_m", "max_dist_pedestrian_m"):
-            if not getattr(self, name) > 0:
-                raise FdInputError(f"{name} must be > 0, got {getattr(self, name)}")
+        if set(self.gate_m) != set(CLASSES):
+            raise FdInputError(f"gate_m must give one gate per class ({', '.join(CLASSES)}), "
+                               f"got {', '.join(map(str, self.gate_m)) or 'none'}")
+        for cls, gate in self.gate_m.items():
+            if not (np.isfinite(gate) and gate > 0):
+                raise FdInputError(f"gate_m[{cls}] must be a number > 0, got {gate}")
         if not np.isfinite(self.score_threshold):
             raise FdInputError("score_threshold must be a finite number")
 
-    def max_dist(self, cls: str) -> float:
-        return {ObjectClass.CAR.value: self.max_dist_car_m,
-                ObjectClass.PEDESTRIAN.value: self.max_dist_pedestrian_m}[cls]
+    def gates(self) -> np.ndarray:
+        """(n_classes,) m by class code (`CLASSES` order)."""
+        return np.array([float(self.gate_m[c]) for c in CLASSES])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +141,11 @@ def greedy_assign(dist: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass
 class _Live:
-    """The live tracks of one scene: M rows."""
+    """The live tracks of one scene: M rows, in PubTracker's list order."""
 
-    xy: np.ndarray  # (M, 2) last (or propagated) centre, m
+    xy: np.ndarray  # (M, 2) last (or coasted) centre, m
     v: np.ndarray  # (M, 2) velocity of the last detection, m/s
+    off: np.ndarray  # (M, 2) displacement stored at the last match: v × that keyframe's Δt, m
     cls: np.ndarray  # (M,) int class code
     tid: np.ndarray  # (M,) int64 track id
     n: np.ndarray  # (M,) detections so far
@@ -116,25 +156,35 @@ class _Live:
     @classmethod
     def empty(cls) -> _Live:
         z = np.zeros(0, np.int64)
-        return cls(np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z, z, z)
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z, z, z)
 
     def take(self, keep: np.ndarray) -> _Live:
         return _Live(*(getattr(self, f.name)[keep] for f in dataclasses.fields(self)))
 
 
+def _distances(back: np.ndarray, live_xy: np.ndarray, exact32: bool) -> np.ndarray:
+    """(N, 2) cast-back detections, (M, 2) track centres → (N, M) distances, m; `exact32`:
+    PubTracker's float32 arithmetic (both sides rounded to float32, the distance in float32)."""
+    if exact32:
+        b, t = back.astype(np.float32), live_xy.astype(np.float32)
+        return np.sqrt(((t[None, :, :] - b[:, None, :]) ** 2).sum(2)).astype(np.float64)
+    return np.hypot(back[:, None, 0] - live_xy[None, :, 0], back[:, None, 1] - live_xy[None, :, 1])
+
+
 def track_arrays(frame: np.ndarray, dt_s: np.ndarray, covered: np.ndarray, xy: np.ndarray,
                  v: np.ndarray, cls: np.ndarray, score: np.ndarray, order_key: np.ndarray,
-                 max_dist: np.ndarray, max_age: int) -> tuple[np.ndarray, ...]:
-    """Track one scene.
+                 gate_m: np.ndarray, max_age: int, rule: TrackRule = TrackRule.CENTERPOINT
+                 ) -> tuple[np.ndarray, ...]:
+    """Track one scene by `rule` (module doc).
 
     frame: (N,) int keyframe index of each detection (0 … F−1); dt_s: (F,) seconds since the
-    previous keyframe (dt_s[0] unused); covered: (F,) bool; xy, v: (N, 2) m, m/s; cls: (N,) int
-    class code; score, order_key: (N,) priority: descending score, then (ties) the detection
-    nearest to a track it may join, then ascending key;
-    max_dist: (n_classes,) m per class code. Returns (track (N,) int64 scene-local track number
-    0 …, index (N,), age (N,), gap (N,) int64, breaks: uncovered keyframes between the first
-    and the last covered one).
+    previous keyframe (0 at the first); covered: (F,) bool; xy, v: (N, 2) m, m/s; cls: (N,)
+    int class code; score, order_key: (N,) priority: descending score, then (rule fd only) the
+    detection nearest to a track it may join, then ascending key; gate_m: (n_classes,) m per
+    class code. Returns (track (N,) int64 scene-local track number 0 …, index (N,), age (N,),
+    gap (N,) int64, breaks: uncovered keyframes between the first and the last covered one).
     """
+    cp = TrackRule(rule) is TrackRule.CENTERPOINT
     n = frame.size
     track = np.full(n, -1, np.int64)
     index, age_f, gap = (np.zeros(n, np.int64) for _ in range(3))
@@ -144,16 +194,18 @@ def track_arrays(frame: np.ndarray, dt_s: np.ndarray, covered: np.ndarray, xy: n
     spanned = np.nonzero(covered)[0]
     breaks = int((~covered[spanned[0]:spanned[-1] + 1]).sum()) if spanned.size else 0
     for f in range(dt_s.size):
-        if not covered[f]:
+        rows = frame_rows[starts[f]:starts[f + 1]]
+        if not covered[f] or (cp and rows.size == 0):
             live = _Live.empty()
             continue
-        rows = frame_rows[starts[f]:starts[f + 1]]
         back = xy[rows] - v[rows] * dt_s[f]  # cast back to the previous keyframe
-        d = np.hypot(back[:, None, 0] - live.xy[None, :, 0], back[:, None, 1] - live.xy[None, :, 1])
+        d = _distances(back, live.xy, cp)
         d = np.where((cls[rows][:, None] == live.cls[None, :])
-                     & (d <= max_dist[cls[rows]][:, None]), d, np.inf)
-        nearest = d.min(1, initial=np.inf)
-        prio = np.lexsort((order_key[rows], nearest, -score[rows]))
+                     & (d <= gate_m[cls[rows]][:, None]), d, np.inf)
+        if cp:
+            prio = np.lexsort((order_key[rows], -score[rows]))
+        else:
+            prio = np.lexsort((order_key[rows], d.min(1, initial=np.inf), -score[rows]))
         rows, d = rows[prio], d[prio]
         col = greedy_assign(d)
         hit = col >= 0
@@ -163,21 +215,22 @@ def track_arrays(frame: np.ndarray, dt_s: np.ndarray, covered: np.ndarray, xy: n
         age_f[rows[hit]] = f - live.first[m]
         gap[rows[hit]] = f - live.last[m] - 1
         track[new] = next_id + np.arange(new.size)
-        # tracks after this keyframe: matched (updated), new, coasting (propagated)
+        # tracks after this keyframe: matched (updated), new, coasting (moved)
         unmatched = np.setdiff1d(np.arange(live.tid.size), m)
         coast = live.take(unmatched[live.age[unmatched] < max_age])
-        coast.xy = coast.xy + coast.v * dt_s[f]
+        coast.xy = coast.xy + (coast.off if cp else coast.v * dt_s[f])
         coast.age = coast.age + 1
-        upd = rows[hit]
+        upd = np.concatenate([rows[hit], new])
         live = _Live(
-            xy=np.concatenate([xy[upd], xy[new], coast.xy]),
-            v=np.concatenate([v[upd], v[new], coast.v]),
-            cls=np.concatenate([cls[upd], cls[new], coast.cls]),
+            xy=np.concatenate([xy[upd], coast.xy]),
+            v=np.concatenate([v[upd], coast.v]),
+            off=np.concatenate([v[upd] * dt_s[f], coast.off]),
+            cls=np.concatenate([cls[upd], coast.cls]),
             tid=np.concatenate([live.tid[m], track[new], coast.tid]),
             n=np.concatenate([live.n[m] + 1, np.ones(new.size, np.int64), coast.n]),
             first=np.concatenate([live.first[m], np.full(new.size, f), coast.first]),
-            last=np.concatenate([np.full(m.size, f), np.full(new.size, f), coast.last]),
-            age=np.concatenate([np.ones(m.size + new.size, np.int64), coast.age]))
+            last=np.concatenate([np.full(upd.size, f), coast.last]),
+            age=np.concatenate([np.ones(upd.size, np.int64), coast.age]))
         next_id += new.size
     return track, index, age_f, gap, breaks
 
@@ -214,13 +267,11 @@ def track(detections: pa.Table, samples: pa.Table, config: TrackerConfig = Track
     d_sample = pos.to_numpy().astype(np.int64)
     cover = np.isin(tok, list(covered)) if covered is not None else np.isin(
         np.arange(tok.size), d_sample)
-    classes = [c.value for c in ObjectClass]
-    d_cls = np.array([classes.index(c) for c in det.column("class").to_pylist()], np.int64)
+    d_cls = np.array([CLASSES.index(c) for c in det.column("class").to_pylist()], np.int64)
     xy = np.stack([det.column("x_m").to_numpy(), det.column("y_m").to_numpy()], 1)
     v = np.stack([det.column("vx_mps").to_numpy(), det.column("vy_mps").to_numpy()], 1)
     score = det.column("score").to_numpy()
     did = det.column("detection_id").to_numpy()
-    max_dist = np.array([config.max_dist(c) for c in classes])
 
     n = det.num_rows
     tid, index, age, gap = (np.zeros(n, np.int64) for _ in range(4))
@@ -233,8 +284,8 @@ def track(detections: pa.Table, samples: pa.Table, config: TrackerConfig = Track
         rows = np.nonzero(local[d_sample] >= 0)[0]
         dt = np.diff(ts[s_rows], prepend=ts[s_rows[0]]) / 1e6
         t, i, a, g, b = track_arrays(local[d_sample[rows]], dt, cover[s_rows], xy[rows], v[rows],
-                                     d_cls[rows], score[rows], did[rows], max_dist,
-                                     config.max_age)
+                                     d_cls[rows], score[rows], did[rows], config.gates(),
+                                     config.max_age, config.rule)
         tid[rows], index[rows], age[rows], gap[rows] = t + offset, i, a, g
         offset += int(t.max()) + 1 if t.size else 0
         breaks += b
@@ -246,6 +297,12 @@ def track(detections: pa.Table, samples: pa.Table, config: TrackerConfig = Track
     return out, TrackSummary(detections=n, tracks=offset, scenes=len(scenes), breaks=breaks)
 
 
+def _default_suffix(config: TrackerConfig, oracle: bool) -> str:
+    if oracle:
+        return "oracle"
+    return "track" if config.rule is TrackRule.CENTERPOINT else f"track-{config.rule.value}"
+
+
 def write_tracks(workspace: Path, detections: str, out: Path | None = None,
                  split: str | None = None, method: str | None = None,
                  config: TrackerConfig = TrackerConfig(), oracle: bool = False
@@ -253,7 +310,7 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
     """Track the detections `NAME_OR_PATH` of workspace W; write the TRACKS table atomically.
 
     `oracle`: ground-truth identities instead of the tracker (`oracle_tracks`). `method`
-    (default `<detections method>-track`, or `-oracle`) names the table and its `method`
+    (default `<detections method>-track`, `-track-fd` for rule fd, or `-oracle`) names the table and its `method`
     column; `out` defaults to W/tracks/<method>.parquet, with the resolved config and summary
     beside it as <out stem>.json. `split` keeps the detections of that split's samples.
     Coverage: the sample tokens the detections list (`listed_sample_tokens`) and those of
@@ -275,7 +332,7 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
     names = det.column("method").unique().to_pylist()
     base = names[0] if names else Path(det_path).stem
     name = check_method_name(method if method is not None
-                             else f"{base}-{'oracle' if oracle else 'track'}")
+                             else f"{base}-{_default_suffix(config, oracle)}")
     if oracle:
         tracks, summary = oracle_tracks(det, samples, ws.read("gt_tracks"), ws.read("gt_boxes"),
                                         config)
@@ -286,7 +343,8 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
     path = Path(out) if out is not None else ws.root / "tracks" / f"{name}.parquet"
     write_parquet_atomic(tracks, path)
     write_json_atomic({"config": config, "summary": summary, "detections": str(det_path),
-                       "split": split, "method": name, "oracle": oracle},
+                       "split": split, "method": name, "oracle": oracle,
+                       "rule": None if oracle else config.rule},
                       path.with_suffix(".json"))
     return path, tracks, summary
 

@@ -52,14 +52,15 @@ def make_case(scenes: int, frames: int, per_frame: int, seed: int = 0) -> tuple[
 
 
 def reference(det: pa.Table, samples: pa.Table, cfg: TrackerConfig) -> dict:
-    """CenterPoint's pub_tracker loop (with fd's nearest-first tie rule, which random scores
-    never need): (sample_token, detection_id) → track number in order of creation."""
+    """CenterPoint's pub_tracker loop (per-detection dictionaries; its rules: the detector's
+    order, float32 distances, coasting by the displacement stored at the last match, an empty
+    keyframe resets): (sample_token, detection_id) → track number in order of creation."""
     rows = det.to_pylist()
     by_tok: dict[str, list] = {}
     for r in rows:
         by_tok.setdefault(r["sample_token"], []).append(r)
     order = sorted(samples.to_pylist(), key=lambda s: (s["scene_name"], s["frame_idx"]))
-    gate = {"car": cfg.max_dist_car_m, "pedestrian": cfg.max_dist_pedestrian_m}
+    gate = cfg.gate_m
     out, next_id, tracks, scene, last_t = {}, 0, [], None, 0
     for s in order:
         if s["scene_name"] != scene:
@@ -69,29 +70,35 @@ def reference(det: pa.Table, samples: pa.Table, cfg: TrackerConfig) -> dict:
         last_t = s["timestamp_us"]
         dets = sorted(by_tok.get(s["sample_token"], []),
                       key=lambda r: (-r["score"], r["detection_id"]))
-        used, ret = set(), []
+        if not dets:
+            tracks = []
+            continue
+        used, matched, new = set(), [], []
         for r in dets:
-            cx, cy = r["x_m"] - r["vx_mps"] * lag, r["y_m"] - r["vy_mps"] * lag
-            best, best_d = None, np.inf
+            cx = np.float32(r["x_m"] + np.float32(-r["vx_mps"] * lag))
+            cy = np.float32(r["y_m"] + np.float32(-r["vy_mps"] * lag))
+            best, best_d = None, np.float32(np.inf)
             for j, t in enumerate(tracks):
                 if j in used or t["cls"] != r["class"]:
                     continue
-                d = float(np.hypot(cx - t["x"], cy - t["y"]))
-                if d <= gate[r["class"]] and d < best_d:
+                d = np.sqrt((np.float32(t["x"]) - cx) ** 2 + (np.float32(t["y"]) - cy) ** 2)
+                if d <= np.float32(gate[r["class"]]) and d < best_d:
                     best, best_d = j, d
+            item = {"cls": r["class"], "x": r["x_m"], "y": r["y_m"], "age": 1,
+                    "ox": r["vx_mps"] * lag, "oy": r["vy_mps"] * lag}
             if best is None:
-                tid, next_id = next_id, next_id + 1
+                new.append((r, item))
             else:
                 used.add(best)
-                tid = tracks[best]["id"]
-            out[(r["sample_token"], r["detection_id"])] = tid
-            ret.append({"id": tid, "cls": r["class"], "x": r["x_m"], "y": r["y_m"],
-                        "vx": r["vx_mps"], "vy": r["vy_mps"], "age": 1})
-        for j, t in enumerate(tracks):
-            if j not in used and t["age"] < cfg.max_age:
-                ret.append({**t, "x": t["x"] + t["vx"] * lag, "y": t["y"] + t["vy"] * lag,
-                            "age": t["age"] + 1})
-        tracks = ret
+                item["id"] = tracks[best]["id"]
+                matched.append(item)
+                out[(r["sample_token"], r["detection_id"])] = item["id"]
+        for r, item in new:
+            item["id"], next_id = next_id, next_id + 1
+            out[(r["sample_token"], r["detection_id"])] = item["id"]
+        coast = [{**t, "x": t["x"] + t["ox"], "y": t["y"] + t["oy"], "age": t["age"] + 1}
+                 for j, t in enumerate(tracks) if j not in used and t["age"] < cfg.max_age]
+        tracks = matched + [item for _, item in new] + coast
     return out
 
 

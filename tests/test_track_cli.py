@@ -42,6 +42,13 @@ def test_track_then_baselines_from_tracks(ws, capsys):
         "sample_token").to_pylist())  # simdet covers every sample; tracks carry it
     record = json.loads((ws / "tracks" / "simdet-track.json").read_text())
     assert record["config"]["max_age"] == 3 and record["oracle"] is False
+    assert record["rule"] == record["config"]["rule"] == "centerpoint"
+    assert record["config"]["gate_m"] == {"car": 4.0, "pedestrian": 1.0}
+    code, err = run(["track", "--data", ws, "--detections", "simdet", "--rule", "fd"], capsys)
+    assert code == 0 and "rule fd" in err, err
+    fd_rule = json.loads((ws / "tracks" / "simdet-track-fd.json").read_text())
+    assert fd_rule["rule"] == "fd" and read_table(
+        ws / "tracks" / "simdet-track-fd.parquet").num_rows == det.num_rows
     code, err = run(["run-baselines", "--data", ws, "--tracks", "simdet-track", "--methods",
                      "cv,cv-multi"], capsys)
     assert code == 0, err
@@ -57,7 +64,7 @@ def test_track_then_baselines_from_tracks(ws, capsys):
 
 @pytest.mark.parametrize("case", ["unknown-detections", "no-velocity", "bad-method",
                                   "both-inputs", "unknown-tracks", "tracks-to-futuredet-run",
-                                  "max-age-0"])
+                                  "max-age-0", "unknown-rule"])
 def test_bad_input_one_line_nothing_written(case, ws, capsys, tmp_path):
     if case == "no-velocity":
         det = read_table(ws / "detections" / "simdet.parquet")
@@ -77,6 +84,7 @@ def test_bad_input_one_line_nothing_written(case, ws, capsys, tmp_path):
         "unknown-tracks": ["run-baselines", "--data", ws, "--tracks", "nope"],
         "tracks-to-futuredet-run": ["infer", "--run", run_dir, "--data", ws, "--tracks", "x"],
         "max-age-0": ["track", "--data", ws, "--detections", "simdet", "--max-age", "0"],
+        "unknown-rule": ["track", "--data", ws, "--detections", "simdet", "--rule", "sort"],
     }[case]
     before = files(ws)
     code, err = run(argv, capsys)

@@ -3,6 +3,7 @@ truth as detections on the real scene, coverage breaks and bad input."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from baselines.tracking import (
     TRACKS,
     TrackerConfig,
+    TrackRule,
     greedy_assign,
     oracle_tracks,
     track,
@@ -79,28 +81,208 @@ def test_two_objects_crossing_keep_their_tracks():
     assert swapped[("s-2", 0)] == swapped[("s-1", 1)]  # A at frame 2 takes B's track
 
 
-def test_missed_frame_bridged_by_max_age():
+@pytest.mark.parametrize("rule", ["centerpoint", "fd"])
+def test_missed_frame_bridged_by_max_age(rule):
     """A car seen at frames 0, 1, 3 (frame 2 is covered: another object is there)."""
     rows = [(f"s-{f}", 0, "car", 5.0 * f, 0.0, 10.0, 0.0, 0.9) for f in (0, 1, 3)]
     rows += [(f"s-{f}", 1, "car", 50.0, 50.0, 0.0, 0.0, 0.5) for f in range(4)]
-    t, _ = track(det_table(rows), samples_table(4), TrackerConfig(max_age=3))
+    cfg = lambda age: TrackerConfig(rule=rule, max_age=age)
+    t, _ = track(det_table(rows), samples_table(4), cfg(3))
     got = ids(t)
     assert got[("s-0", 0)] == got[("s-1", 0)] == got[("s-3", 0)]
     row = t.filter(pc.and_(pc.equal(t.column("sample_token"), "s-3"),
                            pc.equal(t.column("detection_id"), 0))).to_pylist()[0]
     assert (row["track_index"], row["age_frames"], row["gap_frames"]) == (2, 3, 1)
     # max_age 2: a track coasts one keyframe only when its age (1 after a match) is below 2
-    assert ids(track(det_table(rows), samples_table(4), TrackerConfig(max_age=2))[0]) == got
-    broken = ids(track(det_table(rows), samples_table(4), TrackerConfig(max_age=1))[0])
+    assert ids(track(det_table(rows), samples_table(4), cfg(2))[0]) == got
+    broken = ids(track(det_table(rows), samples_table(4), cfg(1))[0])
     assert broken[("s-3", 0)] != broken[("s-1", 0)]
-    # two missed keyframes need max_age 3
-    rows2 = [r for r in rows if r[0] != "s-1" or r[1] != 0]
-    rows2 = [(f"s-{f}", 0, "car", 5.0 * f, 0.0, 10.0, 0.0, 0.9) if r[1] == 0 else r
-             for f, r in zip([0, 3, 0, 0, 0, 0], rows2)]
-    kept = ids(track(det_table(rows2), samples_table(4), TrackerConfig(max_age=3))[0])
-    assert kept[("s-0", 0)] == kept[("s-3", 0)]
-    lost = ids(track(det_table(rows2), samples_table(4), TrackerConfig(max_age=2))[0])
-    assert lost[("s-0", 0)] != lost[("s-3", 0)]
+
+
+def _pub_tracker(det: pa.Table, samples: pa.Table, gate: dict, max_age: int = 3) -> dict:
+    """PubTracker's rules written out one detection at a time (a reference for the vectorised
+    rule centerpoint): (sample_token, detection_id) → track number in order of creation."""
+    by_tok: dict[str, list] = {}
+    for r in det.to_pylist():
+        by_tok.setdefault(r["sample_token"], []).append(r)
+    out, next_id, tracks, last_t = {}, 0, [], None
+    for s in sorted(samples.to_pylist(), key=lambda s: s["frame_idx"]):
+        lag = 0.0 if last_t is None else (s["timestamp_us"] - last_t) / 1e6
+        last_t = s["timestamp_us"]
+        dets = sorted(by_tok.get(s["sample_token"], []),
+                      key=lambda r: (-r["score"], r["detection_id"]))
+        if not dets:
+            tracks = []
+            continue
+        taken, matched, new = set(), [], []
+        for r in dets:
+            bx = np.float32(r["x_m"] + np.float32(-r["vx_mps"] * lag))
+            by = np.float32(r["y_m"] + np.float32(-r["vy_mps"] * lag))
+            best, best_d = None, None
+            for j, t in enumerate(tracks):
+                d = np.sqrt((np.float32(t["x"]) - bx) ** 2 + (np.float32(t["y"]) - by) ** 2)
+                if (j in taken or t["cls"] != r["class"] or d > np.float32(gate[r["class"]])
+                        or (best_d is not None and d >= best_d)):
+                    continue
+                best, best_d = j, d
+            item = {"cls": r["class"], "x": r["x_m"], "y": r["y_m"], "age": 1,
+                    "ox": r["vx_mps"] * lag, "oy": r["vy_mps"] * lag}
+            if best is None:
+                new.append(item)
+            else:
+                taken.add(best)
+                matched.append(item | {"id": tracks[best]["id"]})
+                out[(r["sample_token"], r["detection_id"])] = tracks[best]["id"]
+        for item, r in zip(new, [r for r in dets if (r["sample_token"], r["detection_id"])
+                                 not in out]):
+            item["id"], next_id = next_id, next_id + 1
+            out[(r["sample_token"], r["detection_id"])] = item["id"]
+        coast = [t | {"x": t["x"] + t["ox"], "y": t["y"] + t["oy"], "age": t["age"] + 1}
+                 for j, t in enumerate(tracks) if j not in taken and t["age"] < max_age]
+        tracks = matched + new + coast
+    return out
+
+
+def _uneven(times_s: list[float]) -> pa.Table:
+    s = samples_table(len(times_s))
+    return s.set_column(s.schema.get_field_index("timestamp_us"), "timestamp_us",
+                        pa.array([round(t * 1e6) for t in times_s], pa.int64()))
+
+
+FAR = 50.0  # a second object far away keeps a keyframe covered and non-empty
+
+
+def _with_far(rows: list[tuple], frames: int) -> list[tuple]:
+    return rows + [(f"s-{f}", 9, "car", FAR, FAR, 0.0, 0.0, 0.1) for f in range(frames)]
+
+
+def _same(got: dict, a: tuple, b: tuple) -> bool:
+    return got[a] == got[b]
+
+
+@pytest.mark.parametrize("rule,joined", [("centerpoint", False), ("fd", True)])
+def test_coast_by_stored_displacement_uneven_dt(rule, joined):
+    """Pedestrian at 1 m/s along x, keyframes t = 0, 0.5, 2.1, 2.6 s; missed at
+    2.1 s. After its match at 0.5 s (x 0.5) it stores 1 m/s × 0.5 s = 0.5 m. PubTracker coasts
+    it to 1.0; fd by 1 m/s × 1.6 s to 2.1. At 2.6 s it is at 2.6, cast back by 0.5 s to 2.1:
+    1.1 m from PubTracker's centre (> the 1 m gate: a new track), 0 from fd's."""
+    rows = _with_far([(f"s-{f}", 0, "pedestrian", x, 0.0, 1.0, 0.0, 0.9)
+                      for f, x in ((0, 0.0), (1, 0.5), (3, 2.6))], 4)
+    samples = _uneven([0.0, 0.5, 2.1, 2.6])
+    got = ids(track(det_table(rows), samples, TrackerConfig(rule=rule))[0])
+    assert _same(got, ("s-0", 0), ("s-1", 0))
+    assert _same(got, ("s-1", 0), ("s-3", 0)) is joined
+    if rule == "centerpoint":
+        assert got == _pub_tracker(det_table(rows), samples, TrackerConfig().gate_m)
+
+
+@pytest.mark.parametrize("rule,joined", [("centerpoint", False), ("fd", True)])
+def test_track_born_in_first_frame_does_not_move(rule, joined):
+    """Pedestrian at 2.5 m/s, keyframes 0.5 s apart, seen at frames 0 and 2. Born at the
+    scene's first keyframe (Δt 0) it stores no displacement: PubTracker leaves it at 0 while it
+    coasts; at frame 2 it is at 2.5, cast back to 1.25: 1.25 m away (> 1 m, a new track) for
+    PubTracker, 0 for fd (coasted to 1.25)."""
+    rows = _with_far([(f"s-{f}", 0, "pedestrian", 2.5 * f * 0.5, 0.0, 2.5, 0.0, 0.9)
+                      for f in (0, 2)], 3)
+    got = ids(track(det_table(rows), samples_table(3), TrackerConfig(rule=rule))[0])
+    assert _same(got, ("s-0", 0), ("s-2", 0)) is joined
+    # the same object born at frame 1 (Δt 0.5 s, so it stores 1.25 m) is kept by both rules
+    rows = _with_far([(f"s-{f}", 0, "pedestrian", 2.5 * f * 0.5, 0.0, 2.5, 0.0, 0.9)
+                      for f in (1, 3)], 4)
+    got = ids(track(det_table(rows), samples_table(4), TrackerConfig(rule=rule))[0])
+    assert _same(got, ("s-1", 0), ("s-3", 0))
+
+
+@pytest.mark.parametrize("rule,joined", [("centerpoint", False), ("fd", True)])
+def test_two_missed_keyframes_uneven_dt(rule, joined):
+    """Pedestrian at 3 m/s, keyframes t = 0, 0.5, 1.0, 1.05, 1.55 s, missed at 1.0 and 1.05.
+    Matched at 0.5 s (x 1.5, stores 3 × 0.5 = 1.5 m): PubTracker coasts it 1.5 m per missed
+    keyframe to 4.5; fd by 3 m/s × Δt to 3.15. At 1.55 s it is at 4.65, cast back by 0.5 s to
+    3.15: 1.35 m from PubTracker's centre (a new track), 0 from fd's. max_age 2 loses it in
+    both (two missed keyframes need max_age 3)."""
+    rows = _with_far([(f"s-{f}", 0, "pedestrian", 3.0 * t, 0.0, 3.0, 0.0, 0.9)
+                      for f, t in ((0, 0.0), (1, 0.5), (4, 1.55))], 5)
+    samples = _uneven([0.0, 0.5, 1.0, 1.05, 1.55])
+    t, _ = track(det_table(rows), samples, TrackerConfig(rule=rule))
+    got = ids(t)
+    assert _same(got, ("s-1", 0), ("s-4", 0)) is joined
+    if joined:
+        row = t.filter(pc.equal(t.column("sample_token"), "s-4")).to_pylist()[0]
+        assert (row["track_index"], row["age_frames"], row["gap_frames"]) == (2, 4, 2)
+    lost = ids(track(det_table(rows), samples, TrackerConfig(rule=rule, max_age=2))[0])
+    assert not _same(lost, ("s-1", 0), ("s-4", 0))
+    # a car at 4 m/s (4 m gate) on the same keyframes: PubTracker coasts it from 2 to 6, its
+    # cast-back detection is at 4.2: 1.8 m away, kept
+    cars = _with_far([(f"s-{f}", 0, "car", 4.0 * t, 0.0, 4.0, 0.0, 0.9)
+                      for f, t in ((0, 0.0), (1, 0.5), (4, 1.55))], 5)
+    got = ids(track(det_table(cars), samples, TrackerConfig(rule=rule))[0])
+    assert _same(got, ("s-1", 0), ("s-4", 0))
+
+
+@pytest.mark.parametrize("rule,first_takes", [("centerpoint", 0), ("fd", 1)])
+def test_tied_scores(rule, first_takes):
+    """One pedestrian track at x 0; at frame 1 two detections of equal score: id 0 at 0.6 m,
+    id 1 at 0.1 m. PubTracker takes them in the detector's order (id 0 first: it joins the
+    track); fd nearest-first (id 1 joins)."""
+    rows = [("s-0", 0, "pedestrian", 0.0, 0.0, 0.0, 0.0, 0.9),
+            ("s-1", 0, "pedestrian", 0.6, 0.0, 0.0, 0.0, 0.7),
+            ("s-1", 1, "pedestrian", 0.1, 0.0, 0.0, 0.0, 0.7)]
+    got = ids(track(det_table(rows), samples_table(2), TrackerConfig(rule=rule))[0])
+    assert got[("s-1", first_takes)] == got[("s-0", 0)] != got[("s-1", 1 - first_takes)]
+
+
+@pytest.mark.parametrize("rule,joined", [("centerpoint", False), ("fd", True)])
+def test_covered_empty_keyframe(rule, joined):
+    """A parked car at frames 0 and 2; frame 1 is covered and has no detection at all:
+    PubTracker deletes every track there, fd lets the car coast. An uncovered frame 1 breaks
+    the track under both rules."""
+    rows = [(f"s-{f}", 0, "car", 0.0, 0.0, 0.0, 0.0, 0.9) for f in (0, 2)]
+    all3 = {"s-0", "s-1", "s-2"}
+    t, summary = track(det_table(rows), samples_table(3), TrackerConfig(rule=rule), covered=all3)
+    assert _same(ids(t), ("s-0", 0), ("s-2", 0)) is joined and summary.breaks == 0
+    t, summary = track(det_table(rows), samples_table(3), TrackerConfig(rule=rule),
+                       covered={"s-0", "s-2"})
+    assert not _same(ids(t), ("s-0", 0), ("s-2", 0)) and summary.breaks == 1
+
+
+def test_centerpoint_rule_equals_pub_tracker_on_random_scenes():
+    """Random scenes with uneven Δt, tied scores, empty keyframes and missed detections: the
+    vectorised rule equals PubTracker's rules taken one detection at a time."""
+    rng = np.random.default_rng(3)
+    for case in range(6):
+        frames, objs = 12, 14
+        times = np.cumsum(np.r_[0.0, rng.choice([0.2, 0.5, 0.55, 1.0], frames - 1)])
+        p0 = rng.uniform(-15, 15, (objs, 2))
+        vel = rng.normal(0, 2, (objs, 2))
+        cls = np.where(rng.random(objs) < 0.5, "car", "pedestrian")
+        rows = []
+        for f in range(frames):
+            if f == 6 and case % 2:
+                continue  # an empty covered keyframe
+            seen = rng.random(objs) < 0.75
+            for i in np.nonzero(seen)[0]:
+                xy = p0[i] + vel[i] * times[f] + rng.normal(0, 0.3, 2)
+                vv = vel[i] + rng.normal(0, 0.5, 2)
+                score = float(rng.choice([0.5, 0.7, 0.9]))  # many ties
+                rows.append((f"s-{f}", int(i), str(cls[i]), *map(float, xy), *map(float, vv),
+                             score))
+        samples = _uneven(list(times))
+        det = det_table(rows)
+        covered = set(samples.column("sample_token").to_pylist())
+        got = ids(track(det, samples, TrackerConfig(), covered=covered)[0])
+        assert got == _pub_tracker(det, samples, TrackerConfig().gate_m)
+
+
+def test_config_by_class_and_rule():
+    cfg = TrackerConfig(rule="fd", gate_m={"car": 2.0, "pedestrian": 0.5})
+    assert cfg.rule is TrackRule.FD and cfg.gates().tolist() == [2.0, 0.5]
+    assert TrackerConfig().gate_m == {"car": 4.0, "pedestrian": 1.0}
+    with pytest.raises(FdInputError, match="unknown tracker rule 'hungarian'"):
+        TrackerConfig(rule="hungarian")
+    with pytest.raises(FdInputError, match="one gate per class"):
+        TrackerConfig(gate_m={"car": 4.0})
+    with pytest.raises(FdInputError, match=r"gate_m\[car\]"):
+        TrackerConfig(gate_m={"car": 0.0, "pedestrian": 1.0})
 
 
 def test_class_never_joins_another_class_track_and_distance_gate():
@@ -122,18 +304,13 @@ def test_higher_score_takes_the_track():
     assert got[("s-1", 1)] == got[("s-0", 0)] != got[("s-1", 0)]
 
 
-def test_uncovered_keyframe_breaks_tracks():
-    rows = [(f"s-{f}", 0, "car", 0.0, 0.0, 0.0, 0.0, 0.9) for f in (0, 2)]
-    covered = {"s-0", "s-2"}
-    t, summary = track(det_table(rows), samples_table(3), covered=covered)
-    assert summary.breaks == 1 and summary.tracks == 2
-    t, summary = track(det_table(rows), samples_table(3), covered=covered | {"s-1"})
-    assert summary.breaks == 0 and summary.tracks == 1
-
-
-def test_ground_truth_as_detections_one_track_per_instance(real_workspace, tmp_path):
+@pytest.mark.parametrize("rule", ["fd", "centerpoint"])
+def test_ground_truth_as_detections_one_track_per_instance(real_workspace, tmp_path, rule):
     """On the real scene: each annotated instance, its step-0 boxes as detections (velocity 0
-    where the devkit has none), forms exactly one track — no switch, no fragment."""
+    where the devkit has none), forms exactly one track under rule fd — no switch, no
+    fragment. PubTracker takes the equal scores (all 1) in input order, so where a new object
+    appears beside a tracked one it may take the track first: 85 (instance, track) pairs for
+    80 instances (golden; it changes only with the rule or the scene)."""
     w = shutil.copytree(real_workspace, tmp_path / "real")
     tr = read_table(w / "gt_tracks")
     bx = read_table(w / "gt_boxes")
@@ -151,12 +328,17 @@ def test_ground_truth_as_detections_one_track_per_instance(real_workspace, tmp_p
     }).cast(DETECTIONS)
     write_parquet_atomic(with_covered_samples(det, read_table(w / "samples").column(
         "sample_token").to_pylist()), w / "detections" / "gt.parquet")
-    path, tracks, summary = write_tracks(w, "gt")
-    assert path == w / "tracks" / "gt-track.parquet" and tracks.schema.equals(TRACKS)
+    path, tracks, summary = write_tracks(w, "gt", config=TrackerConfig(rule=rule))
+    name = "gt-track" if rule == "centerpoint" else "gt-track-fd"
+    assert path == w / "tracks" / f"{name}.parquet" and tracks.schema.equals(TRACKS)
+    assert json.loads(path.with_suffix(".json").read_text())["rule"] == rule
     assert read_table(path).num_rows == n and summary.breaks == 0
     inst = dict(zip(range(n), bx.column("instance_token").to_pylist()))
     pairs = {(inst[r["detection_id"]], r["track_id"]) for r in tracks.to_pylist()}
     n_inst = len(set(inst.values()))
+    if rule == "centerpoint":
+        assert (n_inst, len(pairs)) == (80, 85)
+        return
     assert len({p[0] for p in pairs}) == len(pairs) == n_inst  # no fragment, no switch
     assert summary.tracks == n_inst
 
@@ -210,7 +392,7 @@ def test_oracle_tracks_take_ground_truth_identities():
 def test_tracks_as_detections_velocity_from_the_track():
     rows = [(f"s-{f}", 0, "car", 5.0 * f, 1.0 * f, 9.0, 9.0, 0.9) for f in (0, 1, 3)]
     t, _ = track(det_table(rows), samples_table(4, dt_s=0.5),
-                 TrackerConfig(max_dist_car_m=20.0), covered={"s-0", "s-1", "s-2", "s-3"})
+                 TrackerConfig(rule="fd", gate_m={"car": 20.0, "pedestrian": 1.0}), covered={"s-0", "s-1", "s-2", "s-3"})
     det = tracks_as_detections(t, samples_table(4, dt_s=0.5))
     v = {r["sample_token"]: (r["vx_mps"], r["vy_mps"]) for r in det.to_pylist()}
     assert v["s-0"] == (9.0, 9.0)  # a track's first row keeps the detected velocity

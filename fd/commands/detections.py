@@ -116,16 +116,21 @@ def track_command(
                                                 max=50.0, help="Pedestrian gate (m)."),
     max_age: int = typer.Option(3, "--max-age", min=1, max=100,
                                 help="A track may miss max_age − 1 keyframes."),
+    rule: str = typer.Option("centerpoint", "--rule",
+                             help="centerpoint: CenterPoint's PubTracker exactly; fd: fd's own "
+                                  "variant (coast by the current Δt, ties nearest-first, no "
+                                  "reset on an empty keyframe)."),
 ) -> None:
     """Detections → tracks (CenterPoint's greedy tracker, or --oracle identities)."""
-    cfg = TrackerConfig(score_threshold, max_dist_car_m, max_dist_pedestrian_m, max_age)
+    cfg = TrackerConfig(rule=rule, score_threshold=score_threshold, max_age=max_age,
+                        gate_m={"car": max_dist_car_m, "pedestrian": max_dist_pedestrian_m})
     record = methods_recorder(data)
     path, tracks, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
                                          split=split, method=method, config=cfg, oracle=oracle)
     done = read_json(path.with_suffix(".json"), "track record")
     record([done["method"]], producer="track", kind="tracks", output=path,
            config={"tracker": cfg, "oracle": oracle, "split": split}, source=done["detections"])
-    _console.print(f"{summary.detections} detections → {summary.tracks} tracks in "
+    _console.print(f"rule {cfg.rule.value}: {summary.detections} detections → {summary.tracks} tracks in "
                    f"{summary.scenes} scene(s); keyframes not covered (tracks broken there): "
                    f"{summary.breaks}")
     _console.print(f"[green]wrote[/green] {path} (+ {path.with_suffix('.json').name})")
