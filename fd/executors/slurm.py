@@ -1,0 +1,250 @@
+"""The Slurm executor: a job graph → one `sbatch` script per job under `E/slurm/`, submitted
+with `--dependency=afterok:…` on the jobs it needs; status from `squeue`; a rerun submits
+only what is neither done nor queued.
+
+    E/slurm/<job>.sbatch            the script of a job (plain bash + #SBATCH lines: read,
+                                    edit, `sbatch` it by hand)
+    E/slurm/logs/<job>-<id>.out     its stdout + stderr
+    E/slurm/jobs.json               the job id last submitted for each job (written under an
+                                    fcntl lock on E/slurm/.lock, atomically)
+
+No accounting database is needed: a job's state is `squeue --states=all`'s while Slurm
+remembers it (MinJobAge) and, once forgotten, "done" if the stage's outputs say so, else
+"failed". A job whose dependency failed is cancelled by Slurm (`--kill-on-invalid-dep`).
+Timeouts: Slurm sends SIGINT to the script 120 s before the limit; the script passes it to
+the fd command, whose training checkpoints and stops (`scancel --batch --signal=INT ID` does
+the same at once).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import shlex
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from fd.executors.graph import DEFAULT_LAUNCHER, Job, Launcher, check_graph
+from fd.executors.resources import SlurmResources, SlurmSpec
+from pipeline.errors import FdInputError
+from pipeline.io import read_json, write_bytes_atomic, write_json_atomic
+
+FOLDER = "slurm"
+RECORD = "jobs.json"
+SIGNAL_GRACE_S = 120
+QUEUED = {"PENDING", "CONFIGURING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
+          "RESV_DEL_HOLD", "SPECIAL_EXIT"}
+RUNNING = {"RUNNING", "COMPLETING", "SIGNALING", "STAGE_OUT", "RESIZING", "SUSPENDED",
+           "STOPPED"}
+TIMED_OUT = {"TIMEOUT"}
+CANCELLED = {"CANCELLED", "PREEMPTED", "REVOKED"}
+NEVER = "DependencyNeverSatisfied"  # pending forever: a job it needs failed
+
+
+@dataclass(frozen=True)
+class JobStatus:
+    """A job's state: done / pending / running / failed / timed out / cancelled / not
+    submitted; `job_id` the last submitted (None: never); `slurm` Slurm's state (reason)."""
+
+    name: str
+    state: str
+    job_id: str | None = None
+    slurm: str | None = None
+
+    @property
+    def queued(self) -> bool:
+        return self.state in ("pending", "running")
+
+
+def _tool(name: str) -> str:
+    path = shutil.which(name)
+    if path is None:
+        raise FdInputError(f"--executor slurm: `{name}` not found on PATH (no Slurm client "
+                           "here; run on the cluster's login node, or use --executor local)")
+    return path
+
+
+def _slurm_error(stderr: str, stdout: str = "") -> str:
+    """Slurm's own refusal: its last `error:` line, else its last line."""
+    lines = [ln.strip() for ln in (stderr + "\n" + stdout).splitlines() if ln.strip()]
+    errors = [ln for ln in lines if "error:" in ln]
+    msg = (errors or lines or ["no message"])[-1]
+    return msg.split("error:", 1)[-1].strip() if "error:" in msg else msg
+
+
+def render_script(job: Job, res: SlurmResources, launcher: Launcher, *, folder: Path,
+                  cwd: Path, title: str) -> str:
+    """The sbatch script of `job` (module doc): #SBATCH lines from `res`, then the one fd
+    command (under torchrun for a train job on > 1 GPU), its signals passed on."""
+    nproc = res.gpus if job.kind == "train" and res.gpus > 1 else 1
+    cmd = shlex.join(launcher.argv(job.argv, nproc))
+    head = [f"--job-name=fd-{title}-{job.name}",
+            f"--output={folder / 'logs'}/{job.name}-%j.out",
+            "--nodes=1", "--ntasks=1", f"--cpus-per-task={res.cpus}",
+            "--kill-on-invalid-dep=yes", f"--signal=B:INT@{SIGNAL_GRACE_S}"]
+    head += [f"--partition={res.partition}"] if res.partition else []
+    head += [f"--account={res.account}"] if res.account else []
+    head += [f"--gres=gpu:{res.gpus}"] if res.gpus else []
+    head += [f"--mem={res.mem}"] if res.mem else []
+    head += [f"--time={res.time}"] if res.time else []
+    lines = ["#!/bin/bash",
+             f"# fd experiment {title}: job {job.name}"
+             + (f" ({job.kind}{', ' + job.family if job.family else ''})" if job.kind else ""),
+             "# Written by `fd experiment run --executor slurm`, which submits it with",
+             "# --dependency=afterok:<the jobs it needs>. Edit it freely; by hand:",
+             f"#   sbatch [--dependency=afterok:ID] {folder / (job.name + '.sbatch')}",
+             *(f"#SBATCH {h}" for h in (*head, *res.extra)),
+             "set -u",
+             f"cd {shlex.quote(str(cwd))}",
+             f"export OMP_NUM_THREADS={max(1, res.cpus // nproc)}",
+             "# SIGINT / SIGTERM go on to the fd command (a training checkpoints and stops)",
+             "trap 'kill -INT \"$child\" 2>/dev/null' INT TERM",
+             f"{cmd} &",
+             "child=$!",
+             "wait \"$child\"; rc=$?",
+             "[ \"$rc\" -gt 128 ] && { wait \"$child\"; rc=$?; }  # woken by a signal",
+             "exit \"$rc\"", ""]
+    return "\n".join(lines)
+
+
+def _read_record(folder: Path) -> dict[str, dict]:
+    path = folder / RECORD
+    if not path.is_file():
+        return {}
+    rec = read_json(path, "Slurm job record")
+    jobs = rec.get("jobs") if isinstance(rec, dict) else None
+    return {k: v for k, v in jobs.items() if isinstance(v, dict)} if isinstance(jobs, dict) \
+        else {}
+
+
+@contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def queue_states() -> dict[str, tuple[str, str]]:
+    """Job id → (Slurm state, reason) of this user's jobs Slurm still remembers."""
+    r = subprocess.run([_tool("squeue"), "--me", "--states=all", "--noheader",
+                        "--format=%i|%T|%r"], check=False, capture_output=True, text=True, timeout=120)
+    if r.returncode != 0:
+        raise FdInputError(f"squeue failed: {_slurm_error(r.stderr, r.stdout)}")
+    out = {}
+    for line in r.stdout.splitlines():
+        parts = line.strip().split("|")
+        if len(parts) == 3:
+            out[parts[0]] = (parts[1], parts[2])
+    return out
+
+
+def _state(job: Job, rec: dict | None, queue: dict[str, tuple[str, str]]) -> JobStatus:
+    jid = str(rec["job_id"]) if rec and "job_id" in rec else None
+    slurm, reason = queue.get(jid, (None, None)) if jid else (None, None)
+    raw = None if slurm is None else slurm + (f" ({reason})" if reason not in (None, "None")
+                                               else "")
+    if job.done:
+        state = "done"
+    elif jid is None:
+        state = "not submitted"
+    elif slurm in QUEUED and reason != NEVER:
+        state = "pending"
+    elif slurm in RUNNING:
+        state = "running"
+    elif slurm in TIMED_OUT:
+        state = "timed out"
+    elif slurm in CANCELLED or reason == NEVER:
+        state = "cancelled"
+    else:  # FAILED, NODE_FAIL, OUT_OF_MEMORY, …; COMPLETED but not done; forgotten
+        state = "failed"
+    return JobStatus(job.name, state, jid, raw)
+
+
+def status(jobs: Sequence[Job], out: Path) -> list[JobStatus]:
+    """Each job's JobStatus (module doc), in dependency order. Reads E and asks squeue (only
+    when a job was ever submitted); writes nothing."""
+    jobs = check_graph(jobs)
+    rec = _read_record(Path(out) / FOLDER)
+    queue = queue_states() if any(j.name in rec and not j.done for j in jobs) else {}
+    return [_state(j, rec.get(j.name), queue) for j in jobs]
+
+
+def _sbatch(args: Sequence[str], stdin: str | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([_tool("sbatch"), *args], input=stdin, check=False, capture_output=True,
+                          text=True, timeout=120)
+
+
+@dataclass(frozen=True)
+class Submitted:
+    """What a submission did: job → id newly submitted, job → id already queued."""
+
+    submitted: dict[str, str]
+    queued: dict[str, str]
+
+
+def submit(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
+           launcher: Launcher = DEFAULT_LAUNCHER, cwd: Path | None = None,
+           echo: Callable[[str], None] = print) -> Submitted:
+    """Submit every job of the graph that is neither done nor queued (a failed, timed-out or
+    cancelled one again), each after the jobs it needs. Every distinct request is first
+    tried with `sbatch --test-only`: a refusal (unknown partition, too many GPUs, …) is
+    Slurm's message as FdInputError, with nothing submitted or written."""
+    _tool("sbatch")
+    _tool("squeue")
+    jobs = check_graph(jobs)
+    out, cwd = Path(out).resolve(), Path(cwd or Path.cwd()).resolve()
+    folder = out / FOLDER
+    scripts = {j.name: render_script(j, spec.for_job(j), launcher, folder=folder, cwd=cwd,
+                                     title=title) for j in jobs}
+    todo = [s.name for s in status(jobs, out) if s.state not in ("done", "pending", "running")]
+    tried: set[SlurmResources] = set()
+    for j in jobs:
+        res = spec.for_job(j)
+        if j.name in todo and res not in tried:
+            tried.add(res)
+            r = _sbatch(["--test-only"], scripts[j.name])
+            if r.returncode != 0:
+                raise FdInputError(f"sbatch refused job {j.name}: "
+                                   f"{_slurm_error(r.stderr, r.stdout)}")
+    with _locked(folder):  # a concurrent submitter waits, then finds these jobs queued
+        record = _read_record(folder)
+        current = {s.name: s for s in status(jobs, out)}
+        (folder / "logs").mkdir(exist_ok=True)
+        ids: dict[str, str] = {}
+        done = Submitted({}, {})
+        for j in jobs:
+            s = current[j.name]
+            if s.state == "done":
+                continue
+            if s.queued:
+                ids[j.name] = done.queued[j.name] = str(s.job_id)
+                echo(f"  {j.name}: job {s.job_id} {s.state}")
+                continue
+            if s.job_id is not None and s.slurm and NEVER in s.slurm:
+                subprocess.run([_tool("scancel"), s.job_id], check=False, capture_output=True, timeout=60)
+            after = [ids[n] for n in j.needs if n in ids]
+            path = write_bytes_atomic(scripts[j.name].encode(), folder / f"{j.name}.sbatch")
+            args = ["--parsable"] + ([f"--dependency=afterok:{':'.join(after)}"]
+                                     if after else []) + [str(path)]
+            r = _sbatch(args)
+            if r.returncode != 0:
+                raise FdInputError(f"sbatch refused job {j.name}: "
+                                   f"{_slurm_error(r.stderr, r.stdout)} ({len(done.submitted)}"
+                                   " job(s) submitted before it; a rerun submits the rest)")
+            jid = r.stdout.strip().split(";")[0]
+            ids[j.name] = done.submitted[j.name] = jid
+            record[j.name] = {"job_id": jid, "script": str(path.relative_to(out)),
+                              "after": after, "submitted_utc": time.strftime(
+                                  "%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            write_json_atomic({"jobs": record}, folder / RECORD)
+            echo(f"  {j.name}: submitted job {jid}"
+                 + (f" (after {', '.join(after)})" if after else ""))
+    return done
