@@ -19,6 +19,19 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   fi
 fi
 
+# --dev: Slurm and munge for the one-node cluster of tests/test_executors_slurm.py (which skip
+# with the reason without them).
+if [ -n "$EXTRA" ] && ! command -v sbatch >/dev/null; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing Debian packages slurm-wlm munge (the Slurm tests' cluster)"
+    (export DEBIAN_FRONTEND=noninteractive
+     apt-get install -y -qq slurm-wlm munge >/dev/null 2>&1 || { apt-get update -qq >/dev/null && apt-get install -y -qq slurm-wlm munge >/dev/null; }) \
+      || echo "[setup] could not install slurm-wlm munge: the Slurm tests will skip" >&2
+  else
+    echo "[setup] the Slurm tests need slurm-wlm and munge (and root): sudo apt-get install -y slurm-wlm munge" >&2
+  fi
+fi
+
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
 stamp="$VENV/.fd-setup-stamp$EXTRA"
 want="$(cat pyproject.toml | sha1sum | cut -c1-12)"

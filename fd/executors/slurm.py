@@ -69,11 +69,10 @@ def _tool(name: str) -> str:
 
 
 def _slurm_error(stderr: str, stdout: str = "") -> str:
-    """Slurm's own refusal: its last `error:` line, else its last line."""
+    """Slurm's own refusal on one line: its `error:` lines joined, else its last line."""
     lines = [ln.strip() for ln in (stderr + "\n" + stdout).splitlines() if ln.strip()]
-    errors = [ln for ln in lines if "error:" in ln]
-    msg = (errors or lines or ["no message"])[-1]
-    return msg.split("error:", 1)[-1].strip() if "error:" in msg else msg
+    errors = [ln.split("error:", 1)[1].strip() for ln in lines if "error:" in ln]
+    return "; ".join(errors) if errors else (lines or ["no message"])[-1]
 
 
 def render_script(job: Job, res: SlurmResources, launcher: Launcher, *, folder: Path,
