@@ -154,7 +154,8 @@ def test_script_runs_its_command_and_returns_its_status(tmp_path, fake_path):
             assert result(tmp_path, job.name)["omp"] == "2"
 
 
-def test_local_runs_n_at_once_in_dependency_order(tmp_path, fake_path):
+def test_local_runs_n_at_once_in_dependency_order(tmp_path, fake_path, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     jobs = [stage(tmp_path, "a", sleep=1.5), stage(tmp_path, "b", sleep=1.5),
             stage(tmp_path, "c", "a", "b")]
     lines = []
@@ -169,6 +170,10 @@ def test_local_runs_n_at_once_in_dependency_order(tmp_path, fake_path):
                       gpus=[], echo=lines.append)
     assert again.states == {"a": "done", "b": "done", "c": "done"}
     assert result(tmp_path, "c")["end"] == c["end"]  # done jobs are not rerun
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's count is kept
+    run_local([stage(tmp_path, "d")], 2, tmp_path, launcher=FAKE, gpus=[], cores=4,
+              echo=lines.append)
+    assert result(tmp_path, "d")["omp"] == "3"
 
 
 def test_local_failure_stops_only_what_needs_it(tmp_path, fake_path):

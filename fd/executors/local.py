@@ -3,10 +3,11 @@ running its one fd command, started as soon as the jobs it needs have finished.
 
 With GPUs (`CUDA_VISIBLE_DEVICES` if set, else every GPU torch sees) each job runs pinned to
 a GPU of its own (`CUDA_VISIBLE_DEVICES=<one>`; at most as many jobs at once as GPUs); on a
-CPU the cores are divided, `OMP_NUM_THREADS` = cores // N for each job. A job's stdout and
-stderr go to `E/local/logs/<job>.log`. A failed job stops only the jobs that need it; the
-others run on. Ctrl-C passes SIGINT to the running jobs (a training checkpoints), waits for
-them and stops.
+CPU the cores are divided, `OMP_NUM_THREADS` = cores // N for each job (unless the
+environment sets it: torch's results depend on its thread count, so a fixed count gives the
+same numbers for every N). A job's stdout and stderr go to `E/local/logs/<job>.log`. A
+failed job stops only the jobs that need it; the others run on. Ctrl-C passes SIGINT to the
+running jobs (a training checkpoints), waits for them and stops.
 """
 
 from __future__ import annotations
@@ -59,9 +60,11 @@ def visible_gpus() -> list[str]:
 
 
 def job_env(n: int, gpu: str | None, cores: int, base: dict[str, str]) -> dict[str, str]:
-    """The environment of one of `n` jobs at once: pinned to `gpu`, or its share of `cores`."""
-    env = dict(base, OMP_NUM_THREADS=str(max(1, cores // n)),
-               MKL_NUM_THREADS=str(max(1, cores // n)))
+    """The environment of one of `n` jobs at once: pinned to `gpu`; its share of `cores` as
+    OMP_NUM_THREADS unless `base` sets that (a run's numbers depend on torch's thread count:
+    the user's fixed count keeps them independent of N)."""
+    threads = base.get("OMP_NUM_THREADS") or str(max(1, cores // n))
+    env = dict(base, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
     if gpu is not None:
         env["CUDA_VISIBLE_DEVICES"] = gpu
     return env
