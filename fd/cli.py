@@ -10,23 +10,26 @@ with exit code 130. Outputs are written atomically, so a failed command changes 
 from __future__ import annotations
 
 import errno
+import re
 import sys
 
 import typer
 
 from fd.commands.data import prepare_command, synth_command
 from fd.commands.demo import demo_command
-from fd.commands.experiment import app as experiment_app
 from fd.commands.detections import detect_command, run_baselines_command, track_command
+from fd.commands.experiment import app as experiment_app
 from fd.commands.models import infer_command, train_command
 from fd.commands.results import query_command, report_command
 from fd.commands.scoring import evaluate_command, export_command, import_command
-from fd.options import EXIT_INTERRUPTED
+from fd.options import EXIT_INTERRUPTED, FdGroup
 from pipeline import __version__
 from pipeline.errors import FdInputError
+from pipeline.progress import close_open_bars
 
 app = typer.Typer(
     name="fd",
+    cls=FdGroup,
     help="End-to-end LiDAR detection and forecasting benchmark (FutureDet, CVPR 2022).",
     invoke_without_command=True,
     add_completion=False,
@@ -64,7 +67,9 @@ _COMMANDS = [
     ("track", track_command, "Detections → tracks (CenterPoint's greedy tracker; --oracle: ground-truth identities)."),
     ("run-baselines", run_baselines_command, "cp / cp-static / cv / cv-multi forecasts from detections or tracks."),
     ("report", report_command, "Paper tables (DuckDB SQL over metrics) and PR / BEV plots."),
-    ("query", query_command, "Read-only SQL over every table of a workspace."),
+    ("query", query_command, ("Read-only SQL over every table of a workspace (values as "
+                              "stored: metrics.value is a fraction, 0.412, where reports "
+                              "print percent, 41.2).")),
     ("train", train_command, "Train a detector / FutureDet / FaF* model (resumable)."),
     ("infer", infer_command,
      "Run a trained model → detections (detector) or predictions (FutureDet, FaF*)."),
@@ -83,6 +88,7 @@ _WRITE_ERRNOS = {errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EP
 
 
 def _error(message: str, code: int = EXIT_INPUT) -> None:
+    close_open_bars()  # the message on a line of its own, not glued to a bar's
     print(f"fd: error: {' '.join(message.split())}", file=sys.stderr)
     sys.exit(code)
 
@@ -99,13 +105,17 @@ def os_error_message(exc: OSError) -> str:
 
 
 def _first_line(message: str) -> str:
-    """A worker's error re-raised by torch's DataLoader carries the worker's traceback after
-    its first line; keep the message only."""
+    """A worker's error re-raised by torch's DataLoader ("Caught X in DataLoader worker
+    process 0." + the worker's traceback): its last line, the error itself (an FdInputError's
+    message bare, another error as `Type: message`)."""
     marker = "Original Traceback (most recent call last):"
     if marker in message:
         head, _, tail = message.partition(marker)
-        last = [ln for ln in tail.strip().splitlines() if ln.strip()]
-        return (head.strip() + " " + (last[-1].strip() if last else "")).strip()
+        last = [ln.strip() for ln in tail.strip().splitlines() if ln.strip()]
+        if not last:
+            return head.strip()
+        # fd's own error needs no wrapper: "pipeline.errors.FdInputError: msg" → "msg"
+        return re.sub(r"^(?:[\w.]+\.)?FdInputError: ", "", last[-1])
     return message
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from typer.core import TyperCommand, TyperGroup
+
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir
 from pipeline.workspace import OutputKind, check_output_path
@@ -56,3 +58,35 @@ def output(path: Path | None, kind: OutputKind, option: str = "--out") -> Path |
     path = check_output_path(Path(path), kind, option)
     check_writable_dir(path.parent if kind is OutputKind.FILE else path)
     return path
+
+
+def _quiet_flags(cmd, ctx) -> None:
+    """Flags take no value: show no `<bool>` type beside them in `--help` (typer's default)."""
+    params = list(getattr(cmd, "params", []))
+    helper = cmd.get_help_option(ctx) if ctx is not None else None
+    for p in params + ([helper] if helper is not None else []):
+        if getattr(p, "is_flag", False) and p.metavar is None:
+            p.metavar = ""
+
+
+class FdCommand(TyperCommand):
+    """A typer command whose flags show no `<bool>` metavar in `--help`."""
+
+    def get_params(self, ctx):
+        _quiet_flags(self, ctx)
+        return super().get_params(ctx)
+
+
+class FdGroup(TyperGroup):
+    """A typer group that gives its subcommands (and nested groups' subcommands) and its own
+    flags `FdCommand`'s help."""
+
+    def get_params(self, ctx):
+        _quiet_flags(self, ctx)
+        return super().get_params(ctx)
+
+    def get_command(self, ctx, cmd_name):
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is not None and not isinstance(cmd, (FdCommand, FdGroup)):
+            cmd.__class__ = FdGroup if isinstance(cmd, TyperGroup) else FdCommand
+        return cmd

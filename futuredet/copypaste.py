@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from tqdm import tqdm
 
 from futuredet.augment import GlobalAug
 from futuredet.config import Config, PasteLevel
 from futuredet.frames import Frame, load_points
 from futuredet.pointcache import PointCache
 from pipeline.io import read_table, write_parquet_atomic
+from pipeline.progress import progress_bar
 from pipeline.schemas import NUM_STEPS, SUBCLASSES, ObjectClass
 
 DB_FILE = "gt_database.parquet"
@@ -72,7 +72,10 @@ def build_database(frames: list[Frame], cfg: Config, progress: bool = False,
     """Collect the trajectories of `frames` (see the module doc), reading their points
     through `point_cache` when given."""
     boxes, labels, subs, pts = [], [], [], []
-    for frame in tqdm(frames, desc="copy-paste database", unit="frame", disable=not progress):
+    bar = progress_bar(total=len(frames), desc="copy-paste database", unit="frame",
+                       disable=not progress)
+    for frame in frames:
+        bar.update(1)
         ok = [i for i in range(len(frame.labels))
               if frame.num_lidar_pts[i] >= max(cfg.data.min_lidar_pts, cfg.data.paste_min_pts)
               and np.isfinite(frame.boxes[i, :, 0]).all()
@@ -88,6 +91,7 @@ def build_database(frames: list[Frame], cfg: Config, progress: bool = False,
             labels.append(frame.labels[i])
             subs.append(SUBCLASSES.index(frame.subclass[i]))
             pts.append(p[m])
+    bar.close()
     if not boxes:
         return TrajectoryDB(np.zeros((0, NUM_STEPS, 9)), np.zeros(0, np.int64),
                             np.zeros(0, np.int64), np.zeros((0, 5), np.float32), np.zeros(1, np.int64))

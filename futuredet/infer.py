@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import torch
-from tqdm import tqdm
 
 from futuredet.association import Trajectories, associate, integrate_faf
 from futuredet.config import (
@@ -40,6 +39,7 @@ from pipeline.checkpoints import (
 )
 from pipeline.errors import FdInputError
 from pipeline.io import check_writable_dir, read_json, write_parquet_atomic
+from pipeline.progress import progress_bar
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
@@ -157,7 +157,7 @@ def predict(model: Detector, frames: list[Frame], cfg: Config, *, batch_size: in
     t_data = t_model = t_decode = 0.0
     t0 = time.perf_counter()
     it = iter(loader)
-    bar = tqdm(total=len(frames), desc="infer", unit="frame", disable=not progress)
+    bar = progress_bar(total=len(frames), desc="infer", unit="frame", disable=not progress)
     while True:
         ta = time.perf_counter()
         try:

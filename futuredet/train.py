@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from futuredet.config import Config, Method, config_to_json
 from futuredet.copypaste import build_database, load_database, save_database
@@ -51,6 +50,7 @@ from pipeline.checkpoints import (
 )
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
+from pipeline.progress import progress_bar
 from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
 
@@ -204,9 +204,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 shuffle=False, num_workers=tc.num_workers, collate_fn=collate,
                 persistent_workers=False)
             model.train()
-            bar = tqdm(total=steps_per_epoch, initial=position["step_in_epoch"],
-                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step",
-                       disable=not (progress and main), dynamic_ncols=True)
+            bar = progress_bar(total=steps_per_epoch, initial=position["step_in_epoch"],
+                               desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step",
+                               disable=not (progress and main))
             it = iter(loader)
             while True:
                 if max_steps is not None and position["global_step"] >= max_steps:

@@ -35,7 +35,14 @@ def resolve_table(workspace: Path, kind: str, name_or_path: str | Path) -> Path:
     cand = Path(workspace) / kind / f"{name_or_path}.parquet"
     if cand.exists():
         return cand
-    raise FdInputError(f"{kind} {str(name_or_path)!r} not found (neither a path nor {cand})")
+    have = sorted(f.stem for f in (Path(workspace) / kind).glob("*.parquet")
+                  if not f.name.startswith(".")) if (Path(workspace) / kind).is_dir() else []
+    writers = {"detections": "`fd detect --simulated`, `fd infer` or `fd import`",
+               "tracks": "`fd track`", "predictions": "`fd run-baselines` or `fd infer`"}
+    known = (f"{kind} in {Path(workspace) / kind}: {', '.join(have[:20])}" if have else
+             f"no {kind} in {workspace} yet: {writers.get(kind, 'a command')} writes them")
+    raise FdInputError(f"{kind} {str(name_or_path)!r} not found (neither a path nor {cand}); "
+                       f"{known}")
 
 
 def is_workspace_root(path: Path) -> bool:

@@ -132,17 +132,37 @@ def plot_pr(*, eval_dir: Path | None = None, workspace: Path | None = None, cls:
     data = {c: rows.column(c).to_numpy(zero_copy_only=False) for c in
             ("method", "threshold_m", "label", "detection_score", "tp_f")}
 
+    names = {m: m + (DAGGER if is_simulated(m, sims) else "") for m in methods}
+    what = "mean over thresholds" if threshold_m is None else f"threshold {threshold_m} m"
+    sim_note = f"; {DAGGER} simulated detections" if any(is_simulated(m, sims)
+                                                         for m in methods) else ""
+    curves = {(m, sub): np.mean([pr_curve(data, m, t, sub, npos.get(sub, 0)) for t in
+                                 (thresholds if threshold_m is None else [threshold_m])], axis=0)
+              for m in methods for sub in SUBCLASS_PANELS}
+    fig = pr_figure(curves, [names[m] for m in methods], npos,
+                    f"Forecasting precision–recall, {cls}, K={k} ({what}{sim_note})")
+    return _save(fig, out or edir / f"pr_{cls}_k{k}.png")
+
+
+def method_styles(n: int) -> list[tuple[str, str]]:
+    """(colour, line style) of n methods, all distinct: the 10 tab10 colours, then again
+    dashed, dotted, dash-dotted (matplotlib's default cycle repeats colours past 10)."""
+    dashes = ("-", "--", ":", "-.")
+    return [(f"C{i % 10}", dashes[(i // 10) % len(dashes)]) for i in range(n)]
+
+
+def pr_figure(curves: dict[tuple[int | str, str], np.ndarray], labels: list[str],
+              npos: dict[str, int], title: str):
+    """The PR figure: a panel per subclass, a curve per method (`curves[(method, panel)]`,
+    methods in `labels` order), the legend in its own column right of the panels, clear of
+    the axes and their labels."""
     plt = _plt()
     fig, axes = plt.subplots(1, 4, figsize=(16, 4.2), sharey=True)
-    names = {m: m + (DAGGER if is_simulated(m, sims) else "") for m in methods}
+    methods = list(dict.fromkeys(m for m, _ in curves))
+    styles = method_styles(len(methods))
     for ax, sub in zip(axes, SUBCLASS_PANELS):
-        for mi, method in enumerate(methods):
-            curves = []
-            for t in thresholds if threshold_m is None else [threshold_m]:
-                curves.append(pr_curve(data, method, t, sub, npos.get(sub, 0)))
-            if curves:
-                ax.plot(RECALLS, np.mean(curves, axis=0), color=f"C{mi}",
-                        label=names[method])
+        for (color, ls), method, label in zip(styles, methods, labels):
+            ax.plot(RECALLS, curves[(method, sub)], color=color, ls=ls, label=label)
         ax.axhline(0.1, color="0.7", lw=0.8, ls=":")
         ax.axvline(0.1, color="0.7", lw=0.8, ls=":")
         ax.set_xlim(0, 1)
@@ -151,18 +171,13 @@ def plot_pr(*, eval_dir: Path | None = None, workspace: Path | None = None, cls:
         ax.set_xlabel("recall")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("precision (AP_f)")
-    handles = {}
-    for ax in axes:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
-            handles.setdefault(lab, h)
+    handles, names = axes[0].get_legend_handles_labels()
     if handles:
-        fig.legend(list(handles.values()), list(handles), loc="lower center",
-                   ncol=min(len(handles), 6), fontsize=9, bbox_to_anchor=(0.5, -0.06))
-    what = "mean over thresholds" if threshold_m is None else f"threshold {threshold_m} m"
-    sim_note = f"; {DAGGER} simulated detections" if any(is_simulated(m, sims)
-                                                         for m in methods) else ""
-    fig.suptitle(f"Forecasting precision–recall, {cls}, K={k} ({what}{sim_note})")
-    return _save(fig, out or edir / f"pr_{cls}_k{k}.png")
+        fig.tight_layout(rect=(0, 0, 1, 0.93))
+        fig.legend(handles, names, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=9,
+                   ncol=1 + len(handles) // 16, frameon=False)
+    fig.suptitle(title)
+    return fig
 
 
 def _dataroot(workspace: Path) -> Path | None:

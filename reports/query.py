@@ -112,8 +112,12 @@ def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
     if len(statements) != 1:
         raise FdInputError(f"give exactly one SQL statement (got {len(statements)})")
     if statements[0].type != duckdb.StatementType.SELECT:
-        raise FdInputError("only SELECT / WITH queries are allowed (read-only), got "
-                           f"{statements[0].type.name}")
+        # the statement's own first word: DuckDB types INSTALL as LOAD, COPY … TO as COPY
+        words = (getattr(statements[0], "query", "") or sql).split()
+        first = words[0].upper() if words else statements[0].type.name
+        raise FdInputError(f"only SELECT / WITH queries are allowed (read-only), got {first} "
+                           "(fd query reads the workspace's tables; it loads no extension and "
+                           "writes nothing)")
 
 
 def _one_line(exc: Exception) -> str:

@@ -151,13 +151,33 @@ def simulated_detectors(workspace: Path | None) -> list[str]:
     return names
 
 
+def single_hypothesis_methods(eval_dir: Path) -> list[str]:
+    """Methods that `E/evaluate.json` records with one hypothesis per detection (their K > 1
+    metrics repeat K = 1); [] for an evaluation recorded before the count existed."""
+    p = Path(eval_dir) / "evaluate.json"
+    try:
+        methods = json.loads(p.read_text()).get("summary", {}).get("methods", {})
+    except (OSError, ValueError):
+        return []
+    return sorted(m for m, v in methods.items() if v.get("max_hypotheses") == 1)
+
+
+SINGLE_MARK = "‡"
+NOTE_SINGLE = f"{SINGLE_MARK} one hypothesis per detection: its K = 5 values repeat K = 1."
+NOTE_MAP_DET = ("mAP_det: the mean of static / linear / non-linear AP_det, a detection taking "
+                "the subclass of its top forecast, so forecasters of the same detections differ "
+                "in mAP_det while their AP_det (all) is equal (docs/metric.md, \"Subclasses\").")
+NOTE_DASH = ("–: not measured: a recall the method never reaches (ADE/FDE@r), or a "
+             "subclass without ground truth or predictions (its mean is then NULL too).")
+
+
 def is_simulated(method: str, sims: list[str]) -> bool:
     return any(method == s or method.startswith(s + "+") for s in sims)
 
 
 def _fmt(v, digits: int | None) -> str:
     if v is None:
-        return "-"
+        return "–"
     if isinstance(v, float) and digits is not None:
         return f"{v:.{digits}f}"
     return str(v)
@@ -165,7 +185,7 @@ def _fmt(v, digits: int | None) -> str:
 
 _LATEX_ESC = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
               "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}", "\\": r"\textbackslash{}",
-              "Δ": r"$\Delta$"}
+              "Δ": r"$\Delta$", "–": "--"}
 
 
 def _latex(s: str) -> str:
@@ -173,8 +193,10 @@ def _latex(s: str) -> str:
 
 
 def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
-           simulated: list[str] = (), caption: str = "") -> str:
-    """Format a report result; best value per column marked (markdown/LaTeX)."""
+           simulated: list[str] = (), caption: str = "", single: list[str] = ()) -> str:
+    """Format a report result; best value per column marked (markdown/LaTeX); methods in
+    `single` (one hypothesis) marked ‡ where the table shows K > 1; footnotes for the marks,
+    mAP_det and missing values."""
     fmt = ReportFormat(fmt)
     cols = table.column_names
     rows = table.to_pylist()
@@ -182,7 +204,8 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
         return csv_text(cols, [[None if r[c] is None else _fmt(r[c], report.digits(c))
                                 for c in cols] for r in rows])
     best = best_rows(table, report)
-    sim_used = False
+    sim_used = single_used = dash_used = False
+    shows_k5 = any(c.startswith("K=5") or "K=5" in c for c in cols) or "k=5" in caption.lower()
     cells = []
     for i, r in enumerate(rows):
         line = []
@@ -191,6 +214,10 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
             if j == 0 and isinstance(r[c], str) and is_simulated(r[c], list(simulated)):
                 text += DAGGER
                 sim_used = True
+            if j == 0 and r[c] in single and shows_k5:
+                text += SINGLE_MARK
+                single_used = True
+            dash_used |= r[c] is None
             if fmt is ReportFormat.LATEX:
                 text = _latex(text)
                 if i in best.get(c, ()):
@@ -204,13 +231,19 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
     if sim_used:
         notes.append(f"{DAGGER} on simulated detections (noisy ground truth, "
                      "`fd detect --simulated`), not a real detector.")
+    if single_used:
+        notes.append(NOTE_SINGLE)
+    if any("mAP_det" in c for c in cols):
+        notes.append(NOTE_MAP_DET)
+    if dash_used:
+        notes.append(NOTE_DASH)
     if caption:
         notes.append(caption)
     if fmt is ReportFormat.MARKDOWN:
         text = markdown_text([c + arrows.get(c, "") for c in cols], cells,
                              ["---"] + ["---:"] * (len(cols) - 1))
         if notes:
-            text += "\n" + "\n".join(notes) + "\n"
+            text += "\n" + "\n\n".join(notes) + "\n"
         return text
     arrow_tex = {" ↓": r" ($\downarrow$)", " ↑": r" ($\uparrow$)"}
     head = [_latex(c) + arrow_tex.get(arrows.get(c, ""), "") for c in cols]
@@ -260,4 +293,6 @@ def report_table(table: ReportTable, *, eval_dir: Path | None = None,
         ws = e.parent if e.is_dir() else e.parent.parent
     sims = simulated_detectors(ws)
     caption = f"{report.title}; class {cls}" + (f", K={k}" if "$k" in report.sql else "")
-    return render(result, report, fmt, sims, caption)
+    edir = Path(eval_dir) if eval_dir is not None else ws / "eval"
+    edir = edir.parent if edir.is_file() else edir
+    return render(result, report, fmt, sims, caption, single_hypothesis_methods(edir))

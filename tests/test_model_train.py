@@ -357,7 +357,11 @@ def test_worker_traceback_reduced_to_one_line():
 
     msg = ("Caught ValueError in DataLoader worker process 0.\nOriginal Traceback (most "
            "recent call last):\n  File \"x.py\", line 1, in f\nValueError: bad frame")
-    assert _first_line(msg) == "Caught ValueError in DataLoader worker process 0. ValueError: bad frame"
+    assert _first_line(msg) == "ValueError: bad frame"
+    msg = ("Caught FdInputError in DataLoader worker process 0.\nOriginal Traceback (most "
+           "recent call last):\n  File \"x.py\", line 1, in f\npipeline.errors.FdInputError: "
+           "sweep file missing: a.bin")
+    assert _first_line(msg) == "sweep file missing: a.bin"  # was "Caught … 0. pipeline.errors.…"
 
 
 def test_failed_validation_is_null_with_a_reason(toy, tmp_path, monkeypatch):

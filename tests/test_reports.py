@@ -64,12 +64,15 @@ def ws(tmp_path) -> Path:
     return w
 
 
+# golden; changed (issue 36): missing values print "–" (was "-") with a footnote saying why
 BREAKDOWN_MD = """\
 | Method | ADE@60 ↓ | FDE@60 ↓ | ADE@90 ↓ | FDE@90 ↓ | ADE avg ↓ | FDE avg ↓ | AP_f static ↑ | AP_f linear ↑ | AP_f non-linear ↑ | mAP_f ↑ |
 |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
 | cp | **0.38** | **0.63** | **0.48** | **0.76** | **0.37** | **0.64** | **66.3** | 0.0 | 0.0 | 22.1 |
-| cv | - | - | - | - | - | - | - | - | - | **40.0** |
+| cv | – | – | – | – | – | – | – | – | – | **40.0** |
 | faf | 0.74 | 1.59 | 0.83 | 1.69 | 0.73 | 1.56 | 64.8 | **22.2** | **7.5** | 31.5 |
+
+–: not measured: a recall the method never reaches (ADE/FDE@r), or a subclass without ground truth or predictions (its mean is then NULL too).
 
 Metric breakdown (paper Table 1); class car, K=1
 """

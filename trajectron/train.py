@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from pipeline.checkpoints import (
     RunState,
@@ -36,6 +35,7 @@ from pipeline.checkpoints import (
     training_config,
 )
 from pipeline.errors import FdInputError
+from pipeline.progress import progress_bar
 from pipeline.workspace import Workspace
 from trajectron.config import Config, config_to_json
 from trajectron.history import Agents, gt_agents
@@ -162,10 +162,9 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
         while position["epoch"] < tc.epochs and not stop:
             epoch = position["epoch"]
             order = epoch_order(n, epoch, tc.seed, tc.batch_size)
-            bar = tqdm(total=steps_per_epoch, initial=position["step_in_epoch"],
-                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step",
-                       disable=not (progress and main),
-                       dynamic_ncols=True)
+            bar = progress_bar(total=steps_per_epoch, initial=position["step_in_epoch"],
+                               desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step",
+                               disable=not (progress and main))
             while position["step_in_epoch"] < steps_per_epoch:
                 if max_steps is not None and position["global_step"] >= max_steps:
                     stop = True

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
+from fd import terminal
 from fd.options import SEED_MAX, WORKERS_MAX, csv_list, output
 from pipeline.errors import FdInputError
 from pipeline.prepare import prepare_workspace
 from pipeline.synth import synthesize
-from pipeline.synth.config import LidarParams, MotionMix, SynthConfig
+from pipeline.synth.config import LidarParams, MotionMix, SynthConfig, estimate
 from pipeline.workspace import OutputKind
 
 
@@ -31,12 +31,14 @@ def synth_command(
                                 help="Parallel scene workers (processes)."),
     overwrite: bool = typer.Option(False, help="Replace an existing dataset of this version."),
     preview: Path = typer.Option(None, help="Only draw a bird's-eye view PNG of scene 0's middle keyframe to this path."),  # noqa: B008
+    dry_run: bool = typer.Option(False, "--dry-run",
+                                 help="Print the size and time it would take; write nothing."),
 ) -> None:
     """Write a simulated nuScenes-format LiDAR world."""
     config = SynthConfig(scenes=scenes, duration_s=duration_s, seed=seed, version=version,
                          motion_mix=motion_mix,
                          lidar=LidarParams(beams=beams, azimuth_steps=azimuth_steps))
-    console = Console()
+    console = terminal.console()
     if preview is not None:
         from pipeline.synth.preview import render_preview  # loads open3d: only when drawing
 
@@ -45,19 +47,45 @@ def synth_command(
         render_preview(config, output(preview, OutputKind.FILE, "--preview"))
         console.print(f"preview written to {preview}")
         return
-    if out is None:
-        raise FdInputError("--out is required (or --preview PNG)")
+    if out is None and not dry_run:
+        raise FdInputError("--out is required (or --preview PNG, or --dry-run)")
+    console.print(synth_plan(config, workers, out), markup=False, highlight=False)
+    if dry_run:
+        return
     s = synthesize(config, output(out, OutputKind.FOLDER), workers=workers, overwrite=overwrite)
-    table = Table(title=f"fd synth → {s.dataroot} ({s.version}, {config.motion_mix.value})")
-    table.add_column("item")
-    table.add_column("value", justify="right")
-    for name, value in [("scenes", s.scenes), ("sweeps", s.sweeps), ("keyframes", s.keyframes),
-                        ("annotations", s.annotations), ("instances", s.instances),
-                        ("points / sweep", f"{s.points / max(s.sweeps, 1):.0f}"),
-                        ("point files", f"{s.bytes / 2**20:.0f} MiB"),
-                        ("time", f"{s.seconds:.1f} s ({s.sweeps_per_s:.0f} sweeps/s, {s.workers} workers)")]:
-        table.add_row(name, str(value))
-    console.print(table)
+    terminal.print_pairs(
+        console, f"fd synth → {s.dataroot} ({s.version}, {config.motion_mix.value})",
+        [("scenes", str(s.scenes)), ("sweeps", str(s.sweeps)), ("keyframes", str(s.keyframes)),
+         ("annotations", str(s.annotations)), ("instances", str(s.instances)),
+         ("points / sweep", f"{s.points / max(s.sweeps, 1):.0f}"),
+         ("point files", f"{s.bytes / 2**20:.0f} MiB"),
+         ("time", f"{s.seconds:.1f} s ({s.sweeps_per_s:.0f} sweeps/s, {s.workers} workers)")])
+
+
+def _size(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
+def synth_plan(config: SynthConfig, workers: int, out: Path | None) -> str:
+    """One line: what `fd synth` is about to write (`pipeline.synth.config.estimate`) and,
+    where `out` (or its nearest existing parent) is, the free disk there."""
+    e = estimate(config, workers)
+    free = ""
+    if out is not None:
+        probe = Path(out).resolve()
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        free = f", {_size(shutil.disk_usage(probe).free)} free there"
+    where = f" to {out}" if out is not None else ""
+    return (f"fd synth: {config.scenes} scenes × {config.duration_s:g} s = {e.sweeps} sweeps, "
+            f"about {_size(e.bytes)}{where}{free}; about {_duration(e.seconds)} on {workers} idle "
+            f"core{'s' if workers > 1 else ''} (--scenes / --duration-s scale both)")
 
 
 def prepare_command(
@@ -79,12 +107,8 @@ def prepare_command(
                                nsweeps=nsweeps, classes=csv_list(classes, "--classes"),
                                allow_missing_sweeps=allow_missing_sweeps, workers=workers,
                                overwrite=overwrite)
-    console = Console()
-    table = Table(title=f"fd prepare → {result.out}")
-    table.add_column("table")
-    table.add_column("rows", justify="right")
-    for name, n in result.counts.items():
-        table.add_row(name, str(n))
-    console.print(table)
+    console = terminal.console()
+    terminal.print_table(console, f"fd prepare → {result.out}", ["table", "rows"],
+                         [[name, str(n)] for name, n in result.counts.items()], right=["rows"])
     console.print(f"scenes: {result.scenes} ({result.scenes_skipped} already done), "
                   f"missing sweep files: {result.missing_sweeps}")

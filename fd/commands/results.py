@@ -6,8 +6,8 @@ import sys
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
+from fd import terminal
 from fd.options import output
 from pipeline.errors import FdInputError
 from pipeline.evaluate.config import MAX_K
@@ -17,7 +17,7 @@ from reports.plots import PlotKind, plot_bev, plot_pr
 from reports.query import OutputFormat, query_workspace
 from reports.render import ReportFormat, ReportTable, report_table
 
-_console = Console(stderr=True)
+_console = terminal.console(stderr=True)
 
 
 def report_command(
@@ -71,5 +71,8 @@ def query_command(
     workspace: Path = typer.Option(Path("."), "--workspace", "-w", help="Workspace folder W."),
     fmt: OutputFormat = typer.Option(OutputFormat.MARKDOWN, "--format", help="Output format."),  # noqa: B008
 ) -> None:
-    """Read-only DuckDB SQL over every table of a workspace (views by table name)."""
+    """Read-only DuckDB SQL over every table of a workspace (views by table name).
+
+    Values come as stored: `metrics.value` is a fraction (AP 0.412), where `fd report` and
+    `fd evaluate` print percent (41.2); distances are metres."""
     sys.stdout.write(query_workspace(workspace, sql, fmt))

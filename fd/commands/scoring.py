@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.compute as pc
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from fd.options import csv_list, int_list, output
+from fd.terminal import console as make_console
+from fd.terminal import print_table
 from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K
@@ -19,6 +19,7 @@ from pipeline.io import read_table, write_parquet_atomic
 from pipeline.methods import methods_recorder
 from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
 from pipeline.workspace import OutputKind, Workspace
+from reports.render import NOTE_DASH, NOTE_MAP_DET, NOTE_SINGLE, SINGLE_MARK
 
 
 def evaluate_command(
@@ -41,13 +42,14 @@ def evaluate_command(
 ) -> None:
     """Forecasting AP, detection AP, ADE/FDE/MR per class, subclass and K."""
     output(out, OutputKind.FOLDER)
+    if not Path(predictions).exists():
+        raise FdInputError(_missing_predictions(predictions))
     result = evaluate_workspace(data, predictions, split=split,
                                 classes=csv_list(classes, "--classes"),
                                 ks=int_list(k, "--k", 1, MAX_K),
                                 profile=profile, horizon_steps=horizon_steps,
                                 allow_subset=allow_subset, max_range_m=max_range_m, out=out)
-    console = Console()
-    console.width = max(console.width, 150)
+    console = make_console()
     if "subset" in result.summary:
         console.print(f"[yellow]--allow-subset: {result.summary['subset']}[/yellow]")
     print_summary(result, console)
@@ -58,42 +60,59 @@ def evaluate_command(
                   + f" (total {sum(times.values()):.2f} s)")
 
 
-def print_summary(result, console: Console) -> None:
-    """One row per (method, class, K): threshold-averaged metrics."""
+def _missing_predictions(predictions: Path) -> str:
+    """The hint for a predictions path that does not exist: what writes predictions."""
+    return (f"predictions not found: {predictions} (write them first: `fd run-baselines --data W "
+            "--detections NAME` for the baselines, `fd infer --run RUN --data W` for a trained "
+            "model, `fd import FILE --format futuredet-json` for a file)")
+
+
+def print_summary(result, console) -> None:
+    """One row per (method, class, K): threshold-averaged metrics, fitted to a terminal or
+    printed whole as markdown elsewhere (`fd.terminal.print_table`)."""
     m = result.metrics.filter(pc.is_null(result.metrics["threshold_m"])).to_pylist()
     val = {(r["method"], r["class"], r["k"], r["subclass"], r["metric"]): r["value"] for r in m}
     keys = sorted({(r["method"], r["class"], r["k"]) for r in m})
     forecast = result.config.horizon_steps > 0
     cfg = result.config
-    table = Table(title=f"fd evaluate — profile {cfg.profile.value}, horizon "
-                        f"{cfg.horizon_steps} steps, {result.summary.get('scope', '')}")
+    single = {name for name, v in result.summary.get("methods", {}).items()
+              if v.get("max_hypotheses") == 1}
+    title = (f"fd evaluate — profile {cfg.profile.value}, horizon {cfg.horizon_steps} steps, "
+             f"{result.summary.get('scope', '')}")
     cols = ["method", "class", "K", "AP_det"]
     if forecast:
         cols += ["mAP_det", "AP_f", "mAP_f", "AP_f stat", "AP_f lin", "AP_f nonlin",
                  "ADE", "FDE", "MR", "FDE@60"]
-    for c in cols:
-        table.add_column(c, justify="left" if c in ("method", "class") else "right")
 
     def f(x, pct=True):
         if x is None or (isinstance(x, float) and np.isnan(x)):
             return "–"
         return f"{100 * x:.1f}" if pct else f"{x:.2f}"
 
+    rows, marked = [], False
     for method, cls, k in keys:
         def g(sc, metric, key=(method, cls, k)):
             return val.get((*key, sc, metric))
 
-        row = [method, cls, str(k), f(g("all", "AP_det"))]
+        mark = SINGLE_MARK if k > 1 and method in single else ""
+        marked |= bool(mark)
+        row = [method, cls, f"{k}{mark}", f(g("all", "AP_det"))]
         if forecast:
             row += [f(g("mean", "AP_det")), f(g("all", "AP_f")), f(g("mean", "AP_f")),
                     f(g("static", "AP_f")), f(g("linear", "AP_f")), f(g("nonlinear", "AP_f")),
                     f(g("all", "ADE"), False), f(g("all", "FDE"), False),
                     f(g("all", "MR")), f(g("all", "FDE@60"), False)]
-        table.add_row(*row)
-    console.print(table)
-    console.print("AP in %, averaged over thresholds; m = mean of static/linear/nonlinear; "
-                  "ADE/FDE in m averaged over recall; MR = FDE > "
-                  f"{cfg.miss_threshold_m:g} m among matches.")
+        rows.append(row)
+    notes = [(f"AP in %, averaged over thresholds; mAP = mean of static/linear/nonlinear; "
+              f"ADE/FDE in m averaged over recall; MR = FDE > {cfg.miss_threshold_m:g} m among "
+              "matches.")]
+    if marked:
+        notes.append(NOTE_SINGLE.replace("K = 5", "K > 1"))
+    if forecast:
+        notes.append(NOTE_MAP_DET)
+    if any("–" in r for r in rows):
+        notes.append(NOTE_DASH)
+    print_table(console, title, cols, rows, right=cols[2:], notes=notes, keys=3)
 
 
 def import_command(
@@ -119,7 +138,12 @@ def import_command(
     record(table.column("method").unique().to_pylist() or [method], producer="import",
            kind=kind, output=path, config={"format": format.value, "file": str(file)},
            source=file)
-    Console().print(f"imported {summary} → {kind} table {path} ({table.num_rows} rows)")
+    skipped = summary.get("skipped_classes") or {}
+    what = ", ".join(f"{n} {c}" for c, n in sorted(skipped.items()))
+    make_console().print(f"imported {summary.get('samples', 0)} samples, {table.num_rows} rows "
+                         f"→ {kind} table {path}" + (f" (skipped boxes of other classes: {what})"
+                                                     if what else ""),
+                         markup=False, highlight=False)
 
 
 def _check_tokens(data: Path, table) -> None:
@@ -156,4 +180,4 @@ def export_command(
         raise FdInputError(f"no sample of split {split!r} in {data}")
     summary = write_nuscenes_json(read_table(predictions, "predictions"), tokens, out,
                                   method=method)
-    Console().print(f"wrote {out}: {summary['samples']} samples, {summary['boxes']} boxes")
+    make_console().print(f"wrote {out}: {summary['samples']} samples, {summary['boxes']} boxes")

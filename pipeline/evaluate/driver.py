@@ -257,7 +257,9 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
     for mi, name in enumerate(hyps.methods):
         summary["methods"][name] = {
             "samples_with_predictions": int(np.unique(hyps.sample_idx[hyps.method == mi]).size),
-            "detections": int((hyps.method == mi).sum())}
+            "detections": int((hyps.method == mi).sum()),
+            # 1: every detection has one hypothesis, so its K > 1 metrics equal K = 1
+            "max_hypotheses": int(hyps.count[hyps.method == mi].max(initial=0))}
     n_cov = int((covered & in_eval).sum())
     if n_cov < n_eval and not allow_subset:
         raise FdInputError(f"predictions cover {n_cov} of the {n_eval} samples of {scope}; "

@@ -143,5 +143,12 @@ def resolve_scenes(nusc, splits: dict[str, list[str]], config: PrepareConfig
             label[name] = config.split
         else:
             label[name] = next((s for s, members in splits.items() if name in members), "")
+    unlabelled = sum(1 for v in label.values() if v == "")
+    if unlabelled:
+        source = (f"{config.version}/{SPLITS_FILE} does not list them" if splits else
+                  f"no {config.version}/{SPLITS_FILE} in the dataroot")
+        warnings.append(f"{unlabelled} of {len(label)} scene(s) are in no split ({source}): "
+                        "their samples get split '' and `--split train` / `val` will find none; "
+                        f"write {SPLITS_FILE} as {{\"train\": [scene names], \"val\": [...]}}")
     return [by_name[n] for n in names], label, warnings
 

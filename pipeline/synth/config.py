@@ -88,3 +88,30 @@ class SynthConfig:
     @property
     def n_sweeps(self) -> int:
         return (self.n_keyframes - 1) * KEYFRAME_EVERY + 1
+
+
+# Measured on the default world (benchmarks/synth.py, docs/results/synth_world.md and
+# throughput.md): 512 KiB of point file per sweep of 32 × 1000 rays (≈ 26k returns × 20 bytes),
+# tables ≈ 3 KiB per sweep, ≈ 12 ms of one core per sweep of 32 000 rays.
+BYTES_PER_RAY = 512 * 1024 / 32_000
+TABLE_BYTES_PER_SWEEP = 3 * 1024
+CORE_S_PER_RAY = 0.012 / 32_000
+
+
+@dataclass(frozen=True)
+class SynthEstimate:
+    """What `fd synth` is about to write: sweeps, bytes on disk (±15 %: the returns per ray
+    depend on the scene), and seconds on `workers` idle cores."""
+
+    sweeps: int
+    bytes: int
+    seconds: float
+
+
+def estimate(config: SynthConfig, workers: int = 1) -> SynthEstimate:
+    """The size and time of `config` from the measured per-ray constants above."""
+    sweeps = config.scenes * config.n_sweeps
+    rays = config.lidar.beams * config.lidar.azimuth_steps
+    size = sweeps * (rays * BYTES_PER_RAY + TABLE_BYTES_PER_SWEEP)
+    per_core = sweeps * rays * CORE_S_PER_RAY
+    return SynthEstimate(sweeps, int(size), per_core / max(1, min(workers, config.scenes)))
