@@ -21,7 +21,12 @@ from fd.commands.detections import detect_command, run_baselines_command, track_
 from fd.commands.experiment import app as experiment_app
 from fd.commands.models import infer_command, train_command
 from fd.commands.results import query_command, report_command
-from fd.commands.scoring import evaluate_command, export_command, import_command
+from fd.commands.scoring import (
+    evaluate_command,
+    evaluate_tracks_command,
+    export_command,
+    import_command,
+)
 from fd.options import EXIT_INTERRUPTED, FdGroup
 from pipeline import __version__
 from pipeline.errors import FdInputError
@@ -62,7 +67,8 @@ _COMMANDS = [
     ("synth", synth_command, "Write a simulated nuScenes-format LiDAR world (the embedded default dataset)."),
     ("import", import_command, "nuScenes submission JSON / FutureDet result JSON → prediction table."),
     ("evaluate", evaluate_command, "Forecasting AP and friends → metrics + per-match tables."),
-    ("export", export_command, "Prediction table → nuScenes detection submission JSON."),
+    ("export", export_command, "Prediction table → nuScenes detection submission JSON; tracks → tracking JSON."),
+    ("evaluate-tracks", evaluate_tracks_command, "Tracking metrics of tracks tables (nuscenes-devkit TrackingEval: AMOTA, IDS, …)."),
     ("detect", detect_command, "Detections table; --simulated: noisy ground truth (seeded)."),
     ("track", track_command, "Detections → tracks (CenterPoint's greedy tracker; --oracle: ground-truth identities)."),
     ("run-baselines", run_baselines_command, "cp / cp-static / cv / cv-multi forecasts from detections or tracks."),

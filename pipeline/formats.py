@@ -44,6 +44,7 @@ _CLASSES = {c.value for c in ObjectClass}
 class Format(str, enum.Enum):
     NUSCENES_JSON = "nuscenes-json"
     FUTUREDET_JSON = "futuredet-json"
+    NUSCENES_TRACKING = "nuscenes-tracking"  # export only (baselines.track_metrics)
 
 
 def _load(path: Path) -> dict:

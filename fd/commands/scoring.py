@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +16,10 @@ from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
-from pipeline.io import read_table, write_parquet_atomic
+from pipeline.io import read_table, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from pipeline.methods import methods_recorder
 from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
-from pipeline.workspace import OutputKind, Workspace
+from pipeline.workspace import OutputKind, Workspace, resolve_table
 from reports.render import NOTE_DASH, NOTE_MAP_DET, NOTE_SINGLE, SINGLE_MARK
 
 
@@ -124,6 +125,9 @@ def import_command(
 ) -> None:
     """Read a submission JSON into a `detections` or `predictions` table."""
     check_method_name(method)
+    if format is Format.NUSCENES_TRACKING:
+        raise FdInputError("--format nuscenes-tracking is an export format; import takes "
+                           "nuscenes-json or futuredet-json")
     if format is Format.NUSCENES_JSON:
         table, summary = read_nuscenes_json(file, method)
         kind = "detections"
@@ -169,15 +173,64 @@ def export_command(
     method: str = typer.Option(None, "--method", help="Method to export (if several)."),
     out: Path = typer.Option(..., "--out", help="Output JSON file."),
 ) -> None:
-    """Write step-0 boxes as a nuScenes detection submission JSON."""
-    if format is not Format.NUSCENES_JSON:
-        raise FdInputError(f"--format {format.value} cannot be exported; known: nuscenes-json")
+    """Write step-0 boxes as a nuScenes detection submission JSON, or (--format
+    nuscenes-tracking) a tracks table as a nuScenes tracking submission JSON."""
+    if format not in (Format.NUSCENES_JSON, Format.NUSCENES_TRACKING):
+        raise FdInputError(f"--format {format.value} cannot be exported; known: nuscenes-json, "
+                           "nuscenes-tracking")
     output(out, OutputKind.FILE)
     samples = Workspace(Path(data)).read("samples")
     tokens = [t for t, s in zip(samples.column("sample_token").to_pylist(),
                                 samples.column("split").to_pylist()) if s == split]
     if not tokens:
         raise FdInputError(f"no sample of split {split!r} in {data}")
+    if format is Format.NUSCENES_TRACKING:
+        from baselines.track_metrics import tracking_submission
+
+        doc = tracking_submission(read_table(predictions, "tracks"), tokens, method=method)
+        write_bytes_atomic(json.dumps(doc).encode(), Path(out))
+        n = sum(len(v) for v in doc["results"].values())
+        make_console().print(f"wrote {out}: {len(doc['results'])} samples, {n} tracked boxes")
+        return
     summary = write_nuscenes_json(read_table(predictions, "predictions"), tokens, out,
                                   method=method)
     make_console().print(f"wrote {out}: {summary['samples']} samples, {summary['boxes']} boxes")
+
+
+def evaluate_tracks_command(
+    data: Path = typer.Option(..., "--data", help="Prepared workspace folder."),
+    tracks: str = typer.Option(..., "--tracks",
+                               help="Comma-separated tracks tables: names in W/tracks/ or paths."),
+    split: str = typer.Option("val", "--split", help="Split of the workspace to evaluate."),
+    out: Path = typer.Option(..., "--out",
+                             help="Output folder (an evaluation folder: its other files stay)."),
+) -> None:
+    """Tracking metrics (nuscenes-devkit's TrackingEval: AMOTA, AMOTP, MOTA, IDS, FRAG, recall)
+    → OUT/tracking_metrics.parquet (the metrics table's columns) + tracking_evaluate.json."""
+    import pyarrow as pa
+
+    from baselines.track_metrics import check_tracks, evaluate_tracks
+
+    output(out, OutputKind.FOLDER)
+    ws = Workspace(Path(data))
+    names = csv_list(tracks, "--tracks")
+    paths = [resolve_table(ws.root, "tracks", n) for n in names]
+    tables = [check_tracks(read_table(p, "tracks"), f"tracks {p}") for p in paths]
+    metrics, summary = evaluate_tracks(pa.concat_tables(tables), ws.read("samples"),
+                                       ws.read("gt_tracks"), ws.read("gt_boxes"), split)
+    write_parquet_atomic(metrics, Path(out) / "tracking_metrics.parquet")
+    write_json_atomic({"command": "evaluate-tracks", "split": split,
+                       "tracks": [str(p) for p in paths], "metric": "nuscenes-devkit "
+                       "TrackingEval, tracking_nips_2019", "summary": summary},
+                      Path(out) / "tracking_evaluate.json")
+    console = make_console()
+    rows = {(r["method"], r["class"], r["metric"]): r["value"] for r in metrics.to_pylist()}
+    for method in sorted(summary):
+        for cls in ("car", "pedestrian", "mean"):
+            vals = {m: rows[(method, cls, m)] for m in ("AMOTA", "AMOTP", "MOTA", "IDS", "FRAG",
+                                                        "recall")}
+            console.print(f"{method} {cls}: " + ", ".join(
+                f"{m} {v:.3f}" if m not in ("IDS", "FRAG") else f"{m} {v:.0f}"
+                for m, v in vals.items()))
+    console.print(f"wrote {out}/tracking_metrics.parquet ({metrics.num_rows} rows), "
+                  "tracking_evaluate.json")
