@@ -5,8 +5,11 @@ evaluate (paper profile, K = 1 and 5) → breakdown report (paper Table 1) and p
 detections and predictions get their `methods` rows as `fd detect` / `fd run-baselines` write
 them.
 
-Every stage writes into one workspace folder and is skipped on a rerun when its output is
-already there (each stage's output is written atomically, so "there" means "finished").
+Every stage writes into one workspace folder, atomically, and records its key (its settings
+and its input's key) in W/state/<stage>.json (`pipeline.stages`). A rerun skips the stages
+whose key is recorded and whose output exists, so it resumes after an interrupt; a workspace
+holding a demo of other settings (`--scenes 5` into a 20-scene workspace) is refused with one
+line before anything is written, never reused.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomi
 from pipeline.methods import methods_recorder
 from pipeline.prepare import prepare_workspace
 from pipeline.simdet import SimDetConfig, write_simdet
+from pipeline.stages import Stage, StageState
 from pipeline.synth import SynthConfig, synthesize
 from reports.plots import plot_bev, plot_pr
 from reports.query import connect_workspace
@@ -34,6 +38,9 @@ from reports.render import ReportFormat, ReportTable, report_table
 DATASET_DIR = "dataset"
 DETECTIONS = "simdet"
 BASELINES = ("cp", "cp-static", "cv")
+STATE_DIR = "state"  # the stages' records (`pipeline.stages`)
+LABELS = {"synth": "synth", "prepare": "prepare", "detect": "detect (simulated)",
+          "baselines": "baselines", "evaluate": "evaluate", "report": "report"}
 
 
 @dataclass(frozen=True)
@@ -59,34 +66,68 @@ class DemoResult:
     breakdown: str = ""
 
 
+def demo_stages(config: DemoConfig) -> tuple[Stage, ...]:
+    """The demo's stages in order, each keyed by its settings and its input's key
+    (`pipeline.stages`); `workers` changes no output and is no setting."""
+    ws = Path(config.out)
+    synth_cfg = SynthConfig(scenes=config.scenes, duration_s=config.duration_s, seed=config.seed)
+    dataroot = ws / DATASET_DIR
+    reports_dir = ws / "reports"
+    specs = [
+        ("synth", {"scenes": config.scenes, "duration_s": config.duration_s,
+                   "seed": config.seed, "version": synth_cfg.version},
+         [dataroot / synth_cfg.version / "scene.json"]),
+        ("prepare", {"version": synth_cfg.version}, [ws / "prepare.json"]),
+        ("detect", {"method": DETECTIONS, "seed": config.seed, "split": config.split},
+         [ws / "detections" / f"{DETECTIONS}.parquet"]),
+        ("baselines", {"baselines": list(BASELINES), "split": config.split},
+         [ws / "predictions" / f"{DETECTIONS}-baselines.parquet"]),
+        ("evaluate", {"split": config.split, "classes": list(config.classes),
+                      "ks": list(config.ks)}, [ws / "eval" / "evaluate.json"]),
+        ("report", {"classes": list(config.classes)}, [reports_dir / "breakdown.md"]),
+    ]
+    out: list[Stage] = []
+    for name, cfg, outputs in specs:
+        if out:
+            cfg = {**cfg, "input": out[-1].key}
+        out.append(Stage.of(name, cfg, outputs))
+    return tuple(out)
+
+
 def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
-    """Run (or resume) every stage of the demo; returns the output paths and stage timings."""
+    """Run (or resume) every stage of the demo; returns the output paths and stage timings.
+    A workspace holding any stage's output for other settings (or with no recorded key) is
+    an FdInputError naming the first changed setting, before anything is written."""
     console = console or Console()
     ws = check_writable_dir(Path(config.out))
     result = DemoResult(ws)
+    stages = {s.name: s for s in demo_stages(config)}
+    state = StageState(ws / STATE_DIR)
+    state.check(list(stages.values()), f"{ws} holds another demo")
     synth_cfg = SynthConfig(scenes=config.scenes, duration_s=config.duration_s, seed=config.seed)
     dataroot = ws / DATASET_DIR
-    det_path = ws / "detections" / f"{DETECTIONS}.parquet"
-    pred_path = ws / "predictions" / f"{DETECTIONS}-baselines.parquet"
+    det_path, pred_path = stages["detect"].outputs[0], stages["baselines"].outputs[0]
     eval_dir = ws / "eval"
     reports_dir = ws / "reports"
 
-    def stage(name: str, done: Path, fn: Callable[[], object]) -> None:
-        if done.exists():
-            result.skipped.append(name)
-            console.print(f"[dim]✓ {name}: reusing {done}[/dim]")
-            result.outputs[name] = done
+    def stage(name: str, fn: Callable[[], object]) -> None:
+        s, label = stages[name], LABELS[name]
+        done = s.outputs[0]
+        result.outputs[label] = done
+        if state.done(s):
+            result.skipped.append(label)
+            console.print(f"[dim]✓ {label}: reusing {done}[/dim]")
             return
-        console.rule(f"[bold]{name}")
+        console.rule(f"[bold]{label}")
         t0 = time.perf_counter()
-        fn()
-        result.seconds[name] = time.perf_counter() - t0
-        result.outputs[name] = done
-        console.print(f"✓ {name} in {result.seconds[name]:.1f} s → {done}")
+        state.run(s, fn)
+        result.seconds[label] = time.perf_counter() - t0
+        console.print(f"✓ {label} in {result.seconds[label]:.1f} s → {done}")
 
-    stage("synth", dataroot / synth_cfg.version / "scene.json",
-          lambda: synthesize(synth_cfg, dataroot, workers=config.workers))
-    stage("prepare", ws / "prepare.json",
+    # a begun synth of these very settings (killed after its dataset was renamed into place)
+    stage("synth", lambda: synthesize(synth_cfg, dataroot, workers=config.workers,
+                                      overwrite=state.owned(stages["synth"])))
+    stage("prepare",
           lambda: prepare_workspace(dataroot, synth_cfg.version, ws, workers=config.workers))
 
     def detect() -> None:
@@ -101,9 +142,9 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
                                       pred_path, split=config.split)
         record_baselines(record, path, preds, config.split)
 
-    stage("detect (simulated)", det_path, detect)
-    stage("baselines", pred_path, baselines)
-    stage("evaluate", eval_dir / "evaluate.json",
+    stage("detect", detect)
+    stage("baselines", baselines)
+    stage("evaluate",
           lambda: evaluate_workspace(ws, pred_path, split=config.split, classes=config.classes,
                                      ks=config.ks, out=eval_dir))
 
@@ -122,10 +163,11 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
         plot_bev(ws, _busiest_val_sample(ws, config.split), out=reports_dir / "bev.png")
         write_bytes_atomic("\n".join(parts).encode(), reports_dir / "breakdown.md")
 
-    stage("report", reports_dir / "breakdown.md", reports)
+    stage("report", reports)
     result.breakdown = (reports_dir / "breakdown.md").read_text()
     write_json_atomic({"config": config, "seconds": result.seconds, "skipped": result.skipped,
-                       "outputs": result.outputs}, ws / "demo.json")
+                       "outputs": result.outputs,
+                       "keys": {n: s.key for n, s in stages.items()}}, ws / "demo.json")
     return result
 
 

@@ -51,6 +51,10 @@ class ObjectClass(str, enum.Enum):
     PEDESTRIAN = "pedestrian"
 
 
+CLASSES: tuple[str, ...] = tuple(c.value for c in ObjectClass)  # the benchmark's classes, in order
+KS: tuple[int, ...] = (1, 5)  # the top-K every evaluation reports by default (paper: K = 1, 5)
+
+
 class Subclass(str, enum.Enum):
     STATIC = "static"
     LINEAR = "linear"

@@ -294,13 +294,13 @@ def test_ablation_sql_deltas_changes_and_noise(tmp_path):
 
 def test_detector_does_not_read_the_recurrence_keys(grid, tmp_path):
     """A detector trained with other values of `RECURRENCE_KEYS` is bit-identical, which is why
-    `training_settings` leaves them out for the detector (a base's `model.warp_modes` does
+    `Family.training_settings` leaves them out for the detector (a base's `model.warp_modes` does
     not make a grid's detector stale) and keeps them for FutureDet."""
     import json
 
     import torch
 
-    from fd.experiment import training_settings
+    from fd.families import family
     from futuredet.config import RECURRENCE_KEYS, Method, apply_overrides, make_config
     from futuredet.train import train
 
@@ -319,8 +319,9 @@ def test_detector_does_not_read_the_recurrence_keys(grid, tmp_path):
     for k in wa:
         torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
     ca, cb = (json.loads((r / "config.json").read_text()) for r in runs)
-    assert training_settings("detector", ca) == training_settings("detector", cb)
-    assert training_settings("futuredet", ca) != training_settings("futuredet", cb)
+    detector, futuredet = family("detector"), family("futuredet")
+    assert detector.training_settings(ca) == detector.training_settings(cb)
+    assert futuredet.training_settings(ca) != futuredet.training_settings(cb)
 
 
 def test_grid_reuses_a_detector_run_whatever_its_recurrence_keys(grid, tmp_path, capsys):

@@ -36,15 +36,20 @@ def run_command(
     max_steps: int | None = typer.Option(None, "--max-steps", min=1, max=10**9,
                                          help="Smoke run: every run stops at this many "
                                               "optimizer steps."),
+    stage: list[str] | None = typer.Option(None, "--stage",
+                                           help="Run exactly this planned stage (train-V, "
+                                                "infer-V, baselines-V, track-V, evaluate, "
+                                                "report); its needs must be done; repeatable."),
 ) -> None:
     """Train what is missing, infer, evaluate everything (K = 1, 5), write E/report.md.
     Rerun after an interrupt: it continues; a complete grid reruns as a no-op."""
     spec = load_experiment(file)
     output(out, OutputKind.FOLDER)
-    r = run_experiment(spec, data, out, only=tuple(only or ()), max_steps=max_steps,
-                       echo=lambda m: _console.print(m, markup=False, highlight=False))
+    r = run_experiment(spec, data, out, only=tuple(only or ()), stages=tuple(stage or ()),
+                       max_steps=max_steps, echo=lambda m: _console.print(m, markup=False, highlight=False))
     if not r.stages_run:
-        _console.print("nothing to do: the grid is complete")
+        _console.print("nothing to do: " + ("the stage is done" if stage else
+                                            "the grid is complete"))
     if r.report is not None:
         _console.print(f"[green]report[/green] {r.report}")
 
