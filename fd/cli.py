@@ -76,9 +76,11 @@ _COMMANDS = [
     ("query", query_command, ("Read-only SQL over every table of a workspace (values as "
                               "stored: metrics.value is a fraction, 0.412, where reports "
                               "print percent, 41.2).")),
-    ("train", train_command, "Train a detector / FutureDet / FaF* model (resumable)."),
+    ("train", train_command,
+     "Train a model: detector, FutureDet, FaF* or Trajectron++-style (resumable)."),
     ("infer", infer_command,
-     "Run a trained model → detections (detector) or predictions (FutureDet, FaF*)."),
+     "Run a trained model → detections (detector) or predictions (FutureDet, FaF*; "
+     "Trajectron from tracks)."),
 ]
 for _name, _fn, _help in _COMMANDS:
     app.command(_name, help=_help)(_fn)

@@ -120,7 +120,7 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
             return
         console.rule(f"[bold]{label}")
         t0 = time.perf_counter()
-        state.run(s, fn)
+        state.run(s, lambda: fn() and None)  # the stage's own result is not its record
         result.seconds[label] = time.perf_counter() - t0
         console.print(f"✓ {label} in {result.seconds[label]:.1f} s → {done}")
 

@@ -104,8 +104,6 @@ def _fd_train(cfg, data, run, **kw):
 
 def _fd_infer(run, data, out, *, split, method=None, overrides=(), batch_size=2, device=None,
               progress=True, tracks=None, k=None) -> Inferred:
-    if tracks is not None:
-        raise FdInputError(f"--tracks is for trajectron runs; {run} is not one")
     from futuredet.infer import infer
 
     r = infer(run, data, out, split=split, method=method, batch_size=batch_size, device=device,
@@ -140,10 +138,6 @@ def _tj_train(cfg, data, run, **kw):
 
 def _tj_infer(run, data, out, *, split, method=None, overrides=(), batch_size=None,
               device=None, progress=True, tracks=None, k=5) -> Inferred:
-    if tracks is None:
-        raise FdInputError("a trajectron run forecasts tracks: pass --tracks NAME (fd track)")
-    if overrides:
-        raise FdInputError("--set is not available for trajectron runs")
     from trajectron.infer import infer
 
     r = infer(run, data, tracks, out, split=split, method=method, k=k, device=device)

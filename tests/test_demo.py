@@ -8,12 +8,14 @@ cars is 0 and its mAP_f is below constant velocity's. Runs the whole demo once (
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
 import pytest
 
-from fd.demo import DemoConfig, run_demo
+from fd.cli import main
+from fd.demo import DemoConfig, demo_stages, run_demo
 from reports.query import connect_workspace
 
 
@@ -85,6 +87,45 @@ def test_rerun_reuses_every_stage(tmp_path):
     assert set(again.skipped) == {"synth", "prepare", "detect (simulated)", "baselines",
                                   "evaluate", "report"}
     assert (small.out / "eval" / "metrics.parquet").read_bytes() == metrics
+    # the issue-34 case: another world into an existing workspace is refused, never reused
+    before = _mtimes(small.out)
+    code, err = _cli(["demo", "--out", small.out, "--scenes", "2", "--seed", "1",
+                      "--duration-s", "6"])
+    assert code == 2 and err.count("\n") == 1, err
+    assert err == (f"fd: error: {small.out} holds another demo: synth was run with other "
+                   "settings (scenes: 3 → 2); give another --out or remove it\n")
+    assert _mtimes(small.out) == before
+    # a workspace of an fd that recorded no keys: refused as well
+    shutil.rmtree(small.out / "state")
+    before = _mtimes(small.out)
+    code, err = _cli(["demo", "--out", small.out, "--scenes", "3", "--duration-s", "6"])
+    assert code == 2 and err.count("\n") == 1 and "recorded no stage key" in err, err
+    assert _mtimes(small.out) == before
+
+
+def test_demo_keys_follow_every_setting_but_workers(tmp_path):
+    """Every stage's key changes with the world (scenes, seed) — the synth key chains down —
+    and none with --workers, which changes no output."""
+    keys = lambda **kw: [s.key for s in demo_stages(DemoConfig(out=tmp_path, **kw))]
+    default = keys()
+    assert len(set(default)) == 6
+    for other in (keys(scenes=5, seed=1), keys(scenes=5), keys(seed=1), keys(duration_s=10.0)):
+        assert all(a != b for a, b in zip(default, other, strict=True))
+    assert keys(workers=1) == default
+
+
+def _mtimes(root):
+    return {str(p): p.stat().st_mtime_ns for p in sorted(root.rglob("*"))}
+
+
+def _cli(argv):
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with pytest.raises(SystemExit) as exc, contextlib.redirect_stderr(err):
+        main([str(a) for a in argv])
+    return exc.value.code, err.getvalue()
 
 
 def test_cli_bad_output_folder(tmp_path):

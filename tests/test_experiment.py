@@ -21,7 +21,7 @@ import pytest
 from toyworld import make_toy_workspace
 
 from fd.cli import main
-from fd.experiment import parse_experiment, resolve_experiment
+from fd.experiment import parse_experiment, plan, resolve_experiment
 from pipeline.errors import FdInputError
 from reports.query import query_workspace
 
@@ -364,3 +364,57 @@ def test_shipped_grids_parse_and_resolve(path):
         vm = {v.name: v for v in variants}["voxel-map"]
         assert vm.config["model"]["encoder"] == "voxel" and vm.config["model"]["map_channel"]
         assert vm.run == "voxel-map"
+
+
+def test_plan_names_kinds_needs_and_done(grid, tmp_path):
+    ws, toml, e = grid
+    spec = parse_experiment(toml.read_text(), str(toml))
+    stages = plan(spec, ws, e, max_steps=2)
+    assert [(s.name, s.kind, s.family, s.variant, s.needs) for s in stages] == [
+        ("train-fdet", "train", "futuredet", "fdet", ()),
+        ("infer-fdet", "infer", "futuredet", "fdet", ("train-fdet",)),
+        ("infer-rank_first", "infer", "futuredet", "rank_first", ("train-fdet",)),
+        ("evaluate", "evaluate", None, None, ("infer-fdet", "infer-rank_first")),
+        ("report", "report", None, None, ("evaluate",))]
+    assert all(s.done for s in stages)
+    assert stages[1].outputs == (e / "predictions" / "fdet.parquet",)
+    # another --max-steps: the train key changes, and with it every key below
+    assert not any(s.done for s in plan(spec, ws, e, max_steps=3))
+    assert not any(s.done for s in plan(spec, ws, tmp_path / "empty", max_steps=2))
+    assert [s.name for s in plan(spec, ws, e, only=["fdet"], max_steps=2)] == \
+        ["train-fdet", "infer-fdet", "evaluate", "report"]
+
+
+def test_stage_runs_exactly_one_stage_after_its_needs(grid, tmp_path, capsys):
+    """--stage NAME: a stage whose needs are not done is one line with nothing written; a done
+    stage is a no-op; otherwise it writes its outputs and its own state file only."""
+    ws, toml, clean = grid
+    e = tmp_path / "E"
+    shutil.copytree(clean, e)
+    (e / "state" / "infer-fdet.json").unlink()
+    (e / "predictions" / "fdet.parquet").unlink()
+    before = mtimes(e)
+    argv = ["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2"]
+    code, err = run([*argv, "--stage", "evaluate"], capsys)
+    assert code == 2 and err == "fd: error: --stage evaluate: needs infer-fdet, which is not " \
+        "done\n", err
+    code, err = run([*argv, "--stage", "nope"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "no such stage" in err
+    code, err = run([*argv, "--stage", "infer-rank_first"], capsys)
+    assert code == 0 and "nothing to do: the stage is done" in err
+    assert mtimes(e) == before
+    code, err = run([*argv, "--stage", "infer-fdet"], capsys)
+    assert code == 0, err
+    changed = {k for k, v in mtimes(e).items() if before.get(k) != v}
+    assert changed == {"predictions/fdet.parquet", "state/infer-fdet.json",
+                       "methods/fdet.parquet", "method_settings/fdet.parquet"}
+    assert (e / "predictions" / "fdet.parquet").read_bytes() == \
+        (clean / "predictions" / "fdet.parquet").read_bytes()
+    # the evaluation's input key is the same again: evaluate and report are done
+    assert all(s.done for s in plan(parse_experiment(toml.read_text(), str(toml)), ws, e,
+                                    max_steps=2))
+    # a --stage run never writes E/experiment.json: one that is not this grid's is refused
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", tmp_path / "new",
+                     "--max-steps", "2", "--stage", "train-fdet"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "is not this grid's" in err
+    assert not (tmp_path / "new").exists()

@@ -1,5 +1,6 @@
-"""`fd train` and `fd infer`: the learned models — the detector, FutureDet and FaF*
-(`futuredet`) and the Trajectron++-style forecaster (`trajectron`, which forecasts tracks).
+"""`fd train` and `fd infer`: the learned models of `fd.families` — the detector, FutureDet
+and FaF* (`futuredet`) and the Trajectron++-style forecaster (`trajectron`, which forecasts
+tracks) — dispatched through the family table.
 
 The training and inference modules load torch; they are imported when the command runs so
 that `fd --help` and the other commands start without it. A run folder's `config.json` says
@@ -14,17 +15,16 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from fd.families import NAMES, family
 from fd.options import DEVICE_HELP, EXIT_INTERRUPTED, output
 from fd.options import device as parse_device
-from futuredet.config import Method, Preset, apply_overrides, make_config
+from futuredet.config import Preset
 from pipeline.errors import FdInputError
 from pipeline.io import read_json
 from pipeline.methods import methods_recorder
 from pipeline.workspace import OutputKind
 
-TRAJECTRON = "trajectron"
-Model = enum.Enum("Model", {m.name: m.value for m in Method} | {"TRAJECTRON": TRAJECTRON},
-                  type=str)  # the --config choices: futuredet's methods + trajectron
+Model = enum.Enum("Model", {n.upper(): n for n in NAMES}, type=str)  # the --config choices
 
 
 def _run_method(run: Path) -> str | None:
@@ -53,32 +53,24 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly."),
     device: str | None = typer.Option(None, "--device", help=DEVICE_HELP),
 ) -> None:
-    """Train a detector / FutureDet / FaF* / Trajectron++-style model. Ctrl-C saves a
-    checkpoint, exit code 130."""
+    """Train a model of `fd.families` (detector, FutureDet, FaF*, Trajectron++-style). Ctrl-C
+    saves a checkpoint, exit code 130."""
     device = parse_device(device)
     output(out, OutputKind.FOLDER)
     method = (_run_method(out) if resume else None) or Model(config).value
     overrides = list(set_ or []) + ([f"train.epochs={epochs}"] if epochs is not None else [])
     changed = not resume or bool(overrides)
-    if method == TRAJECTRON:
-        from trajectron.config import make_config as trajectron_config
-        from trajectron.train import train as train_trajectron
-
-        r = train_trajectron(trajectron_config(overrides) if changed else None, data, out,
-                             resume=resume, max_steps=max_steps, device=device)
-        rate = ("agents / s", f"{r.agents_per_s:.0f}")
-    else:
-        from futuredet.train import train
-
-        cfg = apply_overrides(make_config(Method(method), preset), overrides) if changed else None
-        r = train(cfg, data, out, resume=resume, max_steps=max_steps, device=device)
-        rate = ("samples / s", f"{r.samples_per_s:.2f}")
+    fam = family(method if method in NAMES else Model.DETECTOR.value)
+    cfg = fam.config_from_json(fam.make_config(preset.value, overrides)) if changed else None
+    r = fam.train(cfg, data, out, resume=resume, max_steps=max_steps, device=device)
+    rate = ("agents / s", f"{r.agents_per_s:.0f}") if fam.reads_tracks else \
+        ("samples / s", f"{r.samples_per_s:.2f}")
     t = Table(title=f"fd train → {r.run}", show_header=False)
     t.add_row("epochs done", str(r.epochs_done))
     t.add_row("optimizer steps", str(r.global_step))
     t.add_row("last loss", f"{r.last_loss:.4f}")
     t.add_row(*rate)
-    if method != TRAJECTRON:
+    if not fam.reads_tracks:
         t.add_row("data loading share", f"{100 * r.data_share:.1f} %")
     for k, v in r.val.items():
         t.add_row(f"val {k}", "– (validation failed)" if v is None else f"{v:.4f}")
@@ -112,33 +104,32 @@ def infer_command(
     Trajectron from tracks)."""
     device = parse_device(device)
     record = methods_recorder(data)
-    if _run_method(run) == TRAJECTRON:
+    name = _run_method(run)  # none or unknown: the detector's loader says what is wrong
+    fam = family(name if name in NAMES else Model.DETECTOR.value)
+    if fam.reads_tracks:
         if tracks is None:
             raise FdInputError("a trajectron run forecasts tracks: pass --tracks NAME (fd track)")
         if set_:
             raise FdInputError("--set is not available for trajectron runs")
-        from trajectron.infer import infer as infer_trajectron
-
-        r = infer_trajectron(run, data, tracks, output(out, OutputKind.FILE),
-                             split=None if split == "all" else split, method=method, k=k,
-                             device=device)
-        record([r.method], producer="infer --tracks", kind="predictions", output=r.path,
-               config={**r.config, "infer": {"k": r.hypotheses}}, source=r.tracks, run=run)
-        _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "
-                       f"hypotheses, {r.rows} rows, {r.agents_per_s:,.0f} agents/s")
-        return
-    if tracks is not None:
+    elif tracks is not None:
         raise FdInputError(f"--tracks is for trajectron runs; {run} is not one")
-
-    if out is not None:  # a folder out gets <method>.parquet, like futuredet.infer does
+    if not fam.reads_tracks and out is not None:
+        # a folder out gets <method>.parquet, like futuredet.infer does
         target = out if out.suffix == ".parquet" else \
             out / f"{method or Path(run).resolve().name}.parquet"
         output(target, OutputKind.FILE)
-    from futuredet.infer import infer
-
-    r = infer(run, data, out, split=None if split == "all" else split, method=method,
-              batch_size=batch_size, device=device, overrides=tuple(set_ or ()))
-    record([r.method], producer="infer", kind=r.kind, output=r.out, config=r.config, run=run)
+    elif fam.reads_tracks:
+        out = output(out, OutputKind.FILE)
+    i = fam.infer(run, data, out, split=None if split == "all" else split, method=method,
+                  overrides=tuple(set_ or ()), batch_size=batch_size, device=device,
+                  tracks=tracks, k=k)
+    record([i.method], producer="infer --tracks" if fam.reads_tracks else "infer",
+           kind=i.kind, output=i.path, config=i.config, source=i.source, run=run)
+    r = i.result
+    if fam.reads_tracks:
+        _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "
+                       f"hypotheses, {r.rows} rows, {r.agents_per_s:,.0f} agents/s")
+        return
     t = Table(title=f"fd infer → {r.out}", show_header=False)
     t.add_row("method", r.method)
     t.add_row("frames", str(r.frames))
