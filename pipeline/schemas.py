@@ -136,6 +136,16 @@ PREDICTIONS = pa.schema(
 METRICS = pa.schema([
     ("method", _str), ("class", _str), ("subclass", _str), ("metric", _str),
     ("k", pa.int16()), ("threshold_m", _f64), ("final_threshold_m", _f64), ("value", _f64),
+    # `fd evaluate --bootstrap B`: 95 % percentile interval and standard error over the
+    # cluster resamples; NULL where not bootstrapped (docs/metric.md "Bootstrap intervals")
+    ("ci_low", _f64), ("ci_high", _f64), ("se", _f64),
+])
+
+# `fd evaluate --bootstrap B` with several methods: value = method − versus of each
+# threshold-averaged metrics row, with the interval of the paired differences
+METRIC_DIFFERENCES = pa.schema([
+    ("method", _str), ("versus", _str), ("class", _str), ("subclass", _str), ("metric", _str),
+    ("k", pa.int16()), ("value", _f64), ("ci_low", _f64), ("ci_high", _f64), ("se", _f64),
 ])
 
 MATCHES = pa.schema([
@@ -161,7 +171,8 @@ TRAIN_LOG = pa.schema([
 TABLES: dict[str, pa.Schema] = {
     "samples": SAMPLES, "sweeps": SWEEPS, "gt_tracks": GT_TRACKS, "gt_boxes": GT_BOXES,
     "detections": DETECTIONS, "predictions": PREDICTIONS,
-    "metrics": METRICS, "matches": MATCHES, "train_log": TRAIN_LOG,
+    "metrics": METRICS, "metric_differences": METRIC_DIFFERENCES, "matches": MATCHES,
+    "train_log": TRAIN_LOG,
 }
 
 

@@ -7,6 +7,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from pipeline.errors import FdInputError
 from pipeline.schemas import HORIZON_STEPS, MAX_BOXES_PER_SAMPLE, ObjectClass
 
@@ -48,6 +50,54 @@ class ClassConfig:
     topk_gate_final_m: float  # reference profile's K > 1 gate (final step)
 
 
+# 10,000 resamples put the 2.5 % quantile's own Monte-Carlo error far below any difference a
+# benchmark reports; the time grows linearly (B = 1000 at nuScenes-val size: benchmarks/
+# evaluate.py --bootstrap), so larger B only costs.
+MAX_RESAMPLES = 10_000
+MAX_SEED = 2 ** 32 - 1
+
+
+class BootstrapUnit(str, enum.Enum):
+    """What is resampled: whole scenes, or contiguous segments of a scene's keyframes."""
+
+    SCENE = "scene"
+    SEGMENT = "segment"
+
+
+@dataclass(frozen=True)
+class BootstrapConfig:
+    """`fd evaluate --bootstrap B --bootstrap-unit U --segment-length N --seed S`."""
+
+    resamples: int
+    unit: BootstrapUnit = BootstrapUnit.SCENE
+    segment_length: int = 8  # keyframes per segment (unit segment; 1 = single keyframes)
+    seed: int = 0
+    level: float = 0.95
+
+
+def make_bootstrap(resamples: int, unit: BootstrapUnit | str = BootstrapUnit.SCENE,
+                   segment_length: int = 8, seed: int = 0) -> BootstrapConfig | None:
+    """The validated config (None for resamples = 0: off). Raises FdInputError."""
+    for name, v in (("--bootstrap", resamples), ("--segment-length", segment_length),
+                    ("--seed", seed)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise FdInputError(f"{name} must be an integer, got {v!r}")
+    if resamples == 0:
+        return None
+    if not 2 <= resamples <= MAX_RESAMPLES:
+        raise FdInputError(f"--bootstrap must be 0 (off) or 2 … {MAX_RESAMPLES} resamples, "
+                           f"got {resamples}")
+    try:
+        unit = BootstrapUnit(unit)
+    except ValueError as exc:
+        raise FdInputError(f"unknown --bootstrap-unit {unit!r}; known: scene, segment") from exc
+    if segment_length < 1:
+        raise FdInputError(f"--segment-length must be ≥ 1 keyframe, got {segment_length}")
+    if not 0 <= seed <= MAX_SEED:
+        raise FdInputError(f"--seed must be in 0 … {MAX_SEED}, got {seed}")
+    return BootstrapConfig(int(resamples), unit, int(segment_length), int(seed))
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """Resolved evaluation settings (saved beside every result)."""
@@ -67,6 +117,7 @@ class EvalConfig:
     miss_threshold_m: float = 2.0
     displacement_recalls: tuple[float, ...] = (0.6, 0.9)
     min_points: int = 1  # GT with fewer lidar + radar points is dropped
+    bootstrap: BootstrapConfig | None = None  # cluster-bootstrap intervals; None: off
 
     def class_config(self, name: str) -> ClassConfig:
         for c in self.classes:
@@ -99,10 +150,10 @@ def check_max_range(value: object, name: str = "--max-range-m") -> float | None:
 def make_config(profile: Profile | str = Profile.PAPER,
                 classes: Sequence[str] = ("car", "pedestrian"),
                 ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS,
-                max_range_m: float | None = None) -> EvalConfig:
+                max_range_m: float | None = None, bootstrap: BootstrapConfig | None = None) -> EvalConfig:
     """The frozen config of a profile. `max_range_m` caps every class's range (m; None: the
     class ranges, 50 car / 40 pedestrian). Raises FdInputError for unknown names or bad
-    values."""
+    values. `bootstrap`: a `BootstrapConfig` (or None: no intervals)."""
     try:
         profile = Profile(profile)
     except ValueError as exc:
@@ -133,8 +184,8 @@ def make_config(profile: Profile | str = Profile.PAPER,
                                topk_gate_current_m=spec["current"][0],
                                topk_gate_final_m=spec["final"][0]))
     if profile is Profile.PAPER:
-        return EvalConfig(profile, tuple(out), ks, horizon_steps)
-    return EvalConfig(profile, tuple(out), ks, horizon_steps,
+        return EvalConfig(profile, tuple(out), ks, horizon_steps, bootstrap=bootstrap)
+    return EvalConfig(profile, tuple(out), ks, horizon_steps, bootstrap=bootstrap,
                       incomplete_future=IncompleteFuture.DROP,
                       min_annotations_after=horizon_steps + 1 if horizon_steps > 0 else 0,
                       topk_rule=TopKRule.REFERENCE_GATED)

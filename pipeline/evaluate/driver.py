@@ -12,8 +12,10 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.errors import FdInputError
+from pipeline.evaluate.bootstrap import Bootstrap
 from pipeline.evaluate.config import (
     ALL,
+    BootstrapConfig,
     ClassConfig,
     EvalConfig,
     IncompleteFuture,
@@ -31,7 +33,8 @@ from pipeline.io import atomic_dir, check_writable_dir, write_json_atomic, write
 from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES, listed_sample_index
 from pipeline.workspace import OutputKind, check_output_path
 
-OUTPUT_FILES = ("metrics.parquet", "matches.parquet", "evaluate.json")
+OUTPUT_FILES = ("metrics.parquet", "metric_differences.parquet", "matches.parquet",
+                "evaluate.json")
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,7 @@ class ClassResult:
     """The outcome of one class: its match parts (K, threshold order) and its summary."""
 
     parts: list[MatchPart]
+    truth: ClassTruth
     positives: dict[str, int]
     ground_truth: dict
     predictions: dict
@@ -195,7 +199,7 @@ def evaluate_class(gt: GroundTruth, hyps: Hypotheses, hyp_sub: np.ndarray, confi
                                    final_threshold_m=fthr if h > 0 else np.nan, det=dets.idx,
                                    **arrays))
     positives = truth.positives()
-    return ClassResult(parts, positives,
+    return ClassResult(parts, truth, positives,
                        ground_truth={"positives": positives,
                                      "ignored": int((truth.status == 2).sum())},
                        predictions=dets.summary)
@@ -270,6 +274,7 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
                              f"samples of the {n_eval} in {scope}")
     summary["samples_evaluated"] = int(in_eval.sum())
     summary["ground_truth"] = {}
+    boot = None if config.bootstrap is None else Bootstrap(config.bootstrap, s, in_eval)
 
     metric_rows: list[dict] = []
     parts: list[MatchPart] = []
@@ -282,11 +287,22 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
         summary.setdefault("predictions", {})[name] = res.predictions
         with timings("metrics"):
             metric_rows += class_rows(res.parts, hyps, name, res.positives, config)
+        if boot is not None:
+            with timings("bootstrap"):
+                t = res.truth
+                boot.add_class(res.parts, hyps, hyp_sub, name, gt.sample_idx[t.idx], t.status,
+                               t.subclass, config)
         parts += res.parts
+    differences = None
+    if boot is not None:
+        with timings("bootstrap"):
+            metric_rows = boot.intervals(metric_rows)
+            differences = boot.differences(metric_rows)
+        summary["bootstrap"] = boot.summary()
     with timings("metrics"):
         metrics = pa.Table.from_pylist(metric_rows, schema=METRICS)
     summary["timings_s"] = timings
-    return EvalResult(metrics=metrics, config=config, summary=summary,
+    return EvalResult(metrics=metrics, config=config, summary=summary, differences=differences,
                       match_parts=MatchParts(parts, hyps, s, gt, tuple(cls_names)))
 
 
@@ -296,6 +312,7 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
                        horizon_steps: int = HORIZON_STEPS, allow_subset: bool = False,
                        max_range_m: float | None = None,
                        sample_tokens: Sequence[str] | None = None,
+                       bootstrap: BootstrapConfig | None = None,
                        out: Path | None = None, gt: GroundTruth | None = None) -> EvalResult:
     """Evaluate a predictions (or detections) table/file/folder against a prepared workspace.
 
@@ -304,9 +321,10 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
     temp folder beside `out` that then replaces `out` whole (`pipeline.io.atomic_dir`), so
     `out` holds the previous set or the new one, never a mix. `out` must be new, empty or an
     evaluation folder (only those files). `gt` may be passed to reuse loaded ground truth
-    (e.g. per-epoch validation).
+    (e.g. per-epoch validation). With `bootstrap`, the metrics carry intervals and
+    out/metric_differences.parquet the paired method differences.
     """
-    config = make_config(profile, classes, ks, horizon_steps, max_range_m)
+    config = make_config(profile, classes, ks, horizon_steps, max_range_m, bootstrap)
     if out is not None:
         check_eval_out(Path(out))
     t0 = time.perf_counter()
@@ -327,6 +345,8 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
         with atomic_dir(Path(out)) as tmp:
             with timings("write"):
                 write_parquet_atomic(result.metrics, tmp / "metrics.parquet")
+                if result.differences is not None:
+                    write_parquet_atomic(result.differences, tmp / "metric_differences.parquet")
                 result.write_matches(tmp / "matches.parquet")
             write_json_atomic({"config": config, "summary": dict(
                 result.summary, timings_s={k: round(v, 3) for k, v in timings.items()})},

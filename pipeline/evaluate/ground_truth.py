@@ -29,6 +29,7 @@ class Samples:
     ego_xy: np.ndarray  # (S, 2) global ego position, m
     timestamp_us: np.ndarray  # (S,) int64
     next_idx: np.ndarray  # (S,) index of the next keyframe, −1 at the end of a scene
+    scene: np.ndarray | None = None  # (S,) object scene_token (None: the table has none)
 
     @classmethod
     def from_table(cls, samples: pa.Table) -> Samples:
@@ -42,7 +43,9 @@ class Samples:
                    split=np.asarray(samples.column("split").to_pylist(), dtype=object),
                    ego_xy=np.stack([f64(samples, "ego_x_m"), f64(samples, "ego_y_m")], -1),
                    timestamp_us=np.asarray(samples.column("timestamp_us").to_numpy(), np.int64),
-                   next_idx=next_indices(tokens, samples.column("next_token").to_pylist()))
+                   next_idx=next_indices(tokens, samples.column("next_token").to_pylist()),
+                   scene=np.asarray(samples.column("scene_token").to_pylist(), dtype=object)
+                   if "scene_token" in samples.column_names else None)
 
     def horizon_dt_s(self, idx: np.ndarray, steps: int) -> np.ndarray:
         """(n,) seconds from samples `idx` to the keyframe `steps` later (pipeline.keyframes)."""

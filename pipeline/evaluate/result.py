@@ -19,7 +19,7 @@ from pipeline.schemas import MATCHES
 
 
 class Timings(dict):
-    """Wall seconds per stage (`load`, `match`, `metrics`, `write`), summed over uses of
+    """Wall seconds per stage (`load`, `match`, `metrics`, `bootstrap`, `write`), summed over uses of
     `with timings(stage): …`."""
 
     @contextmanager
@@ -43,6 +43,7 @@ class EvalResult:
     config: EvalConfig
     summary: dict = field(default_factory=dict)
     match_parts: MatchParts | None = field(default=None, repr=False)
+    differences: pa.Table | None = None  # schemas.METRIC_DIFFERENCES, with --bootstrap
     _encoded: pa.Table | None = field(default=None, repr=False)
     _matches: pa.Table | None = field(default=None, repr=False)
 
