@@ -26,13 +26,9 @@ evaluation of each world is rerun. Last line: JSON with the coverage table.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import shutil
 import time
 from pathlib import Path
-
-import numpy as np
 
 from baselines.constant import Baseline, write_baselines
 from pipeline.prepare import prepare_workspace

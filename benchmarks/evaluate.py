@@ -6,7 +6,12 @@ sample: 80 detections, 5 of them with 5 hypotheses. `fd evaluate` (CLI, subproce
 K = 1 and 5, all subclasses, writes metrics/matches) is timed end to end, then the devkit's
 `DetectionEval.evaluate()` on the same step-0 boxes (EvalBoxes built beforehand, not timed).
 
-    python benchmarks/evaluate.py [--samples 6019] [--skip-devkit]
+    python benchmarks/evaluate.py [--samples 6019] [--skip-devkit] [--bootstrap 1000]
+
+With `--bootstrap B` the same evaluation is run a second time with `--bootstrap B`
+(scene unit, 150 scenes) right after the first, and both are printed side by side with the
+ratio of their wall and CPU times and each process's peak resident memory (goal: B = 1000 in
+≤ 10× the time, ≤ 4 GB).
 
 Also prints the CPU seconds of the `fd evaluate` process, its in-process stage timings
 (load = read + validate, match, metrics, write incl. building the matches rows; from its
@@ -212,6 +217,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=6019)
     ap.add_argument("--skip-devkit", action="store_true")
+    ap.add_argument("--bootstrap", type=int, default=0,
+                    help="also run with --bootstrap B and print the ratio")
     args = ap.parse_args()
     t0 = time.perf_counter()
     samples, tracks, boxes, preds, case = build_case(args.samples)
@@ -229,6 +236,26 @@ def main() -> None:
         print(output)
         if rc != 0:
             raise SystemExit(rc)
+        boot = None
+        if args.bootstrap:
+            stages0 = json.loads((Path(tmp) / "eval" / "evaluate.json").read_text())[
+                "summary"]["timings_s"]
+            rc, out_b, b_s, b_rss, b_cpu = run_measured(
+                cmd[:-2] + ["--bootstrap", str(args.bootstrap), "--out",
+                            str(Path(tmp) / "eval_boot")], Path(tmp) / "fd_boot.log")
+            print(out_b)
+            if rc != 0:
+                raise SystemExit(rc)
+            b_stages = json.loads((Path(tmp) / "eval_boot" / "evaluate.json").read_text())[
+                "summary"]["timings_s"]
+            print(f"side by side, B = {args.bootstrap}: without {fd_s:.2f} s wall / {cpu_s:.2f} s "
+                  f"CPU / peak RSS {rss_mb:.0f} MB; with {b_s:.2f} s wall / {b_cpu:.2f} s CPU / "
+                  f"peak RSS {b_rss:.0f} MB; ratio {b_s / fd_s:.2f}× wall, "
+                  f"{b_cpu / cpu_s:.2f}× CPU; stages without {stages0}, with {b_stages}")
+            boot = {"resamples": args.bootstrap, "wall_s": round(b_s, 3),
+                    "cpu_s": round(b_cpu, 2), "peak_rss_mb": round(b_rss, 1),
+                    "ratio_wall": round(b_s / fd_s, 2), "ratio_cpu": round(b_cpu / cpu_s, 2),
+                    "stages_s": b_stages}
         stages = json.loads((Path(tmp) / "eval" / "evaluate.json").read_text())["summary"][
             "timings_s"]
         load_avg = os.getloadavg()[0]
@@ -241,7 +268,8 @@ def main() -> None:
                       else round(devkit_s, 3),
                       "ratio": None if devkit_s is None else round(devkit_s / fd_s, 2),
                       "fd_peak_rss_mb": round(rss_mb, 1), "fd_cpu_s": round(cpu_s, 2),
-                      "fd_stages_s": stages, "load_avg_1m": round(load_avg, 2)}))
+                      "fd_stages_s": stages, "load_avg_1m": round(load_avg, 2),
+                      "bootstrap": boot}))
 
 
 if __name__ == "__main__":

@@ -10,10 +10,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from typer.testing import CliRunner
 
 import pipeline.evaluate.bootstrap as bootstrap_mod
-from fd.cli import app
+from fd.cli import main
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate, make_config
 from pipeline.evaluate.bootstrap import cluster_ids
@@ -82,7 +81,7 @@ def random_world(n_scenes: int, seed: int, methods=("a", "b"), classes=("car", "
                     _pred(pr, m, tok[s], j, h, cls,
                           xy + noise, score, score - 0.01 * h, size)
         for m in methods:  # false positives
-            for f in range(int(rng.integers(0, 3))):
+            for f in range(int(rng.integers(1, 3))):
                 cls = classes[int(rng.integers(len(classes)))]
                 p0 = rng.uniform(-30, 30, 2)
                 _pred(pr, m, tok[s], 1000 + f, 0, cls, p0 + rng.normal(0, 1, 2) * steps[:, None] / 3,
@@ -236,15 +235,24 @@ def test_a_method_against_itself_differs_by_exactly_zero():
 
 
 def test_paired_difference_is_narrower_than_the_two_intervals():
-    res = run(random_world(8, seed=6), make_config(bootstrap=make_bootstrap(400, seed=3)))
+    """b = a without a fifth of its detections: the two share every scene's difficulty, so
+    their paired difference varies far less than either."""
+    samples, tracks, boxes, preds = random_world(8, seed=6, methods=("a",))
+    keep = pa.array(np.random.default_rng(0).random(preds.num_rows // 7).repeat(7) > 0.2)
+    b = preds.filter(keep).set_column(0, "method", pa.array(["b"] * int(keep.true_count)))
+    res = run((samples, tracks, boxes, pa.concat_tables([preds, b])),
+              make_config(bootstrap=make_bootstrap(400, seed=3)))
     m = rows_by_key(res.metrics)
+    checked = 0
     for r in res.differences.to_pylist():
         if r["metric"] != "AP_f" or r["subclass"] != "all" or r["se"] is None:
             continue
         a = m[(r["method"], r["class"], "all", "AP_f", r["k"], None)]
-        b = m[(r["versus"], r["class"], "all", "AP_f", r["k"], None)]
-        assert r["value"] == pytest.approx(a["value"] - b["value"], abs=1e-15)
-        assert r["se"] < math.hypot(a["se"], b["se"])
+        o = m[(r["versus"], r["class"], "all", "AP_f", r["k"], None)]
+        assert r["value"] == pytest.approx(a["value"] - o["value"], abs=1e-15)
+        assert r["se"] < 0.7 * math.hypot(a["se"], o["se"])
+        checked += 1
+    assert checked == 8  # 2 directions × 2 classes × K = 1, 5
 
 
 def test_segments_are_contiguous_keyframes_of_one_scene():
@@ -261,6 +269,13 @@ def test_segments_are_contiguous_keyframes_of_one_scene():
         cluster_ids(s, one, make_bootstrap(10))
 
 
+def fd(argv, capsys) -> tuple[int, str]:
+    """Run the CLI in-process: (exit code, stderr)."""
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in argv])
+    return exc.value.code, capsys.readouterr().err
+
+
 def _write_world(tmp_path, world):
     ws = tmp_path / "ws"
     for name, t in zip(("samples", "gt_tracks", "gt_boxes"), world[:3]):
@@ -269,16 +284,14 @@ def _write_world(tmp_path, world):
     return ws
 
 
-def test_cli_same_seed_same_bytes_and_differences_table(tmp_path):
+def test_cli_same_seed_same_bytes_and_differences_table(tmp_path, capsys):
     ws = _write_world(tmp_path, random_world(4, seed=9))
-    runner = CliRunner()
     outs = []
     for name, seed in (("e1", 7), ("e2", 7), ("e3", 8)):
         out = tmp_path / name
-        r = runner.invoke(app, ["evaluate", "--data", str(ws), "--predictions",
-                                str(ws / "predictions"), "--bootstrap", "200", "--seed",
-                                str(seed), "--out", str(out)])
-        assert r.exit_code == 0, r.output
+        code, err = fd(["evaluate", "--data", ws, "--predictions", ws / "predictions",
+                        "--bootstrap", 200, "--seed", seed, "--out", out], capsys)
+        assert code == 0, err
         outs.append(out)
     for f in ("metrics.parquet", "metric_differences.parquet"):
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes()
@@ -296,21 +309,22 @@ def test_cli_same_seed_same_bytes_and_differences_table(tmp_path):
     (["--bootstrap", "10", "--bootstrap-unit", "sample"], "--bootstrap-unit"),
     (["--bootstrap", "10", "--seed", "-3"], "--seed must be"),
 ])
-def test_cli_bad_values_one_line_exit_2_nothing_written(tmp_path, args, message):
+def test_cli_bad_values_one_line_exit_2_nothing_written(tmp_path, capsys, args, message):
     ws = _write_world(tmp_path, random_world(2, seed=1))
     out = tmp_path / "e"
-    r = CliRunner().invoke(app, ["evaluate", "--data", str(ws), "--predictions",
-                                 str(ws / "predictions"), *args, "--out", str(out)])
-    assert r.exit_code == 2
-    assert message in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    code, err = fd(["evaluate", "--data", ws, "--predictions", ws / "predictions", *args,
+                    "--out", out], capsys)
+    assert code == 2
+    assert message in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
 
 
-def test_cli_one_cluster_is_an_error(tmp_path):
-    world = random_world(1, seed=1)
-    ws = _write_world(tmp_path, world)
+@pytest.mark.parametrize("unit", [["--bootstrap-unit", "scene"],
+                                  ["--bootstrap-unit", "segment", "--segment-length", "3"]])
+def test_cli_one_cluster_is_an_error(tmp_path, capsys, unit):
+    ws = _write_world(tmp_path, random_world(1, seed=1))  # one scene of 3 keyframes
     out = tmp_path / "e"
-    r = CliRunner().invoke(app, ["evaluate", "--data", str(ws), "--predictions",
-                                 str(ws / "predictions"), "--bootstrap", "10", "--out", str(out)])
-    assert r.exit_code == 2 and "1 cluster" in r.output
-    assert len(r.output.strip().splitlines()) == 1 and not out.exists()
+    code, err = fd(["evaluate", "--data", ws, "--predictions", ws / "predictions",
+                    "--bootstrap", 10, *unit, "--out", out], capsys)
+    assert code == 2 and "1 cluster" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()

@@ -14,7 +14,7 @@ from fd.terminal import console as make_console
 from fd.terminal import print_table
 from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
-from pipeline.evaluate.config import MAX_K
+from pipeline.evaluate.config import MAX_K, MAX_RESAMPLES, BootstrapUnit, make_bootstrap
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
 from pipeline.io import read_table, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from pipeline.methods import methods_recorder
@@ -39,13 +39,25 @@ def evaluate_command(
         None, "--max-range-m",
         help="Cap every class's range (m): GT and detections at or beyond it are dropped "
              "[default: the class ranges, car 50, pedestrian 40]."),
+    bootstrap: int = typer.Option(
+        0, "--bootstrap",
+        help=f"Cluster-bootstrap resamples for 95 % intervals and paired method differences "
+             f"(0 = off, else 2 … {MAX_RESAMPLES}; docs/metric.md \"Bootstrap intervals\")."),
+    bootstrap_unit: str = typer.Option(
+        BootstrapUnit.SCENE.value, "--bootstrap-unit",
+        help="What a resample draws: scene (whole scenes) or segment (--segment-length "
+             "consecutive keyframes of one scene)."),
+    segment_length: int = typer.Option(8, "--segment-length",
+                                       help="Keyframes per segment (--bootstrap-unit segment)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the resamples: same seed, same bytes."),
     out: Path = typer.Option(..., "--out", help="Output folder for metrics/matches/evaluate.json."),
 ) -> None:
     """Forecasting AP, detection AP, ADE/FDE/MR per class, subclass and K."""
+    boot = make_bootstrap(bootstrap, bootstrap_unit, segment_length, seed)
     output(out, OutputKind.FOLDER)
     if not Path(predictions).exists():
         raise FdInputError(_missing_predictions(predictions))
-    result = evaluate_workspace(data, predictions, split=split,
+    result = evaluate_workspace(data, predictions, split=split, bootstrap=boot,
                                 classes=csv_list(classes, "--classes"),
                                 ks=int_list(k, "--k", 1, MAX_K),
                                 profile=profile, horizon_steps=horizon_steps,
@@ -54,7 +66,9 @@ def evaluate_command(
     if "subset" in result.summary:
         console.print(f"[yellow]--allow-subset: {result.summary['subset']}[/yellow]")
     print_summary(result, console)
-    console.print(f"wrote {out}/metrics.parquet ({result.metrics.num_rows} rows), "
+    diffs = "" if result.differences is None else \
+        f"metric_differences.parquet ({result.differences.num_rows} rows), "
+    console.print(f"wrote {out}/metrics.parquet ({result.metrics.num_rows} rows), {diffs}"
                   f"matches.parquet ({result.num_matches} rows), evaluate.json")
     times = result.summary.get("timings_s", {})
     console.print("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items())

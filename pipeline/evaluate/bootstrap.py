@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
@@ -19,6 +18,7 @@ from pipeline.evaluate.matches import MatchPart
 from pipeline.evaluate.predictions import Hypotheses
 from pipeline.evaluate.resample import interval, method_resamples
 from pipeline.schemas import METRIC_DIFFERENCES, SUBCLASSES
+
 
 def cluster_ids(s: Samples, in_eval: np.ndarray, cfg: BootstrapConfig) -> tuple[np.ndarray, int]:
     """((S,) cluster of each evaluated sample, −1 elsewhere; the number of clusters C).

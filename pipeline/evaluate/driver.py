@@ -28,13 +28,9 @@ from pipeline.evaluate.matches import MatchPart, MatchParts
 from pipeline.evaluate.matching import greedy_match, padded, reference_topk
 from pipeline.evaluate.metrics import class_rows
 from pipeline.evaluate.predictions import Hypotheses, load_hypotheses, read_predictions
-from pipeline.evaluate.result import EvalResult, Timings
-from pipeline.io import atomic_dir, check_writable_dir, write_json_atomic, write_parquet_atomic
+from pipeline.evaluate.result import EvalResult, Timings, check_eval_out
+from pipeline.io import atomic_dir, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES, listed_sample_index
-from pipeline.workspace import OutputKind, check_output_path
-
-OUTPUT_FILES = ("metrics.parquet", "metric_differences.parquet", "matches.parquet",
-                "evaluate.json")
 
 
 @dataclass(frozen=True)
@@ -352,18 +348,3 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
                 result.summary, timings_s={k: round(v, 3) for k, v in timings.items()})},
                 tmp / "evaluate.json")
     return result
-
-
-def check_eval_out(out: Path) -> None:
-    """Raise FdInputError unless `out` may be replaced by an evaluation's set of files: not in
-    a workspace's table folders (`check_output_path`), writable, and new, empty or holding
-    only an evaluation's files (and temporaries of a killed write)."""
-    check_output_path(out, OutputKind.FOLDER)
-    check_writable_dir(out)
-    if out.is_dir():
-        foreign = sorted(e.name for e in out.iterdir() if e.name not in OUTPUT_FILES
-                         and not (e.name.startswith(".") and e.name.endswith(".tmp")))
-        if foreign:
-            raise FdInputError(f"--out {out} holds files that are not an evaluation's "
-                               f"({', '.join(foreign[:3])}); an evaluation replaces its "
-                               "folder whole: give a new or an evaluation folder")

@@ -28,13 +28,12 @@ from pipeline.evaluate.config import ALL, EvalConfig
 from pipeline.evaluate.matches import MatchPart
 from pipeline.schemas import SUBCLASSES
 
-CHUNK_ELEMENTS = 2 ** 24  # resamples per chunk × predictions of a method: ≈ 128 MiB of int64
+CHUNK_ELEMENTS = 2 ** 24  # resamples per chunk × predictions of a method (64 MiB of int32)
 
 
 def padded_cumsum(v: np.ndarray) -> np.ndarray:
     """(R, Q) → (R, Q + 1) cumulative sums along axis 1 with a leading 0 column."""
-    out = np.zeros((v.shape[0], v.shape[1] + 1), np.result_type(v.dtype, np.int64)
-                   if v.dtype.kind in "iub" else v.dtype)
+    out = np.zeros((v.shape[0], v.shape[1] + 1), np.int64 if v.dtype.kind in "ub" else v.dtype)
     np.cumsum(v, axis=1, out=out[:, 1:])
     return out
 
@@ -141,7 +140,7 @@ def method_plans(parts: Sequence[MatchPart], order: np.ndarray, base_label: np.n
                 in_list, in_base, bpos = ~ign & (label == base), base_label == base, \
                     base_pos[base]
             x_pos = np.flatnonzero(in_list != in_base)
-            coef = in_list[x_pos].astype(np.int64) - in_base[x_pos]
+            coef = in_list[x_pos].astype(np.int32) - in_base[x_pos]
             t_pos = np.flatnonzero(in_list & tp)
             det = _curve(t_pos, cl, gstart, gend, bpos, x_pos, n)
             f = _curve(np.flatnonzero(in_list & tpf), cl, gstart, gend, bpos, x_pos, n) \
@@ -166,35 +165,33 @@ def weighted_ap(c: Curve, w: np.ndarray, base_cum: np.ndarray, corr: np.ndarray,
     out = np.zeros(n_res)
     npts = config.recall_points
     r = np.linspace(0, 1, npts)[round((npts - 1) * config.min_recall) + 1:]
-    ok = (npos > 0) & (ctp[:, -1] > 0)
+    ok = (npos > 0) & (ctp[:, -1] > 0)  # else AP 0, as `average_precision`
     if not ok.any() or c.g_first.size == 0:
         return out, ctp
-    rows = np.flatnonzero(ok)
-    ctp_ok, cum_ok, corr_ok = ctp[rows], base_cum[rows], corr[rows]
-    n_b = npos[rows].astype(np.float64)
-    end_ctp = ctp_ok[:, c.g_stop]  # (R', G) TPs up to each group's end
-    t = recall_counts(r, npos[rows])
+    n_b = np.where(ok, npos, 1).astype(np.float64)
+    end_ctp = ctp[:, c.g_stop]  # (R, G) TPs up to each group's end
+    t = recall_counts(r, n_b.astype(np.int64))
     g = search_rows(end_ctp, t, "right")  # first group whose end has recall > r
     n_g = c.g_first.size
     last = g == n_g
     gc = np.minimum(g, n_g - 1)
-    ctp_b = np.take_along_axis(ctp_ok, c.g_first[gc], axis=1).astype(np.float64)
+    ctp_b = np.take_along_axis(ctp, c.g_first[gc], axis=1).astype(np.float64)
     ctp_e = np.take_along_axis(end_ctp, gc, axis=1).astype(np.float64)
-    cw_b = _cw(cum_ok, corr_ok, c.cw_before, gc).astype(np.float64)
-    cw_e = _cw(cum_ok, corr_ok, c.cw_end, gc).astype(np.float64)
+    cw_b = _cw(base_cum, corr, c.cw_before, gc).astype(np.float64)
+    cw_e = _cw(base_cum, corr, c.cw_end, gc).astype(np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         rec_b, rec_e = ctp_b / n_b[:, None], ctp_e / n_b[:, None]
         prec_b, prec_e = ctp_b / cw_b, ctp_e / cw_e
         slope = (prec_e - prec_b) / (rec_e - rec_b)
         val = np.where(rec_b == r, prec_b, slope * (r - rec_b) + prec_b)
-    val = np.where(cw_b == 0, prec_e, val)  # no prediction before: np.interp's left value
-    # past the last TP group: the last point, where recall == r, else right = 0
-    cw_l = (cum_ok[:, c.cw_last[0]] + corr_ok[:, c.cw_last[1]]).astype(np.float64)
-    ctp_l = ctp_ok[:, -1].astype(np.float64)
-    at_last = np.where(ctp_l[:, None] / n_b[:, None] == r, (ctp_l / cw_l)[:, None], 0.0)
+        val = np.where(cw_b == 0, prec_e, val)  # no prediction before: np.interp's left value
+        # past the last TP group: the last point, where recall == r, else right = 0
+        cw_l = (base_cum[:, c.cw_last[0]] + corr[:, c.cw_last[1]]).astype(np.float64)
+        ctp_l = ctp[:, -1].astype(np.float64)
+        at_last = np.where(ctp_l[:, None] / n_b[:, None] == r, (ctp_l / cw_l)[:, None], 0.0)
     val = np.where(last, at_last, val)
     p = np.maximum(val - config.min_precision, 0)
-    out[rows] = p.mean(axis=1) / (1.0 - config.min_precision)
+    out = np.where(ok, p.mean(axis=1) / (1.0 - config.min_precision), 0.0)
     return out, ctp
 
 
@@ -203,7 +200,6 @@ def weighted_displacements(err_w: np.ndarray, err: np.ndarray, ctp: np.ndarray,
     """(R,) SPF2 average over recall and @recall means of one error (T,) over the det TPs,
     as `displacement_avg_recall` / `displacement_at_recall` of the weighted TP list. err_w:
     (R, T + 1) padded cumulative weighted errors; ctp: (R, T + 1) padded TP weights."""
-    n_res = ctp.shape[0]
     total = ctp[:, -1]
     npts = config.recall_points
     r = np.linspace(0, 1, npts)[round((npts - 1) * config.min_recall) + 1:]
@@ -264,6 +260,9 @@ def method_resamples(parts: Sequence[MatchPart], order: np.ndarray, base_label: 
     out: dict[tuple, np.ndarray] = {}
     step = max(1, min(n_res, CHUNK_ELEMENTS // max(order.size, 1)))
     base_pos = [np.flatnonzero(base_label == i) for i in range(len(SUBCLASSES))]
+    # int32 sums are exact while no resample's total weight of predictions reaches 2^31
+    if (weights @ np.bincount(cl, minlength=weights.shape[1])).max(initial=0) < 2 ** 31:
+        weights = weights.astype(np.int32)
     for lo in range(0, n_res, step):
         w = weights[lo:lo + step]
         cums = {-1: padded_cumsum(w[:, cl])}

@@ -13,9 +13,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from pipeline.errors import FdInputError
 from pipeline.evaluate.config import ALL, EvalConfig
 from pipeline.evaluate.matches import MATCHES_ENCODED, MatchParts, write_matches
+from pipeline.io import check_writable_dir
 from pipeline.schemas import MATCHES
+from pipeline.workspace import OutputKind, check_output_path
+
+# the files of an evaluation folder (metric_differences only with --bootstrap)
+OUTPUT_FILES = ("metrics.parquet", "metric_differences.parquet", "matches.parquet",
+                "evaluate.json")
 
 
 class Timings(dict):
@@ -90,3 +97,18 @@ class EvalResult:
             raise KeyError(f"{vals.size} rows for {metric} {method} {cls} {subclass} k={k} "
                            f"threshold={threshold_m}")
         return float(vals[0])
+
+
+def check_eval_out(out: Path) -> None:
+    """Raise FdInputError unless `out` may be replaced by an evaluation's set of files: not in
+    a workspace's table folders (`check_output_path`), writable, and new, empty or holding
+    only an evaluation's files (and temporaries of a killed write)."""
+    check_output_path(out, OutputKind.FOLDER)
+    check_writable_dir(out)
+    if out.is_dir():
+        foreign = sorted(e.name for e in out.iterdir() if e.name not in OUTPUT_FILES
+                         and not (e.name.startswith(".") and e.name.endswith(".tmp")))
+        if foreign:
+            raise FdInputError(f"--out {out} holds files that are not an evaluation's "
+                               f"({', '.join(foreign[:3])}); an evaluation replaces its "
+                               "folder whole: give a new or an evaluation folder")
