@@ -73,12 +73,17 @@ def _sql_str(s: str) -> str:
 UNREADABLE = "fd_unreadable_tables"  # (name, reason) of the tables whose view failed
 
 
-def connect(tables: dict[str, list[Path]]) -> duckdb.DuckDBPyConnection:
+def connect(tables: dict[str, list[Path]],
+            empty: dict[str, pa.Schema] | None = None) -> duckdb.DuckDBPyConnection:
     """In-memory DuckDB with one view per table and external access then disabled.
 
     A table DuckDB cannot read becomes a view that raises its reason when a row is read, and
-    a row of UNREADABLE, which `execute` checks before running a query that names it."""
+    a row of UNREADABLE, which `execute` checks before running a query that names it. `empty`:
+    tables to provide with no rows where `tables` lacks them (a report's optional input)."""
     con = duckdb.connect(":memory:")
+    for name, schema in (empty or {}).items():
+        if name not in tables:
+            con.register(name, schema.empty_table())
     con.execute(f"CREATE TEMP TABLE {UNREADABLE} (name VARCHAR, reason VARCHAR)")
     allowed: list[str] = []
     for name, files in tables.items():

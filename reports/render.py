@@ -24,6 +24,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from pipeline.errors import FdInputError
+from pipeline.schemas import METRIC_DIFFERENCES
 from reports.query import connect, execute, workspace_tables
 from reports.tabular import csv_text, markdown_text
 
@@ -79,10 +80,15 @@ def parse_report(name: str, sql: str) -> SqlReport:
     return SqlReport(name, sql, title, lower, higher, tuple(decimals))
 
 
-def load_report(table: ReportTable) -> SqlReport:
-    name = ReportTable(table).value
+def load_report(table: ReportTable, ci: bool = False) -> SqlReport:
+    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results only)."""
+    name = ReportTable(table).value + ("_ci" if ci else "")
     sql = (SQL_DIR / f"{name}.sql").read_text()
     return parse_report(name, sql)
+
+
+# tables a report may read that an evaluation without --bootstrap does not write
+OPTIONAL_TABLES = {"metric_differences": METRIC_DIFFERENCES}
 
 
 def eval_tables(eval_dir: Path | None = None, workspace: Path | None = None
@@ -114,7 +120,7 @@ def run_report(report: SqlReport, tables: dict[str, list[Path]], params: dict) -
     missing = used - params.keys()
     if missing:
         raise FdInputError(f"report {report.name} needs parameter(s) {', '.join(sorted(missing))}")
-    con = connect(tables)
+    con = connect(tables, OPTIONAL_TABLES)
     try:
         return execute(con, report.sql, {k: v for k, v in params.items() if k in used})
     finally:
@@ -258,12 +264,16 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
 def report_table(table: ReportTable, *, eval_dir: Path | None = None,
                  workspace: Path | None = None, fmt: ReportFormat = ReportFormat.MARKDOWN,
                  k: int = 1, cls: str = "car", base: str | None = None,
-                 noise: str | None = None) -> str:
+                 noise: str | None = None, ci: bool = False) -> str:
     """The rendered report `table` for one class and K, from W/eval or an eval folder.
     `k` must be one of the evaluated K (also for the tables that show K=1 and K=5).
-    Ablation: `base` / `noise` methods (default: those `methods` records with role base /
-    noise); it reads `method_settings`, so it needs the workspace."""
-    report = load_report(table)
+    Ablation: the `base` method (default: the one `methods` records with role base), Δ with
+    the paired intervals of `metric_differences`; it reads `method_settings`, so it needs the
+    workspace. `noise` is accepted for earlier callers and changes nothing: the paired
+    intervals replaced the seed-pair "Within noise" column. `ci`: results with intervals."""
+    if ci and table is not ReportTable.RESULTS:
+        raise FdInputError("--ci is for --table results (ablation always shows its intervals)")
+    report = load_report(table, ci)
     tables = eval_tables(eval_dir, workspace)
     for name in re.findall(r"\bFROM\s+(methods|method_settings)\b", report.sql):
         if name not in tables:
@@ -278,6 +288,8 @@ def report_table(table: ReportTable, *, eval_dir: Path | None = None,
     avail = ", ".join(f"{r['class']}/k={r['k']}" for r in have) or "none"
     if k not in {r["k"] for r in have}:
         raise FdInputError(f"K={k} was not evaluated (available: {avail})")
+    if ci:
+        _check_intervals(tables)
     result = run_report(report, tables, {"class": cls, "k": k, "base": base, "noise": noise})
     if result.num_rows == 0:
         what = f"no metrics for class {cls!r}, k={k}"
@@ -296,3 +308,17 @@ def report_table(table: ReportTable, *, eval_dir: Path | None = None,
     edir = Path(eval_dir) if eval_dir is not None else ws / "eval"
     edir = edir.parent if edir.is_file() else edir
     return render(result, report, fmt, sims, caption, single_hypothesis_methods(edir))
+
+
+def _check_intervals(tables: dict[str, list[Path]]) -> None:
+    """Raise FdInputError unless the metrics carry bootstrap intervals."""
+    con = connect(tables)
+    try:
+        n = execute(con, "SELECT count(ci_low) AS n FROM metrics").column("n")[0].as_py()
+    except FdInputError:
+        n = 0  # metrics written before the interval columns existed
+    finally:
+        con.close()
+    if not n:
+        raise FdInputError("the metrics hold no intervals: evaluate with `fd evaluate "
+                           "--bootstrap B` for `--ci`")

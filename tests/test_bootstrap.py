@@ -328,3 +328,64 @@ def test_cli_one_cluster_is_an_error(tmp_path, capsys, unit):
                     "--bootstrap", 10, *unit, "--out", out], capsys)
     assert code == 2 and "1 cluster" in err, err
     assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_reports_show_intervals_and_paired_deltas(tmp_path, capsys):
+    """`fd report --table results --ci` prints value [low, high] from the metrics; the ablation
+    table prints each variant's Δ to the base with its paired interval from
+    metric_differences and marks the K where it excludes 0; `fd query` reads the table."""
+    import csv
+    import io
+
+    from pipeline.evaluate import evaluate_workspace
+    from pipeline.methods import record_methods
+    from reports.query import OutputFormat, query_workspace
+    from reports.render import ReportFormat, ReportTable, report_table
+
+    samples, tracks, boxes, preds = random_world(10, seed=21, methods=("base",))
+    rng = np.random.default_rng(1)
+    keep = pa.array(rng.random(preds.num_rows // 7).repeat(7) > 0.85)
+    worse = preds.filter(keep).set_column(0, "method", pa.array(["worse"] * keep.true_count))
+    twin = preds.set_column(0, "method", pa.array(["twin"] * preds.num_rows))
+    ws = _write_world(tmp_path, (samples, tracks, boxes, pa.concat_tables([preds, worse, twin])))
+    res = evaluate_workspace(ws, ws / "predictions", bootstrap=make_bootstrap(300, seed=4),
+                             out=ws / "eval")
+    base_cfg = {"train": {"seed": 0}, "decode": {"rank": "last"}}
+    for m, cfg, role in (("base", base_cfg, "base"),
+                         ("worse", {**base_cfg, "decode": {"rank": "drop"}}, "variant"),
+                         ("twin", {**base_cfg, "train": {"seed": 1}}, "variant")):
+        record_methods(ws, [m], producer="test", kind="predictions", output=ws / f"{m}.parquet",
+                       config=cfg, role=role)
+
+    text = report_table(ReportTable.RESULTS, workspace=ws, fmt=ReportFormat.CSV, ci=True)
+    rows = {r["Method"]: r for r in csv.DictReader(io.StringIO(text))}
+    m = rows_by_key(res.metrics)
+    want = m[("worse", "car", "mean", "AP_f", 1, None)]
+    assert rows["worse"]["K=1 mAP_f"] == (f"{100 * want['value']:.1f} [{100 * want['ci_low']:.1f}"
+                                          f", {100 * want['ci_high']:.1f}]")
+
+    text = report_table(ReportTable.ABLATION, workspace=ws, fmt=ReportFormat.CSV, cls="car")
+    rows = {r["Method"]: r for r in csv.DictReader(io.StringIO(text))}
+    d = {(r["method"], r["versus"], r["k"]): r for r in res.differences.to_pylist()
+         if r["class"] == "car" and r["metric"] == "AP_f" and r["subclass"] == "mean"}
+    for k in (1, 5):
+        dw = d[("worse", "base", k)]
+        assert rows["worse"][f"95 % CI Δ K={k}"] == \
+            f"[{100 * dw['ci_low']:.1f}, {100 * dw['ci_high']:.1f}]"
+        assert rows["twin"][f"95 % CI Δ K={k}"] == "[0.0, 0.0]"
+    marks = [f"K={k}" for k in (1, 5) if d[("worse", "base", k)]["ci_low"] > 0
+             or d[("worse", "base", k)]["ci_high"] < 0]
+    assert marks and rows["worse"]["Δ ≠ 0 at 95 %"] == ", ".join(marks)
+    assert rows["twin"]["Δ ≠ 0 at 95 %"] == "" and rows["base"]["Δ ≠ 0 at 95 %"] == ""
+
+    out = query_workspace(ws, "SELECT value, ci_low, ci_high FROM metric_differences WHERE "
+                          "method = 'twin' AND versus = 'base' AND metric = 'AP_f' AND "
+                          "subclass = 'all' AND k = 1 AND \"class\" = 'car'", OutputFormat.JSON)
+    assert '"value": 0.0' in out and '"ci_low": 0.0' in out
+
+    code, err = fd(["report", "--table", "breakdown", "--ci", "--workspace", ws], capsys)
+    assert code == 2 and "--ci is for --table results" in err
+    plain = tmp_path / "plain"
+    evaluate_workspace(ws, ws / "predictions", out=plain)
+    code, err = fd(["report", "--table", "results", "--ci", "--eval", plain], capsys)
+    assert code == 2 and "--bootstrap" in err and len(err.strip().splitlines()) == 1

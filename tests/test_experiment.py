@@ -238,7 +238,7 @@ def test_parse_resolves_decode_only_and_noise():
 
 def test_ablation_sql_deltas_changes_and_noise(tmp_path):
     """Hand-made metrics and settings: Δ in points against the base, the changed settings,
-    and "Within noise" against the seed variant's |Δ| (2.0 points at K=1, 3.0 at K=5). Methods
+    (the paired intervals: tests/test_bootstrap.py; none here). Methods
     sharing fewer than half of the base's 4 keys (1 and 0 here) are other models: their
     Changes name the model (its `method` setting, else the producer) and the source."""
     import pyarrow as pa
@@ -288,7 +288,9 @@ def test_ablation_sql_deltas_changes_and_noise(tmp_path):
     assert got["v2"]["Changes"] == "extra.k=–, model.warp_modes=0"
     assert [got[m]["Δ K=1 mAP_f"] for m in got] == ["0.0", "2.0", "1.0", "-10.0"]
     assert [got[m]["Δ K=5 mAP_f"] for m in got] == ["0.0", "-3.0", "5.0", "-2.0"]
-    assert [got[m]["Within noise"] for m in got] == ["", "", "K=1", "K=5"]
+    # no metric_differences (an evaluation without --bootstrap): Δ without its interval
+    assert [got[m]["Δ ≠ 0 at 95 %"] for m in got] == ["", "", "", ""]
+    assert {got[m]["95 % CI Δ K=1"] for m in got} == {""}
     assert got["v2"]["K=1 static AP_f"] == "30.0" and got["v1"]["K=5 mAP_f"] == "65.0"
 
 

@@ -39,7 +39,11 @@ def report_command(
     base: str = typer.Option(None, "--base",
                              help="ablation: the base method [the methods row with role base]."),
     noise: str = typer.Option(None, "--noise",
-                              help="ablation: the base trained with another seed [role noise]."),
+                              help="ablation: no longer used (the paired 95 % intervals of "
+                                   "`fd evaluate --bootstrap` replaced the seed-pair column)."),
+    ci: bool = typer.Option(False, "--ci",
+                            help="results: each value with its 95 % interval [low, high] "
+                                 "(`fd evaluate --bootstrap B`)."),
 ) -> None:
     """Paper-style tables (DuckDB SQL over `metrics`) and plots (PR curves, bird's-eye view)."""
     if (table is None) == (plot is None):
@@ -48,7 +52,7 @@ def report_command(
     output(out, OutputKind.FILE)
     if table is not None:
         text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls,
-                            base=base, noise=noise)
+                            base=base, noise=noise, ci=ci)
         if out is None:
             sys.stdout.write(text)
         else:

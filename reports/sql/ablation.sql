@@ -7,17 +7,17 @@
 -- command) and `source=` the method it was made from. Then AP_f per subclass and mAP_f
 -- (subclass 'mean') at K=1 and K=5 and the mAP_f difference to the base in points (Δ).
 -- AP in percent, threshold-averaged (threshold_m IS NULL).
--- Base: $base, else the method the `methods` table records with role 'base'. Noise: $noise,
--- else the method recorded with role 'noise' (the base trained with another seed); its |Δ| at
--- each K is the noise, and "Within noise" lists the K at which a row's |Δ| is smaller.
--- Parameters: $class (e.g. 'car'), $base, $noise (method names or NULL).
+-- Base: $base, else the method the `methods` table records with role 'base'. "95 % CI Δ" is the
+-- paired 95 % interval of Δ from `metric_differences` (`fd evaluate --bootstrap B`: every method
+-- on the same cluster resamples; empty without), and "Δ ≠ 0 at 95 %" lists the K at which that
+-- interval excludes 0. A second training seed of the base is one more row: its Δ and interval
+-- are training noise plus evaluation noise (the interval covers only the latter).
+-- Parameters: $class (e.g. 'car'), $base (a method name or NULL).
 -- @title: Ablation: AP_f against the base
 -- @higher: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f
 -- @decimals 1: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | Δ K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f | Δ K=5 mAP_f
 WITH roles AS (
-    SELECT
-        coalesce($base, (SELECT min(method) FROM methods WHERE role = 'base')) AS base,
-        coalesce($noise, (SELECT min(method) FROM methods WHERE role = 'noise')) AS noise
+    SELECT coalesce($base, (SELECT min(method) FROM methods WHERE role = 'base')) AS base
 ),
 s AS (SELECT method, "key", value FROM method_settings),
 base_s AS (SELECT "key", value FROM s WHERE method = (SELECT base FROM roles)),
@@ -70,17 +70,25 @@ ap AS (
     WHERE "class" = $class AND threshold_m IS NULL AND metric = 'AP_f'
     GROUP BY method
 ),
+diff AS (
+    SELECT
+        method,
+        max(ci_low) FILTER (WHERE k = 1) AS lo1, max(ci_high) FILTER (WHERE k = 1) AS hi1,
+        max(ci_low) FILTER (WHERE k = 5) AS lo5, max(ci_high) FILTER (WHERE k = 5) AS hi5
+    FROM metric_differences
+    WHERE versus = (SELECT base FROM roles) AND "class" = $class AND metric = 'AP_f'
+          AND subclass = 'mean'
+    GROUP BY method
+),
 rows AS (
-    SELECT ap.*, c.changes,
+    SELECT ap.*, c.changes, diff.lo1, diff.hi1, diff.lo5, diff.hi5,
            ap.f1m - b.f1m AS d1, ap.f5m - b.f5m AS d5,
-           abs(n.f1m - b.f1m) AS noise1, abs(n.f5m - b.f5m) AS noise5,
-           ap.method = (SELECT base FROM roles) AS is_base,
-           ap.method = (SELECT noise FROM roles) AS is_noise
+           ap.method = (SELECT base FROM roles) AS is_base
     FROM ap
     JOIN (SELECT DISTINCT method FROM s) sm USING (method)
     LEFT JOIN changed c USING (method)
+    LEFT JOIN diff USING (method)
     JOIN ap b ON b.method = (SELECT base FROM roles)
-    LEFT JOIN ap n ON n.method = (SELECT noise FROM roles)
 )
 SELECT
     method AS "Method",
@@ -88,12 +96,16 @@ SELECT
     round(100 * f1s, 1) AS "K=1 static AP_f", round(100 * f1l, 1) AS "K=1 linear AP_f",
     round(100 * f1n, 1) AS "K=1 non-linear AP_f", round(100 * f1m, 1) AS "K=1 mAP_f",
     round(100 * d1, 1) AS "Δ K=1 mAP_f",
+    CASE WHEN lo1 IS NOT NULL THEN printf('[%.1f, %.1f]', 100 * lo1, 100 * hi1) END
+        AS "95 % CI Δ K=1",
     round(100 * f5s, 1) AS "K=5 static AP_f", round(100 * f5l, 1) AS "K=5 linear AP_f",
     round(100 * f5n, 1) AS "K=5 non-linear AP_f", round(100 * f5m, 1) AS "K=5 mAP_f",
     round(100 * d5, 1) AS "Δ K=5 mAP_f",
-    CASE WHEN is_base OR is_noise THEN NULL
-         ELSE nullif(concat_ws(', ', CASE WHEN abs(d1) < noise1 THEN 'K=1' END,
-                                     CASE WHEN abs(d5) < noise5 THEN 'K=5' END), '')
-    END AS "Within noise"
+    CASE WHEN lo5 IS NOT NULL THEN printf('[%.1f, %.1f]', 100 * lo5, 100 * hi5) END
+        AS "95 % CI Δ K=5",
+    CASE WHEN is_base THEN NULL
+         ELSE nullif(concat_ws(', ', CASE WHEN lo1 > 0 OR hi1 < 0 THEN 'K=1' END,
+                                     CASE WHEN lo5 > 0 OR hi5 < 0 THEN 'K=5' END), '')
+    END AS "Δ ≠ 0 at 95 %"
 FROM rows
 ORDER BY NOT is_base, method
