@@ -8,7 +8,12 @@ For every ground-truth object of an fd class at a keyframe (gt_tracks + the step
   without LiDAR points are never detected);
 - a detection carries Gaussian noise: centre σ = pos_sigma_m + pos_sigma_per_m · d (x, y) and
   z_sigma_m (z), size × exp(N(0, size_sigma_frac)), yaw σ = yaw_sigma_rad, velocity σ =
-  vel_sigma_mps + vel_sigma_frac · |v| per axis (a NULL GT velocity counts as zero);
+  vel_sigma_mps + vel_sigma_frac · |v| per axis around the object's velocity `v`;
+- `v` (`velocity`): `past` (default) is the backward difference of the ground-truth centre,
+  (position now − position at the scene's previous keyframe) / their real time apart, 0 where
+  the object is not annotated there — what a detector that sees only the current and past
+  sweeps can know; `central` is the devkit's box velocity (previous and next annotation, a NULL
+  one counting as zero), which looks half a second into the future;
 - its score grows with its quality: 0.2 + 0.7 · q · p_detect + N(0, score_noise), clipped to
   [0.01, 0.99], where q = exp(−½ (centre error / quality_scale_m)²).
 
@@ -26,6 +31,7 @@ Results made from it are simulated: its config JSON says so (`simulated: true`).
 from __future__ import annotations
 
 import dataclasses
+import enum
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +57,13 @@ _MEAN_SIZE = {ObjectClass.CAR.value: (1.95, 4.6, 1.73),
               ObjectClass.PEDESTRIAN.value: (0.67, 0.73, 1.77)}
 
 
+class SimVelocity(str, enum.Enum):
+    """Which ground-truth velocity the simulated detections are noisy copies of (module doc)."""
+
+    PAST = "past"
+    CENTRAL = "central"
+
+
 @dataclasses.dataclass(frozen=True)
 class SimDetConfig:
     """Parameters of the simulated detector (units in the names)."""
@@ -74,9 +87,15 @@ class SimDetConfig:
     fp_car_per_sample: float = 2.0
     fp_pedestrian_per_sample: float = 1.0
     fp_vel_sigma_mps: float = 0.5
+    velocity: SimVelocity = SimVelocity.PAST
 
     def __post_init__(self) -> None:
         check_method_name(self.method)
+        try:
+            object.__setattr__(self, "velocity", SimVelocity(self.velocity))
+        except ValueError:
+            raise FdInputError(f"unknown simulated velocity {self.velocity!r} (known: "
+                               + ", ".join(v.value for v in SimVelocity) + ")") from None
         if not 0.0 <= self.p_max <= 1.0:
             raise FdInputError(f"p_max must be in [0, 1], got {self.p_max}")
         for name in ("max_range_m", "range_width_m", "points_scale", "quality_scale_m"):
@@ -103,6 +122,30 @@ def _f(table: pa.Table, name: str) -> np.ndarray:
     return np.nan_to_num(table.column(name).to_numpy(zero_copy_only=False).astype(np.float64))
 
 
+def past_velocity(samples: pa.Table, tracks: pa.Table, boxes: pa.Table, b: pa.Table
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(vx, vy) (N,) m/s of the N `tracks` rows (their step-0 boxes `b`): the backward difference
+    to the same instance's step-0 box at the previous keyframe (samples.prev_token) over the
+    real time apart; 0 where there is none. `boxes`: step-0 gt_boxes."""
+    prev_of = pc.index_in(tracks.column("sample_token"),
+                          value_set=samples.column("sample_token").combine_chunks())
+    prev_tok = pc.take(samples.column("prev_token").combine_chunks(), prev_of)
+    key = pc.binary_join_element_wise(pc.fill_null(prev_tok, ""), tracks.column("instance_token"),
+                                      "/")
+    all_keys = pc.binary_join_element_wise(boxes.column("sample_token"),
+                                           boxes.column("instance_token"), "/").combine_chunks()
+    pos = pc.index_in(key, value_set=all_keys)
+    ok = pos.is_valid().to_numpy(zero_copy_only=False)
+    p = boxes.take(pc.fill_null(pos, 0))
+    dt = (b.column("timestamp_us").to_numpy().astype(np.float64)
+          - p.column("timestamp_us").to_numpy().astype(np.float64)) / 1e6
+    ok &= dt > 0
+    safe = np.where(ok, dt, 1.0)
+    vx = np.where(ok, (_f(b, "x_m") - _f(p, "x_m")) / safe, 0.0)
+    vy = np.where(ok, (_f(b, "y_m") - _f(p, "y_m")) / safe, 0.0)
+    return vx, vy
+
+
 def simulate_detections(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Table,
                         config: SimDetConfig = SimDetConfig()) -> pa.Table:
     """Ground truth of the given samples → a DETECTIONS table (+ `source_instance_token`)."""
@@ -127,7 +170,8 @@ def simulate_detections(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Tab
     sigma = config.pos_sigma_m + config.pos_sigma_per_m * dist
     ex, ey = rng.normal(0, 1, n) * sigma, rng.normal(0, 1, n) * sigma
     size_noise = np.exp(rng.normal(0, config.size_sigma_frac, (n, 3)))
-    gvx, gvy = _f(b, "vx_mps"), _f(b, "vy_mps")
+    gvx, gvy = (_f(b, "vx_mps"), _f(b, "vy_mps")) if config.velocity is SimVelocity.CENTRAL \
+        else past_velocity(samples, tracks, boxes, b)
     vsig = config.vel_sigma_mps + config.vel_sigma_frac * np.hypot(gvx, gvy)
     tp = {
         "x_m": _f(b, "x_m") + ex, "y_m": _f(b, "y_m") + ey,

@@ -137,7 +137,8 @@ def test_false_positive_rate(dets):
     assert r.max() <= 60.0
 
 
-def test_noise_levels(world, dets):
+def test_noise_levels(world):
+    dets = simulate_detections(*world, SimDetConfig(seed=3, velocity="central"))
     tp, dist, err, _idx = _joined(world, dets)
     near = dist < 10
     # centre σ per axis ≈ 0.10 + 0.004·d ≤ 0.14 m → radial error median ≈ 1.18 σ
@@ -166,6 +167,41 @@ def test_no_noise_no_fp_is_identity(world):
     _tp, _, err, _ = _joined(world, d)
     assert err.max() < 1e-12
     assert set(d.column("w_m").to_pylist()) == {1.9}
+
+
+NOISELESS = dict(p_max=1.0, range_half_m=1e6, max_range_m=1e6, points_scale=1e-6, pos_sigma_m=0,
+                 pos_sigma_per_m=0, z_sigma_m=0, size_sigma_frac=0, yaw_sigma_rad=0,
+                 vel_sigma_mps=0, vel_sigma_frac=0, fp_car_per_sample=0,
+                 fp_pedestrian_per_sample=0)
+
+
+def test_past_velocity_is_the_backward_difference():
+    """One car at x = 0, 1, 4 m at t = 0, 0.5, 1.5 s (a scene of 3 keyframes, uneven Δt), its
+    devkit velocity 7 m/s everywhere: past velocity 0 (no previous keyframe), 1 / 0.5 = 2,
+    3 / 1.0 = 3 m/s; central keeps the devkit's 7."""
+    samples, tracks, boxes = make_world()
+    ts = [0, 500_000, 1_500_000]
+    toks = ["s00", "s01", "s02"]
+    samples = samples.filter(pc.is_in(samples.column("sample_token"), pa.array(toks)))
+    samples = samples.set_column(samples.schema.get_field_index("prev_token"), "prev_token",
+                                 pa.array(["", "s00", "s01"]))
+    samples = samples.set_column(samples.schema.get_field_index("timestamp_us"), "timestamp_us",
+                                 pa.array(ts, pa.int64()))
+    keep = lambda t: t.filter(pc.and_(pc.is_in(t.column("sample_token"), pa.array(toks)),  # noqa: E731
+                                      pc.equal(t.column("instance_token"), "i001")))
+    tracks, boxes = keep(tracks), keep(boxes).sort_by("sample_token")
+    for col, vals in (("x_m", [0.0, 1.0, 4.0]), ("y_m", [5.0, 5.0, 5.0]),
+                      ("timestamp_us", ts), ("vx_mps", [7.0] * 3), ("vy_mps", [0.0] * 3)):
+        typ = boxes.schema.field(col).type
+        boxes = boxes.set_column(boxes.schema.get_field_index(col), col, pa.array(vals, typ))
+    for velocity, want in (("past", [0.0, 2.0, 3.0]), ("central", [7.0] * 3)):
+        d = simulate_detections(samples, tracks, boxes,
+                                SimDetConfig(velocity=velocity, **NOISELESS)).sort_by(
+            "sample_token")
+        assert d.column("vx_mps").to_pylist() == pytest.approx(want, abs=1e-12)
+        assert d.column("vy_mps").to_pylist() == pytest.approx([0.0] * 3, abs=1e-12)
+    with pytest.raises(FdInputError, match="unknown simulated velocity 'future'"):
+        SimDetConfig(velocity="future")
 
 
 def test_config_validation():

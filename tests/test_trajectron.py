@@ -137,16 +137,23 @@ def test_history_builder_gap_ends_history_and_agent_frame_is_exact():
     assert len(ag) == 1 and ag.cls.tolist() == [0]
     # frames 4 and 3 only: the missing frame 2 ends the history
     assert ag.hist_mask[0].tolist() == [False] * 6 + [True, True]
-    # heading π/2: global +y is the agent's +x; frame 3 is 1 m behind
+    # heading π/2: global +y is the agent's +x; frame 3 is 1 m behind. Velocities past-only:
+    # 1 m in 0.5 s at frame 4; 0 at frame 3 (A was not annotated at frame 2: nothing before)
     np.testing.assert_allclose(ag.hist[0, -1], [0, 0, 2, 0, 0], atol=1e-6)
-    np.testing.assert_allclose(ag.hist[0, -2], [-1, 0, 2, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(ag.hist[0, -2], [-1, 0, 0, 0, 0], atol=1e-6)
+    central = gt_agents(samples, tracks, boxes, "train", past_velocity=False)
+    np.testing.assert_allclose(central.hist[0, -2], [-1, 0, 2, 0, 0], atol=1e-6)  # the devkit's
     assert (ag.hist[0, :6] == 0).all()
     np.testing.assert_allclose(ag.fut[0, :, 0], np.arange(1, 7), atol=1e-6)
     np.testing.assert_allclose(ag.fut[0, :, 1], 0, atol=1e-6)
     assert ag.fut_mask.all()
     np.testing.assert_allclose(ag.origin[0], [10.0, 4.0, math.pi / 2])
     # neighbours: car B at 25 m (within car–car 30 m), pedestrian P at 25 m (beyond 20 m)
-    np.testing.assert_allclose(ag.neigh[0, -1, 0], [0, -25, -2, 0, -math.pi / 2, 1], atol=1e-5)
+    # (B moves along +y beside A at 1 m a frame, so its past velocity equals A's: Δv 0; the
+    # devkit-style velocity given for B is 0: Δv −2 along A's x)
+    np.testing.assert_allclose(ag.neigh[0, -1, 0], [0, -25, 0, 0, -math.pi / 2, 1], atol=1e-5)
+    np.testing.assert_allclose(central.neigh[0, -1, 0], [0, -25, -2, 0, -math.pi / 2, 1],
+                               atol=1e-5)
     np.testing.assert_allclose(ag.neigh[0, -1, 1], 0)
     assert (ag.neigh[0, :6] == 0).all()
 
@@ -388,13 +395,18 @@ def test_mutual_information_hand_cases():
 
 def test_version_1_record_loads_with_the_objective_it_was_trained_with():
     rec = config_to_json(make_config())
-    assert rec["config_version"] == 2 and rec["train"]["objective"] == "mixture"
+    assert rec["config_version"] == 3 and rec["train"]["objective"] == "mixture"
+    assert rec["data"]["history_velocity"] == "past"
+    del rec["data"]["history_velocity"]
+    rec["config_version"] = 2  # version 2 runs were trained on central-difference velocities
+    assert config_from_json(rec).data.history_velocity.value == "central"
     rec["config_version"] = 1
     del rec["train"]["objective"], rec["train"]["mutual_info_weight"]
     cfg = config_from_json(rec)
     assert cfg.train.objective.value == "sample" and cfg.train.mutual_info_weight == 0.0
-    rec["config_version"] = 3
-    with pytest.raises(FdInputError, match="config_version 3"):
+    assert cfg.data.history_velocity.value == "central"
+    rec["config_version"] = 4
+    with pytest.raises(FdInputError, match="config_version 4"):
         config_from_json(rec)
     with pytest.raises(FdInputError, match="choices: mixture, sample"):
         make_config(["objective=gumbel"])
@@ -446,3 +458,31 @@ def test_ddp_two_cpu_processes(toy, tmp_path):
     moved, gap = norm(one["model"], init), norm(ddp["model"], one["model"])
     assert moved > 0.1 and gap < 0.01 * moved, (moved, gap)
     assert (tmp_path / "ddp/train_log.parquet").is_file()
+
+
+def test_kl_anneal_and_logit_clip_schedules():
+    """Trajectron++'s sigmoid schedules, by hand: β(400) = 0 + (100 − 0) · σ(0) = 50,
+    β(0) = 100 σ(−100) ≈ 0, β(None) = 100 (validation); the clamp c(300) = 0.05 + 4.95 / 2.
+    In the loss, β scales exactly the clamped KL term, and a clamp that binds changes p and q."""
+    from trajectron.config import kl_weight_at, logit_clip_at, sigmoid_anneal
+
+    on = make_config(["kl_weight=100", "kl_anneal=true", "z_logit_clip=true"])
+    assert kl_weight_at(on.train, 400) == pytest.approx(50.0)
+    assert kl_weight_at(on.train, 0) == pytest.approx(100 / (1 + math.exp(100)))
+    assert kl_weight_at(on.train, None) == 100.0
+    assert logit_clip_at(on.train, 300) == pytest.approx(0.05 + 4.95 / 2)
+    assert logit_clip_at(on.train, None) is None and logit_clip_at(make_config().train, 5) is None
+    assert kl_weight_at(make_config().train, 0) == 1.0
+    assert sigmoid_anneal(1.0, 3.0, 10, 2.0, 12) == pytest.approx(1 + 2 / (1 + math.exp(-1)))
+    batch = _random_batch(6, seed=4)
+    torch.manual_seed(0)
+    model = Trajectron(make_config(["kl_weight=100", "kl_anneal=true", "free_bits=0",
+                                    "mutual_info_weight=0"]))
+    l_late, p_late = model.loss(batch, step=400)
+    l_none, p_none = model.loss(batch)
+    assert p_late["kl"] == pytest.approx(p_none["kl"])  # no clamp: the same KL
+    assert float(l_none - l_late) == pytest.approx(50.0 * p_none["kl"], rel=1e-4)
+    clipped = Trajectron(make_config(["z_logit_clip=true"]))
+    clipped.load_state_dict(model.state_dict())
+    _, p_clip = clipped.loss(batch, step=0)  # c ≈ 0.05: p and q nearly uniform
+    assert p_clip["kl"] < p_none["kl"] / 5

@@ -11,6 +11,7 @@ refused with one line.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,7 +22,7 @@ from pipeline.io import to_jsonable
 from trajectron.history import HISTORY_STEPS, Radii
 
 METHOD = "trajectron"
-CONFIG_VERSION = 2
+CONFIG_VERSION = 3
 _FIXED = ("method",)
 
 
@@ -32,11 +33,20 @@ class LatentObjective(str, enum.Enum):
     SAMPLE = "sample"  # one straight-through Gumbel-softmax draw of z from q (version-1 runs)
 
 
+class HistoryVelocity(str, enum.Enum):
+    """The velocity of the training histories' states (`history.gt_agents`)."""
+
+    PAST = "past"  # backward difference of positions: nothing after the current keyframe
+    CENTRAL = "central"  # the devkit's box velocity (next annotation too): versions 1–2
+
+
 @dataclass(frozen=True)
 class DataConfig:
     train_split: str = "train"
     val_split: str = "val"  # per-epoch validation loss (skipped where the workspace lacks it)
-    history_steps: int = HISTORY_STEPS  # keyframes of history, current included (4 s at 2 Hz)
+    # keyframes of history, current included: 8 at 2 Hz span 3.5 s before the current one
+    history_steps: int = HISTORY_STEPS
+    history_velocity: HistoryVelocity = HistoryVelocity.PAST
     drop_parked: bool = False  # True: the original's choice, no parked (static) cars in training
     radius_car_car_m: float = 30.0
     radius_car_pedestrian_m: float = 20.0
@@ -72,7 +82,19 @@ class TrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     objective: LatentObjective = LatentObjective.MIXTURE
-    kl_weight: float = 1.0
+    kl_weight: float = 1.0  # β (the final β when kl_anneal)
+    # Trajectron++'s schedules (its int_ee: kl_weight 100, both on), off by default (fd's):
+    # β(s) = kl_weight_start + (kl_weight − kl_weight_start) · σ((s − kl_crossover) / divisor)
+    kl_anneal: bool = False
+    kl_weight_start: float = 0.0
+    kl_crossover: int = 400
+    kl_sigmoid_divisor: float = 4.0
+    # training only: mean-zero latent logits clamped to ±c(s), c by the same sigmoid
+    z_logit_clip: bool = False
+    z_logit_clip_start: float = 0.05
+    z_logit_clip_final: float = 5.0
+    z_logit_clip_crossover: int = 300
+    z_logit_clip_divisor: float = 5.0
     mutual_info_weight: float = 1.0  # weight of I(x; z) of p(z | x) in the ELBO (Trajectron++: 1)
     free_bits: float = 0.07  # KL(q ‖ p) floor (nats per agent, batch mean), Trajectron++'s kl_min
     gumbel_tau: float = 0.5  # Gumbel-softmax temperature (objective = sample)
@@ -105,6 +127,9 @@ class Config:
                   (t.epochs >= 1 and t.batch_size >= 1, "train.epochs, batch_size must be ≥ 1"),
                   (t.lr > 0 and 0 < t.lr_min_ratio <= 1, "train.lr > 0, 0 < lr_min_ratio ≤ 1"),
                   (t.gumbel_tau > 0, "train.gumbel_tau must be > 0"),
+                  (t.kl_sigmoid_divisor > 0 and t.z_logit_clip_divisor > 0
+                   and 0 < t.z_logit_clip_start and 0 < t.z_logit_clip_final,
+                   "the sigmoid divisors and logit clips must be > 0"),
                   (min(t.free_bits, t.kl_weight, t.mutual_info_weight) >= 0,
                    "free_bits, kl_weight, mutual_info_weight must be ≥ 0"),
                   (t.log_every >= 1 and t.threads >= 0, "log_every ≥ 1, threads ≥ 0")]
@@ -112,6 +137,29 @@ class Config:
             if not ok:
                 raise FdInputError(f"trajectron config: {msg}")
         return self
+
+
+def sigmoid_anneal(start: float, final: float, center: float, divisor: float,
+                   step: int) -> float:
+    """Trajectron++'s sigmoid schedule: start + (final − start) · σ((step − center) / divisor)."""
+    return start + (final - start) / (1.0 + math.exp(-(step - center) / divisor))
+
+
+def kl_weight_at(t: TrainConfig, step: int | None) -> float:
+    """β at optimizer step `step` (None: the final β, used for validation)."""
+    if not t.kl_anneal or step is None:
+        return t.kl_weight
+    return sigmoid_anneal(t.kl_weight_start, t.kl_weight, t.kl_crossover, t.kl_sigmoid_divisor,
+                          step)
+
+
+def logit_clip_at(t: TrainConfig, step: int | None) -> float | None:
+    """The clamp of the mean-zero latent logits at `step` (None: no clamp — off, or not
+    training)."""
+    if not t.z_logit_clip or step is None:
+        return None
+    return sigmoid_anneal(t.z_logit_clip_start, t.z_logit_clip_final, t.z_logit_clip_crossover,
+                          t.z_logit_clip_divisor, step)
 
 
 def make_config(overrides: Iterable[str] = ()) -> Config:
@@ -127,13 +175,20 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
     return {"config_version": CONFIG_VERSION, **to_jsonable(cfg)}
 
 
-# Version 1 → 2: keys added, with the values version-1 runs were trained with
+# Keys added since a version, with the values runs of that version were trained with
+_V2_ADDED = {("data", "history_velocity"): HistoryVelocity.CENTRAL.value,
+             **{("train", k): v for k, v in (
+                 ("kl_anneal", False), ("kl_weight_start", 0.0), ("kl_crossover", 400),
+                 ("kl_sigmoid_divisor", 4.0), ("z_logit_clip", False),
+                 ("z_logit_clip_start", 0.05), ("z_logit_clip_final", 5.0),
+                 ("z_logit_clip_crossover", 300), ("z_logit_clip_divisor", 5.0))}}
 _V1_ADDED = {("train", "objective"): LatentObjective.SAMPLE.value,
-             ("train", "mutual_info_weight"): 0.0}
+             ("train", "mutual_info_weight"): 0.0, **_V2_ADDED}
 
 
 def config_from_json(record: Any, where: str = "config") -> Config:
-    """Inverse of `config_to_json` (a version-1 record gets the `_V1_ADDED` values); a record
+    """Inverse of `config_to_json` (a version-1 / 2 record gets the `_V1_ADDED` / `_V2_ADDED`
+    values); a record
     of another model or an unknown version is one FdInputError."""
     if not isinstance(record, dict):
         raise FdInputError(f"{where}: not a config record")
@@ -141,10 +196,10 @@ def config_from_json(record: Any, where: str = "config") -> Config:
         raise FdInputError(f"{where} is a run of {record.get('method')!r}, not {METHOD!r}; "
                            "give a run trained with `fd train --config trajectron`")
     version = record.get("config_version")
-    if version not in (1, CONFIG_VERSION) or isinstance(version, bool):
+    if version not in (1, 2, CONFIG_VERSION) or isinstance(version, bool):
         raise FdInputError(f"{where}: trajectron config_version {version!r}; this fd reads "
                            f"versions 1 … {CONFIG_VERSION}")
     body = {k: v for k, v in record.items() if k != "config_version"}
-    if version == 1:
-        body = settings.with_missing(body, _V1_ADDED)
+    if version in (1, 2):
+        body = settings.with_missing(body, _V1_ADDED if version == 1 else _V2_ADDED)
     return settings.from_jsonable(Config, body, where).validate()

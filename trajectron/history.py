@@ -227,12 +227,17 @@ def _sample_index(samples: pa.Table, tokens) -> np.ndarray:
 
 def gt_agents(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Table, split: str, *,
               drop_parked: bool = False, radii: Radii = Radii(),
-              history: int = HISTORY_STEPS) -> Agents:
+              history: int = HISTORY_STEPS, past_velocity: bool = True) -> Agents:
     """Training agents of `split`: every (sample, instance) with a complete future
     (gt_tracks.subclass not NULL); nodes = the step-0 boxes of the split's samples, linked to
     the same instance at the scene's previous keyframe (samples.frame_idx − 1; a missing
     keyframe ends the history). drop_parked: leave out cars whose motion subclass is static
-    (the original's parked-vehicle filter; fd has no attributes, `static` stands in)."""
+    (the original's parked-vehicle filter; fd has no attributes, `static` stands in).
+    past_velocity: every history state's velocity is the backward difference of positions to
+    the previous node (0 at an object's first node), so no input sees past the current
+    keyframe (Trajectron++ after its fix of issues #26 / #40); False: the devkit's box
+    velocity, a central difference that looks 0.5 s ahead (fd's runs before config
+    version 3)."""
     samples = samples.filter(pc.equal(samples.column("split"), split))
     if samples.num_rows == 0:
         raise FdInputError(f"split {split!r} has no samples in the workspace")
@@ -257,8 +262,10 @@ def gt_agents(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Table, split:
     prev = np.where(found, order[pos], -1)
     nodes = Nodes(sample=sidx, t_s=ts, cls=_class_codes(nodes_t.column("class").to_pylist()),
                   x=_num(nodes_t, "x_m"), y=_num(nodes_t, "y_m"), yaw=_num(nodes_t, "yaw_rad"),
-                  vx=_num(nodes_t, "vx_mps"),
-                  vy=_num(nodes_t, "vy_mps"), prev=prev)
+                  vx=np.full(nodes_t.num_rows, np.nan) if past_velocity
+                  else _num(nodes_t, "vx_mps"),
+                  vy=np.full(nodes_t.num_rows, np.nan) if past_velocity
+                  else _num(nodes_t, "vy_mps"), prev=prev)
     sub = np.asarray(nodes_t.column("subclass").to_pylist(), object)
     is_agent = np.array([v is not None for v in sub], bool)
     if drop_parked:

@@ -37,8 +37,24 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
   cosθ],[0,0,v cosθ, sinθ],0,0], G = [[Δt²/2 cosθ, −v Δt²/2 sinθ],[Δt²/2 sinθ, v Δt²/2 cosθ],
   [0, Δt],[Δt, 0]]; single integrator: F = I, G = Δt [[1,0],[0,1],0,0]),
   Σ_t = P_t[:2,:2] + floor·I.
-Left out: maps (no map encoder), the ego node (the ego vehicle is not an agent), and the
-controls' correlation (diagonal Gaussians); one Gaussian per z rather than a GMM head.
+What it is: map-free, closest to the original's nuScenes `int_ee` model (StanfordASL's
+experiments/nuScenes/models/int_ee: edge encoding, unicycle / single-integrator dynamics, no
+map encoding) without the ego node (the ego vehicle is not an agent). One Gaussian per z, as
+`int_ee` (GMM_components 1). Differences from the original's method, kept as fd's choices:
+- the KL weight is a constant `train.kl_weight` (1) with the free-bits floor `kl_min`; the
+  original anneals it by a sigmoid from 0 to 100 (crossover 400 steps) and clamps the
+  mean-zero latent logits during training (0.05 → 5, crossover 300 steps);
+- no dropout (the original: RNN keep 0.75, MLP keep 0.9), no edge ramp-in / ramp-out, no
+  curvature oversampling (node_freq_mult_train), no rotation augmentation and no smoothing
+  of the training trajectories;
+- the unicycle starts from the box's heading (0 in the agent frame) without the original's
+  learned initial heading offset, and the controls are not correlated (diagonal Gaussians);
+- history: `data.history_steps` = 8 keyframes with the current one, 3.5 s (the original's
+  maximum_history_length 8 is 8 steps before the current one, 4 s);
+- the history's velocities are past-only (`data.history_velocity` = past, config version 3):
+  backward differences of positions, as the original computes them after its fix of the
+  central-difference leak (issues #26 / #40).
+Not measured against the original's settings: docs/results/tracking.md says what was run.
 """
 
 from __future__ import annotations
@@ -49,7 +65,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from trajectron.config import Config, LatentObjective
+from trajectron.config import Config, LatentObjective, kl_weight_at, logit_clip_at
 from trajectron.history import NEIGH_DIM, STATE_DIM
 
 CAR, PEDESTRIAN = 0, 1
@@ -256,20 +272,29 @@ class Trajectron(nn.Module):
             logs.append(out[:, 2:].clamp(m.min_log_std, m.max_log_std))
         return torch.stack(means, 1), torch.stack(logs, 1)
 
-    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
-                ) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                step: int | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """`loss` (the call DistributedDataParallel wraps)."""
-        return self.loss(batch, generator)
+        return self.loss(batch, generator, step)
 
-    def loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
-             ) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+             step: int | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss (module doc) on a batch of Agents tensors (hist, hist_mask, neigh,
-        fut, fut_mask, cls); Gumbel noise (objective = sample) drawn from `generator`."""
+        fut, fut_mask, cls); Gumbel noise (objective = sample) drawn from `generator`.
+        step: the optimizer step, for `train.kl_anneal` / `train.z_logit_clip` (None: the
+        final β and no clamp, as in validation)."""
         tc = self.cfg.train
         hist, cls, fut = batch["hist"], batch["cls"], batch["fut"]
         x = self.encode(hist, batch["hist_mask"], batch["neigh"], cls)
-        logp = torch.log_softmax(self.p_z(x), -1)
-        logq = torch.log_softmax(self.q_logits(x, fut), -1)
+        clip = logit_clip_at(tc, step)
+
+        def clipped(logits: torch.Tensor) -> torch.Tensor:
+            if clip is None:
+                return logits
+            return (logits - logits.mean(-1, keepdim=True)).clamp(-clip, clip)
+
+        logp = torch.log_softmax(clipped(self.p_z(x)), -1)
+        logq = torch.log_softmax(clipped(self.q_logits(x, fut)), -1)
         b, nz, steps = x.shape[0], logq.shape[-1], fut.shape[1]
         base = base_control(hist, cls)
         dt, floor = self.cfg.data.step_dt_s, self.cfg.model.position_var_floor_m2
@@ -295,7 +320,8 @@ class Trajectron(nn.Module):
         nll = (nll_t * batch["fut_mask"].to(nll_t.dtype)).sum(1).mean()
         kl = (logq.exp() * (logq - logp)).sum(-1).mean()
         mi = mutual_information(logp)
-        loss = nll + tc.kl_weight * torch.clamp(kl, min=tc.free_bits) - tc.mutual_info_weight * mi
+        beta = kl_weight_at(tc, step)
+        loss = nll + beta * torch.clamp(kl, min=tc.free_bits) - tc.mutual_info_weight * mi
         with torch.no_grad():
             fde = torch.linalg.norm(pos_q[:, -1] - fut[:, -1, :2], dim=-1).mean()
         return loss, {"loss": float(loss.detach()), "nll": float(nll.detach()),

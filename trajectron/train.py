@@ -37,7 +37,7 @@ from pipeline.checkpoints import (
 from pipeline.errors import FdInputError
 from pipeline.progress import progress_bar
 from pipeline.workspace import Workspace
-from trajectron.config import Config, config_to_json
+from trajectron.config import Config, HistoryVelocity, config_to_json
 from trajectron.history import Agents, gt_agents
 from trajectron.infer import (
     agent_tensors,
@@ -70,7 +70,8 @@ def epoch_order(n: int, epoch: int, seed: int, batch_size: int) -> np.ndarray:
 def load_agents(ws: Workspace, cfg: Config, split: str) -> Agents:
     return gt_agents(ws.read("samples"), ws.read("gt_tracks"), ws.read("gt_boxes"), split,
                      drop_parked=cfg.data.drop_parked, radii=cfg.data.radii(),
-                     history=cfg.data.history_steps)
+                     history=cfg.data.history_steps,
+                     past_velocity=cfg.data.history_velocity is HistoryVelocity.PAST)
 
 
 def _step_generator(seed: int, step: int) -> torch.Generator:
@@ -175,7 +176,8 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
                 t0 = time.perf_counter()
                 idx = torch.as_tensor(order[position["step_in_epoch"]][rank::world], device=dev)
                 batch = {k: v[idx] for k, v in tensors.items()}
-                loss, parts = net(batch, _step_generator(tc.seed, position["global_step"]))
+                loss, parts = net(batch, _step_generator(tc.seed, position["global_step"]),
+                                  position["global_step"])
                 run.step(loss, tc.grad_clip)
                 step_time += time.perf_counter() - t0
                 seen += idx.numel()

@@ -81,17 +81,21 @@ def detect_command(
                              help="Random seed of the simulated detector."),
     method: str = typer.Option("simdet", "--method", help="Method name written to the table."),
     out: Path = typer.Option(None, "--out", help="Output file [W/detections/<method>.parquet]."),
+    velocity: str = typer.Option("past", "--velocity",
+                                 help="Simulated velocity: past (backward difference of the "
+                                      "ground truth) or central (the devkit's, 0.5 s ahead)."),
 ) -> None:
     """Write a `detections` table (the simulated detector, --simulated)."""
     if not simulated:
         raise FdInputError("only the simulated detector exists so far: pass --simulated "
                            "(or use `fd infer` with a trained model)")
+    cfg = SimDetConfig(method=method, seed=seed, velocity=velocity)
     record = methods_recorder(data)
-    path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split,
-                             config=SimDetConfig(method=method, seed=seed))
-    record_simdet(record, path, SimDetConfig(method=method, seed=seed))
+    path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split, config=cfg)
+    record_simdet(record, path, cfg)
     n_fp = det.column("source_instance_token").null_count
-    _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth), seed {seed}: "
+    _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth, {cfg.velocity.value} "
+                   f"velocity), seed {seed}: "
                    f"{det.num_rows} boxes, {n_fp} false positives")
     _console.print(f"[green]wrote[/green] {path} (+ {path.with_suffix('.json').name})")
 
