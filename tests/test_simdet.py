@@ -169,10 +169,10 @@ def test_no_noise_no_fp_is_identity(world):
     assert set(d.column("w_m").to_pylist()) == {1.9}
 
 
-NOISELESS = dict(p_max=1.0, range_half_m=1e6, max_range_m=1e6, points_scale=1e-6, pos_sigma_m=0,
-                 pos_sigma_per_m=0, z_sigma_m=0, size_sigma_frac=0, yaw_sigma_rad=0,
-                 vel_sigma_mps=0, vel_sigma_frac=0, fp_car_per_sample=0,
-                 fp_pedestrian_per_sample=0)
+NOISELESS = {"p_max": 1.0, "range_half_m": 1e6, "max_range_m": 1e6, "points_scale": 1e-6,
+             "pos_sigma_m": 0, "pos_sigma_per_m": 0, "z_sigma_m": 0, "size_sigma_frac": 0,
+             "yaw_sigma_rad": 0, "vel_sigma_mps": 0, "vel_sigma_frac": 0, "fp_car_per_sample": 0,
+             "fp_pedestrian_per_sample": 0}
 
 
 def test_past_velocity_is_the_backward_difference():
@@ -187,7 +187,7 @@ def test_past_velocity_is_the_backward_difference():
                                  pa.array(["", "s00", "s01"]))
     samples = samples.set_column(samples.schema.get_field_index("timestamp_us"), "timestamp_us",
                                  pa.array(ts, pa.int64()))
-    keep = lambda t: t.filter(pc.and_(pc.is_in(t.column("sample_token"), pa.array(toks)),  # noqa: E731
+    keep = lambda t: t.filter(pc.and_(pc.is_in(t.column("sample_token"), pa.array(toks)),
                                       pc.equal(t.column("instance_token"), "i001")))
     tracks, boxes = keep(tracks), keep(boxes).sort_by("sample_token")
     for col, vals in (("x_m", [0.0, 1.0, 4.0]), ("y_m", [5.0, 5.0, 5.0]),
