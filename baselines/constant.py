@@ -48,8 +48,9 @@ import pyarrow.compute as pc
 from baselines.tracking import tracks_as_detections
 from pipeline.errors import FdInputError
 from pipeline.geometry import bev_iou
-from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
+from pipeline.io import read_table, to_jsonable, write_json_atomic, write_parquet_atomic
 from pipeline.keyframes import keyframe_offsets, next_indices
+from pipeline.methods import Provenance, table_method
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
@@ -186,20 +187,22 @@ def run_baselines(detections: pa.Table, samples: pa.Table, methods: Sequence[Bas
 
 def write_baselines(workspace: Path, detections: str | None, methods: Sequence[Baseline],
                     out: Path | None = None, split: str | None = None,
-                    config: BaselineConfig = BaselineConfig(), tracks: str | None = None
-                    ) -> tuple[Path, pa.Table]:
+                    config: BaselineConfig = BaselineConfig(), tracks: str | None = None,
+                    provenance: Provenance | None = None) -> tuple[Path, pa.Table]:
     """Read W's samples and the detections (or, with `tracks`, a TRACKS table whose velocities
     come from the tracks: `baselines.tracking.tracks_as_detections`), run the baselines, write
     `out` atomically.
 
     Exactly one of `detections` / `tracks` (NAME_OR_PATH). `out` defaults to
     W/predictions/<input stem>-baselines.parquet; the resolved config is written beside it as
-    <out stem>.json. `split` keeps the detections of that split's samples. Returns (out path,
-    predictions table).
+    <out stem>.json. `split` keeps the detections of that split's samples. Records the
+    methods rows (`pipeline.methods`, as `provenance` says). Returns (out path, predictions
+    table).
     """
     if (detections is None) == (tracks is None):
         raise FdInputError("give exactly one of --detections or --tracks")
     ws = Workspace(Path(workspace))
+    record = (provenance or Provenance()).recorder(ws.root)
     samples = ws.read("samples")
     if tracks is not None:
         src = resolve_table(ws.root, "tracks", tracks)
@@ -208,7 +211,8 @@ def write_baselines(workspace: Path, detections: str | None, methods: Sequence[B
                                    listed_sample_tokens(raw))
     else:
         src = resolve_table(ws.root, "detections", detections)
-        det = read_table(src, "detections")
+        det = raw = read_table(src, "detections")
+    source_method = table_method(raw, src)
     det = validate(det, DETECTIONS, f"detections {src}")
     if split is not None:
         splits = set(samples.column("split").to_pylist())
@@ -233,4 +237,9 @@ def write_baselines(workspace: Path, detections: str | None, methods: Sequence[B
         "method_naming": "<detections method>+<baseline>",
         "forecast_score": "= detection_score (every hypothesis)",
     }, out.with_suffix(".json"))
+    names = preds.column("method").unique().to_pylist() or \
+        [f"{source_method}+{Baseline(m).value}" for m in methods]
+    record(names, producer="run-baselines", kind="predictions", output=out,
+           config={**to_jsonable(config), "baselines": [Baseline(m).value for m in methods],
+                   "split": split}, source=src, source_method=source_method)
     return out, preds

@@ -45,6 +45,7 @@ import pyarrow.compute as pc
 
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
+from pipeline.methods import Provenance
 from pipeline.schemas import (
     DETECTIONS,
     SAMPLES,
@@ -305,8 +306,8 @@ def _default_suffix(config: TrackerConfig, oracle: bool) -> str:
 
 def write_tracks(workspace: Path, detections: str, out: Path | None = None,
                  split: str | None = None, method: str | None = None,
-                 config: TrackerConfig = TrackerConfig(), oracle: bool = False
-                 ) -> tuple[Path, pa.Table, TrackSummary]:
+                 config: TrackerConfig = TrackerConfig(), oracle: bool = False,
+                 provenance: Provenance | None = None) -> tuple[Path, pa.Table, TrackSummary]:
     """Track the detections `NAME_OR_PATH` of workspace W; write the TRACKS table atomically.
 
     `oracle`: ground-truth identities instead of the tracker (`oracle_tracks`). `method`
@@ -317,6 +318,7 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
     their rows.
     """
     ws = Workspace(Path(workspace))
+    record = (provenance or Provenance()).recorder(ws.root)  # its methods row
     samples = ws.read("samples")
     det_path = resolve_table(ws.root, "detections", detections)
     raw = read_table(det_path, "detections")
@@ -346,6 +348,9 @@ def write_tracks(workspace: Path, detections: str, out: Path | None = None,
                        "split": split, "method": name, "oracle": oracle,
                        "rule": None if oracle else config.rule},
                       path.with_suffix(".json"))
+    record([name], producer="track", kind="tracks", output=path,
+           config={"tracker": config, "oracle": oracle, "split": split}, source=det_path,
+           source_method=base if names else None)
     return path, tracks, summary
 
 

@@ -2,8 +2,8 @@
 
 synth (default world) → prepare → simulated detector → baselines (cp, cp-static, cv) →
 evaluate (paper profile, K = 1 and 5) → breakdown report (paper Table 1) and plots. The
-detections and predictions get their `methods` rows as `fd detect` / `fd run-baselines` write
-them.
+detections and predictions get their `methods` rows from the stage functions, as `fd detect` /
+`fd run-baselines` do.
 
 Every stage writes into one workspace folder, atomically, and records its key (its settings
 and its input's key) in W/state/<stage>.json (`pipeline.stages`). A rerun skips the stages
@@ -23,10 +23,8 @@ from rich.console import Console
 from rich.table import Table
 
 from baselines.constant import Baseline, write_baselines
-from fd.commands.detections import record_baselines, record_simdet
 from pipeline.evaluate import evaluate_workspace
 from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomic
-from pipeline.methods import methods_recorder
 from pipeline.prepare import prepare_workspace
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.stages import Stage, StageState
@@ -130,20 +128,11 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
     stage("prepare",
           lambda: prepare_workspace(dataroot, synth_cfg.version, ws, workers=config.workers))
 
-    def detect() -> None:
-        simdet = SimDetConfig(method=DETECTIONS, seed=config.seed)
-        record = methods_recorder(ws)
-        path, _ = write_simdet(ws, det_path, split=config.split, config=simdet)
-        record_simdet(record, path, simdet)
-
-    def baselines() -> None:
-        record = methods_recorder(ws)
-        path, preds = write_baselines(ws, DETECTIONS, [Baseline(b) for b in BASELINES],
-                                      pred_path, split=config.split)
-        record_baselines(record, path, preds, config.split)
-
-    stage("detect", detect)
-    stage("baselines", baselines)
+    stage("detect", lambda: write_simdet(ws, det_path, split=config.split,
+                                         config=SimDetConfig(method=DETECTIONS,
+                                                             seed=config.seed)))
+    stage("baselines", lambda: write_baselines(ws, DETECTIONS, [Baseline(b) for b in BASELINES],
+                                               pred_path, split=config.split))
     stage("evaluate",
           lambda: evaluate_workspace(ws, pred_path, split=config.split, classes=config.classes,
                                      ks=config.ks, out=eval_dir))

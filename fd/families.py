@@ -64,7 +64,7 @@ class Family:
     unused_keys: tuple[str, ...]  # flattened keys the network ignores
     decode_keys: bool  # whether some keys are inference keys (decode-only variants)
     train: Callable[..., Any]  # (cfg | None, data, run, *, resume, max_steps, device, progress)
-    infer: Callable[..., Inferred]  # (run, data, out, *, split, method, …) → Inferred
+    infer: Callable[..., Inferred]  # (run, data, out, *, split, method, provenance, …)
 
     def read_settings(self, config: dict) -> dict[str, str | None]:
         """The flattened settings of `config` that this family's network reads."""
@@ -103,11 +103,11 @@ def _fd_train(cfg, data, run, **kw):
 
 
 def _fd_infer(run, data, out, *, split, method=None, overrides=(), batch_size=2, device=None,
-              progress=True, tracks=None, k=None) -> Inferred:
+              progress=True, tracks=None, k=None, provenance=None) -> Inferred:
     from futuredet.infer import infer
 
     r = infer(run, data, out, split=split, method=method, batch_size=batch_size, device=device,
-              overrides=tuple(overrides), progress=progress)
+              overrides=tuple(overrides), progress=progress, provenance=provenance)
     return Inferred(r.out, r.method, r.kind, r.config, None, r)
 
 
@@ -137,10 +137,11 @@ def _tj_train(cfg, data, run, **kw):
 
 
 def _tj_infer(run, data, out, *, split, method=None, overrides=(), batch_size=None,
-              device=None, progress=True, tracks=None, k=5) -> Inferred:
+              device=None, progress=True, tracks=None, k=5, provenance=None) -> Inferred:
     from trajectron.infer import infer
 
-    r = infer(run, data, tracks, out, split=split, method=method, k=k, device=device)
+    r = infer(run, data, tracks, out, split=split, method=method, k=k, device=device,
+              provenance=provenance)
     return Inferred(r.path, r.method, PREDICTIONS, {**r.config, "infer": {"k": r.hypotheses}},
                     r.tracks, r)
 

@@ -38,7 +38,8 @@ from pipeline.checkpoints import (
     resolve_device,
 )
 from pipeline.errors import FdInputError
-from pipeline.io import check_writable_dir, read_json, write_parquet_atomic
+from pipeline.io import check_writable_dir, read_json, write_json_atomic, write_parquet_atomic
+from pipeline.methods import Provenance
 from pipeline.progress import progress_bar
 from pipeline.schemas import (
     DETECTIONS,
@@ -319,7 +320,8 @@ class InferResult:
 
 def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None = "val",
           method: str | None = None, batch_size: int = 2, device: str | None = None,
-          num_workers: int = 1, progress: bool = True, overrides: tuple[str, ...] = ()) -> InferResult:
+          num_workers: int = 1, progress: bool = True, overrides: tuple[str, ...] = (),
+          provenance: Provenance | None = None) -> InferResult:
     """Run a trained model on the samples of `split` (all when None) and write its table
     (detector: detections; FutureDet / FaF*: predictions) to `out` (a .parquet file, or a
     folder → out/<method>.parquet; default data/<table>/<method>.parquet). Raises
@@ -327,7 +329,9 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
     `futuredet.config.INFERENCE_KEYS` only (the trained network depends on the others).
     The method name (`--method`, else the run folder's name) must pass
     `schemas.check_method_name`; the table is validated (`schemas.validate`) and covers every
-    inferred sample (`schemas.COVERED_KEY`), detections there or not."""
+    inferred sample (`schemas.COVERED_KEY`), detections there or not. Beside the table:
+    <out stem>.json (the run, split and resolved config); its methods row is recorded as
+    `provenance` says (`pipeline.methods`)."""
     if method is not None:
         check_method_name(method)
     elif Path(run).is_dir():
@@ -349,6 +353,7 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
     if out.suffix != ".parquet":
         out = out / f"{method}.parquet"
     check_writable_dir(out.parent)
+    record = (provenance or Provenance()).recorder(ws.root)
     results, timings = predict(model, frames, cfg, batch_size=batch_size, device=dev,
                                num_workers=num_workers, progress=progress,
                                point_cache=workspace_point_cache(cfg, ws.root))
@@ -360,7 +365,10 @@ def infer(run: Path, data: Path, out: Path | None = None, *, split: str | None =
     schema = DETECTIONS if kind == "detections" else PREDICTIONS
     table = with_covered_samples(validate(table, schema, kind), [f.sample_token for f in frames])
     write_parquet_atomic(table, out)
+    record_json = config_to_json(cfg)
+    write_json_atomic({"command": "infer", "method": method, "run": str(run), "split": split,
+                       "kind": kind, "config": record_json}, out.with_suffix(".json"))
+    record([method], producer="infer", kind=kind, output=out, config=record_json, run=Path(run))
     fps = len(frames) / max(timings["total_s"], 1e-9)
     return InferResult(out=out, kind=kind, method=method, frames=len(frames), rows=table.num_rows,
-                       frames_per_s=fps, timings=timings,
-                       config=config_to_json(cfg))
+                       frames_per_s=fps, timings=timings, config=record_json)

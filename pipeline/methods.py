@@ -10,6 +10,12 @@ replaces that method's rows and two methods never share a file. `fd query` sees 
     SELECT s.value AS rank, m.value FROM metrics m JOIN method_settings s USING (method)
     WHERE s.key = 'decode.rank' AND m.metric = 'AP_f' AND m.subclass = 'mean' …
 
+The stage functions record their own rows (`write_simdet`, `write_baselines`, `write_tracks`,
+`futuredet.infer.infer`, `trajectron.infer.infer`: a `Provenance` says where and under which
+labels), so the CLI, the demo, the experiment and the Python API get the same rows from one
+code path. `source_method` names the input table's method; `simulated` is derived from the
+lineage: true for the simulated detector and for every method whose source's row is.
+
 Keys are the config's dotted paths (`decode.rank`, `model.warp_modes`, `train.seed`); values
 are text as `--set` takes them (`settings_rows`). The settings file is written before the
 methods row, so a methods row always has its settings.
@@ -21,6 +27,7 @@ import functools
 import json
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +59,7 @@ METHODS = pa.schema([
     ("experiment", _str),  # fd experiment: the experiment's name (NULL: a plain command)
     ("variant", _str),  # fd experiment: the variant that produced it
     ("role", _str),  # fd experiment: base | variant | noise
+    ("simulated", pa.bool_()),  # rests on simulated detections anywhere in its lineage (†)
 ])
 METHOD_SETTINGS = pa.schema([("method", _str), ("key", _str), ("value", _str)])
 
@@ -124,17 +132,70 @@ def methods_recorder(workspace: Path) -> Callable[..., list[Path]]:
     return functools.partial(record_methods, workspace)
 
 
+@dataclass(frozen=True)
+class Provenance:
+    """Where a stage function records the methods rows of the table it writes: `root`'s
+    methods/ (None: the stage's own workspace), with fd experiment's labels (`prefix` before
+    the producer, experiment / variant / role)."""
+
+    root: Path | None = None
+    prefix: str = ""
+    experiment: str | None = None
+    variant: str | None = None
+    role: str | None = None
+
+    def recorder(self, workspace: Path) -> Callable[..., list[Path]]:
+        """`record_methods` bound to the root and labels, its folders checked writable now
+        (before the stage writes its table; creates nothing)."""
+        root = Path(self.root if self.root is not None else workspace)
+        methods_recorder(root)
+
+        def record(methods: Sequence[str], *, producer: str, **kw: Any) -> list[Path]:
+            return record_methods(root, methods, producer=self.prefix + producer,
+                                  experiment=self.experiment, variant=self.variant,
+                                  role=self.role, **kw)
+        return record
+
+
+def table_method(table: pa.Table, path: Path | str) -> str:
+    """The method a table's rows name (its single `method`; the file stem when empty)."""
+    names = table.column("method").unique().to_pylist() if "method" in table.column_names \
+        else []
+    return str(names[0]) if len(names) == 1 else Path(path).stem
+
+
+def source_simulated(workspace: Path, source_method: str | None,
+                     source: Path | str | None) -> bool:
+    """Whether the input rests on simulated detections: its methods row says so, or (a table
+    from outside the workspace's records) the JSON record beside it does."""
+    if source_method is not None:
+        row = Path(workspace) / METHODS_DIR / f"{source_method}.parquet"
+        if row.is_file():
+            t = read_table(row, "methods row")
+            if "simulated" in t.column_names and t.num_rows:
+                return bool(t.column("simulated")[0].as_py())
+    if source is not None and Path(source).with_suffix(".json").is_file():
+        try:
+            rec = json.loads(Path(source).with_suffix(".json").read_text())
+        except (OSError, ValueError):
+            return False
+        return isinstance(rec, dict) and rec.get("simulated") is True
+    return False
+
+
 def record_methods(workspace: Path, methods: Sequence[str], *, producer: str, kind: str,
                    output: Path, config: Any, source: Path | str | None = None,
                    source_method: str | None = None, run: Path | None = None,
                    experiment: str | None = None, variant: str | None = None,
-                   role: str | None = None) -> list[Path]:
+                   role: str | None = None, simulated: bool = False) -> list[Path]:
     """Write the methods row and settings rows of each of `methods` (all written by one
     command, with one resolved `config`: a dataclass or JSON object) into `workspace`.
 
     Everything is checked before the first file is written (names, kind, role, a config that
     is a JSON object, writable folders). `run`: the training run folder, whose steps and wall
-    time are recorded (`training_record`). Returns the methods files written."""
+    time are recorded (`training_record`). `simulated`: the method is the simulated detector;
+    otherwise it is derived from the source (`source_simulated`). Returns the methods files
+    written."""
     names = [check_method_name(m) for m in dict.fromkeys(methods)]
     if kind not in KINDS:
         raise FdInputError(f"methods: kind {kind!r} is not one of {', '.join(KINDS)}")
@@ -149,6 +210,7 @@ def record_methods(workspace: Path, methods: Sequence[str], *, producer: str, ki
     for sub in (METHODS_DIR, SETTINGS_DIR):
         check_writable_dir(root / sub)
     steps, wall = training_record(run) if run is not None else (None, None)
+    simulated = simulated or source_simulated(root, source_method, source)
     written = []
     for name in names:
         settings = pa.table({"method": [name] * len(pairs), "key": [k for k, _ in pairs],
@@ -157,7 +219,8 @@ def record_methods(workspace: Path, methods: Sequence[str], *, producer: str, ki
                "source": None if source is None else str(source), "source_method": source_method,
                "run": None if run is None else str(run), "config_json": config_json,
                "fd_version": __version__, "train_steps": steps, "train_wall_s": wall,
-               "experiment": experiment, "variant": variant, "role": role}
+               "experiment": experiment, "variant": variant, "role": role,
+               "simulated": simulated}
         write_parquet_atomic(settings, root / SETTINGS_DIR / f"{name}.parquet")
         path = root / METHODS_DIR / f"{name}.parquet"
         write_parquet_atomic(pa.Table.from_pylist([row], schema=METHODS), path)

@@ -40,6 +40,7 @@ import pyarrow.compute as pc
 
 from pipeline.errors import FdInputError
 from pipeline.io import write_json_atomic, write_parquet_atomic
+from pipeline.methods import Provenance
 from pipeline.schemas import (
     DETECTIONS,
     ObjectClass,
@@ -244,13 +245,16 @@ def simulate_detections(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Tab
 
 
 def write_simdet(workspace: Path, out: Path | None = None, split: str | None = None,
-                 config: SimDetConfig = SimDetConfig()) -> tuple[Path, pa.Table]:
+                 config: SimDetConfig = SimDetConfig(),
+                 provenance: Provenance | None = None) -> tuple[Path, pa.Table]:
     """Run the simulated detector on W (optionally one split); write W/detections/<method>.parquet
     (or `out`) and its config JSON (<out stem>.json, with `simulated: true`) beside it. The
     table is validated (`schemas.validate`) and covers every sample it ran on
-    (`schemas.COVERED_KEY`), detections there or not."""
+    (`schemas.COVERED_KEY`), detections there or not. Records its methods row (simulated)
+    as `provenance` says (`pipeline.methods`)."""
     ws = Workspace(Path(workspace))
     ws.require_dataset()
+    record = (provenance or Provenance()).recorder(ws.root)
     samples = ws.read("samples")
     if split is not None:
         splits = set(samples.column("split").to_pylist())
@@ -266,4 +270,6 @@ def write_simdet(workspace: Path, out: Path | None = None, split: str | None = N
     write_json_atomic({"command": "detect --simulated", "simulated": True, "note": SIMULATED_NOTE,
                        "workspace": str(ws.root), "split": split, "config": config},
                       out.with_suffix(".json"))
+    record([config.method], producer="detect --simulated", kind="detections", output=out,
+           config=config, simulated=True)
     return out, det

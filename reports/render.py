@@ -143,10 +143,13 @@ def best_rows(table: pa.Table, report: SqlReport) -> dict[str, set[int]]:
 
 
 def simulated_detectors(workspace: Path | None) -> list[str]:
-    """Detection methods of W marked simulated in their W/detections/*.json."""
-    if workspace is None or not (Path(workspace) / "detections").is_dir():
+    """Methods of W that rest on simulated detections: those whose W/methods row says so (the
+    lineage, `pipeline.methods`) and the detections marked simulated in W/detections/*.json."""
+    if workspace is None:
         return []
-    names = []
+    names = _simulated_methods(Path(workspace))
+    if not (Path(workspace) / "detections").is_dir():
+        return names
     for p in sorted((Path(workspace) / "detections").glob("*.json")):
         try:
             cfg = json.loads(p.read_text())
@@ -175,6 +178,21 @@ NOTE_MAP_DET = ("mAP_det: the mean of static / linear / non-linear AP_det, a det
                 "in mAP_det while their AP_det (all) is equal (docs/metric.md, \"Subclasses\").")
 NOTE_DASH = ("–: not measured: a recall the method never reaches (ADE/FDE@r), or a "
              "subclass without ground truth or predictions (its mean is then NULL too).")
+
+
+def _simulated_methods(workspace: Path) -> list[str]:
+    """The methods whose W/methods/<method>.parquet row has `simulated` true."""
+    import pyarrow.parquet as pq
+
+    out = []
+    for p in sorted((workspace / "methods").glob("*.parquet")):
+        try:
+            t = pq.read_table(p)
+        except (OSError, ValueError):
+            continue
+        if "simulated" in t.column_names and t.num_rows and t.column("simulated")[0].as_py():
+            out.append(str(t.column("method")[0].as_py()))
+    return out
 
 
 def is_simulated(method: str, sims: list[str]) -> bool:

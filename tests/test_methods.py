@@ -106,6 +106,7 @@ def test_every_writer_command_records_its_methods(ws, tmp_path, capsys):
         ("detect --simulated", "detections", str(ws / "detections" / "simdet.parquet"), None,
          None, None)
     assert json.loads(r["config_json"])["seed"] == 3 and settings(ws, "simdet")["seed"] == "3"
+    assert r["simulated"] is True and r["source_method"] is None
 
     code, err = run(["run-baselines", "--data", ws, "--detections", "simdet", "--methods",
                      "cp,cv"], capsys)
@@ -115,12 +116,21 @@ def test_every_writer_command_records_its_methods(ws, tmp_path, capsys):
         assert (r["producer"], r["kind"], r["source"]) == (
             "run-baselines", "predictions", str(ws / "detections" / "simdet.parquet"))
         assert settings(ws, m)["baselines"] == "cp,cv" and settings(ws, m)["fallback_dt_s"] == "0.5"
+        assert (r["source_method"], r["simulated"]) == ("simdet", True)
 
     code, err = run(["track", "--data", ws, "--detections", "simdet"], capsys)
     assert code == 0, err
     r = row(ws, "simdet-track")
     assert (r["producer"], r["kind"]) == ("track", "tracks")
     assert settings(ws, "simdet-track")["tracker.max_age"] == "3"
+    assert (r["source_method"], r["simulated"]) == ("simdet", True)
+    # one step further down the lineage: forecasts of the simulated detections' tracks
+    code, err = run(["run-baselines", "--data", ws, "--tracks", "simdet-track", "--methods",
+                     "cv"], capsys)
+    assert code == 0, err
+    r = row(ws, "simdet-track+cv")
+    assert (r["source_method"], r["simulated"], r["source"]) == \
+        ("simdet-track", True, str(ws / "tracks" / "simdet-track.parquet"))
 
     sub = tmp_path / "sub.json"
     code, err = run(["export", "--data", ws, "--predictions", ws / "detections" / "simdet.parquet",
@@ -132,6 +142,7 @@ def test_every_writer_command_records_its_methods(ws, tmp_path, capsys):
     r = row(ws, "imp")
     assert (r["producer"], r["kind"], r["source"]) == ("import", "detections", str(sub))
     assert settings(ws, "imp")["format"] == "nuscenes-json"
+    assert r["simulated"] is False
 
     run_dir = tmp_path / "det"
     train(apply_overrides(make_config(Method.DETECTOR), SMALL), ws, run_dir, max_steps=1,
@@ -146,6 +157,12 @@ def test_every_writer_command_records_its_methods(ws, tmp_path, capsys):
     s = settings(ws, "det")
     assert (s["decode.score_threshold"], s["method"], s["grid.pillar_m"]) == ("0.2", "detector",
                                                                               "0.8")
+    assert (r["source_method"], r["simulated"]) == (None, False)
+    beside = json.loads((ws / "detections" / "det.json").read_text())  # fd infer's <stem>.json
+    assert (beside["command"], beside["method"], beside["run"], beside["split"]) == \
+        ("infer", "det", str(run_dir), "train")
+    assert beside["config"]["decode"]["score_threshold"] == 0.2
+    assert beside["config"] == json.loads(r["config_json"])
 
     tpp = tmp_path / "tpp"
     train_trajectron(trajectron_config(["train.epochs=1", "train.batch_size=8"]), ws, tpp,
@@ -157,6 +174,7 @@ def test_every_writer_command_records_its_methods(ws, tmp_path, capsys):
     assert (r["producer"], r["kind"], r["run"], r["source"], r["train_steps"]) == \
         ("infer --tracks", "predictions", str(tpp), str(ws / "tracks" / "simdet-track.parquet"), 1)
     assert settings(ws, "simdet-track+trajectron")["infer.k"] == "2"
+    assert (r["source_method"], r["simulated"]) == ("simdet-track", True)
 
     code, err = run(["detect", "--simulated", "--data", ws, "--seed", "4"], capsys)
     assert code == 0 and settings(ws, "simdet")["seed"] == "4"  # a rerun replaces the row
@@ -176,3 +194,65 @@ def test_query_joins_metrics_to_method_settings(ws, capsys):
                               "JOIN method_settings s USING (method) WHERE s.key = "
                               "'fallback_dt_s' GROUP BY ALL", "csv").strip().splitlines()
     assert out[0] == "dt,method,n" and len(out) == 2 and out[1].startswith("0.25,sd+cv,")
+
+
+def test_python_api_records_the_same_rows_as_the_cli(ws, tmp_path, capsys):
+    """The stage functions record their own rows: write_simdet / write_baselines / write_tracks
+    called directly give the CLI's rows (all but the output path), so the README's
+    metrics ⋈ method_settings query keeps them."""
+    import shutil
+
+    from baselines.constant import Baseline, write_baselines
+    from baselines.tracking import write_tracks
+    from pipeline.simdet import SimDetConfig, write_simdet
+
+    api = tmp_path / "api"
+    shutil.copytree(ws, api, ignore=shutil.ignore_patterns("methods", "method_settings",
+                                                           "detections", "predictions",
+                                                           "tracks", "eval"))
+    cli = tmp_path / "cli"
+    shutil.copytree(api, cli)
+    write_simdet(api, config=SimDetConfig(method="py", seed=5))
+    write_baselines(api, "py", [Baseline.CV], split="train")
+    write_tracks(api, "py")
+    for argv in (["detect", "--simulated", "--method", "py", "--seed", "5"],
+                 ["run-baselines", "--detections", "py", "--methods", "cv", "--split", "train"],
+                 ["track", "--detections", "py"]):
+        code, err = run([*argv, "--data", cli], capsys)
+        assert code == 0, err
+    for m in ("py", "py+cv", "py-track"):
+        a, c = row(api, m), row(cli, m)
+        for r, w in ((a, api), (c, cli)):
+            r["output"], r["source"] = (None if v is None else v.replace(str(w), "W")
+                                        for v in (r["output"], r["source"]))
+            r.pop("fd_version")
+        assert a == c, m
+        assert settings(api, m) == settings(cli, m)
+    assert row(api, "py+cv")["simulated"] and row(api, "py-track")["source_method"] == "py"
+
+
+def test_simulated_mark_follows_the_lineage(ws, tmp_path, capsys):
+    """† on simdet-track+cv (two steps below the simulated detector) in the tables and in
+    what the plots read, from the methods rows' `simulated` column; a learned-looking name
+    from the same lineage is marked too, an import is not."""
+    from reports.render import ReportFormat, ReportTable, report_table, simulated_detectors
+
+    for argv in (["detect", "--simulated", "--method", "noisy"],
+                 ["track", "--detections", "noisy", "--method", "looks-learned"],
+                 ["run-baselines", "--tracks", "looks-learned", "--methods", "cv"]):
+        code, err = run([*argv, "--data", ws], capsys)
+        assert code == 0, err
+    sims = simulated_detectors(ws)
+    assert {"noisy", "looks-learned", "looks-learned+cv"} <= set(sims)
+    assert "imp" not in sims
+    # an evaluation folder inside W: the tables and plots read W's methods rows beside it
+    code, err = run(["evaluate", "--data", ws, "--predictions",
+                     ws / "predictions" / "looks-learned-baselines.parquet", "--split", "train",
+                     "--out", ws / "eval-lineage"], capsys)
+    assert code == 0, err
+    text = report_table(ReportTable.RESULTS, eval_dir=ws / "eval-lineage",
+                        fmt=ReportFormat.MARKDOWN, k=1, cls="car")
+    assert "looks-learned+cv†" in text
+    out = query_workspace(ws, "SELECT method, simulated FROM methods WHERE method LIKE "
+                              "'looks-learned%' ORDER BY 1", "csv").strip().splitlines()
+    assert out == ["method,simulated", "looks-learned,True", "looks-learned+cv,True"]

@@ -41,6 +41,7 @@ from pipeline.checkpoints import (
 )
 from pipeline.errors import FdInputError
 from pipeline.io import read_json, read_table, write_json_atomic, write_parquet_atomic
+from pipeline.methods import Provenance
 from pipeline.schemas import (
     DETECTIONS,
     HORIZON_STEPS,
@@ -194,14 +195,15 @@ class InferResult:
 
 def infer(run: Path, data: Path, tracks: str | Path, out: Path | None = None, *,
           split: str | None = "val", method: str | None = None, k: int = 5,
-          batch_size: int = 8192, device: str | None = None) -> InferResult:
+          batch_size: int = 8192, device: str | None = None,
+          provenance: Provenance | None = None) -> InferResult:
     """Forecast the TRACKS table `tracks` (path or W/tracks/NAME.parquet) of workspace `data`
     with run `run` (module doc) into `out` (default W/predictions/<method>.parquet).
 
     split: keep the tracked detections of that split's samples (None: all). method: the
     predictions' method name (default `<tracks method>+trajectron`). Raises FdInputError for a
     run of another model, unknown or malformed tracks, a bad method name or k < 1, before
-    anything is written."""
+    anything is written. Records the methods row as `provenance` says (`pipeline.methods`)."""
     t0 = time.perf_counter()
     if not isinstance(k, int) or k < 1:
         raise FdInputError(f"k must be an integer ≥ 1, got {k!r}")
@@ -210,6 +212,7 @@ def infer(run: Path, data: Path, tracks: str | Path, out: Path | None = None, *,
     dev = resolve_device(device)
     ws = Workspace(Path(data))
     ws.prepare_config()
+    record = (provenance or Provenance()).recorder(ws.root)
     cfg, model = load_run(Path(run), dev)
     path = resolve_tracks(ws.root, tracks)
     raw = read_table(path, "tracks")
@@ -243,6 +246,9 @@ def infer(run: Path, data: Path, tracks: str | Path, out: Path | None = None, *,
                        "split": split, "k": fc["prob"].shape[1], "config": config_to_json(cfg),
                        "forecast_score": SCORE_RULE, "model_seconds": t_model},
                       out.with_suffix(".json"))
+    record([name], producer="infer --tracks", kind="predictions", output=out,
+           config={**config_to_json(cfg), "infer": {"k": fc["prob"].shape[1]}}, source=path,
+           source_method=base if methods else None, run=Path(run))
     secs = time.perf_counter() - t0
     return InferResult(path=out, method=name, agents=len(agents), rows=preds.num_rows,
                        hypotheses=fc["prob"].shape[1], seconds=secs,

@@ -1,12 +1,10 @@
 """`fd detect --simulated`, `fd track` and `fd run-baselines`: detections, tracks and the
-baselines' forecasts."""
+baselines' forecasts (each stage function records its own methods rows)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
-import pyarrow as pa
 import pyarrow.compute as pc
 import typer
 from rich.console import Console
@@ -15,29 +13,10 @@ from baselines.constant import BaselineConfig, parse_baselines, write_baselines
 from baselines.tracking import TrackerConfig, write_tracks
 from fd.options import SEED_MAX, output
 from pipeline.errors import FdInputError
-from pipeline.io import read_json
-from pipeline.methods import methods_recorder
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.workspace import OutputKind
 
 _console = Console(stderr=True)
-
-
-def record_simdet(record: Callable[..., list[Path]], path: Path, config: SimDetConfig) -> None:
-    """The methods row of the simulated detections at `path` (`record`: `methods_recorder`)."""
-    record([config.method], producer="detect --simulated", kind="detections", output=path,
-           config=config)
-
-
-def record_baselines(record: Callable[..., list[Path]], path: Path, preds: pa.Table,
-                     split: str | None) -> None:
-    """The methods rows of the baselines' predictions `preds` written to `path`, from the
-    record written beside it."""
-    done = read_json(path.with_suffix(".json"), "run-baselines record")
-    record(preds.column("method").unique().to_pylist(), producer="run-baselines",
-           kind="predictions", output=path,
-           config=done["config"] | {"baselines": done["methods"], "split": split},
-           source=done.get("tracks", done.get("detections")))
 
 
 def run_baselines_command(
@@ -59,12 +38,10 @@ def run_baselines_command(
 ) -> None:
     """Constant-position / stationary-only / constant-velocity forecasts from detections."""
     chosen = parse_baselines(methods)
-    record = methods_recorder(data)
     path, preds = write_baselines(data, detections, chosen, out=output(out, OutputKind.FILE),
                                   split=split,
                                   config=BaselineConfig(fallback_dt_s, static_min_iou),
                                   tracks=tracks)
-    record_baselines(record, path, preds, split)
     counts = preds.filter(pc.equal(preds.column("step"), 0)).group_by("method") \
         .aggregate([("detection_id", "count")]).to_pylist()
     for r in sorted(counts, key=lambda r: r["method"]):
@@ -90,9 +67,7 @@ def detect_command(
         raise FdInputError("only the simulated detector exists so far: pass --simulated "
                            "(or use `fd infer` with a trained model)")
     cfg = SimDetConfig(method=method, seed=seed, velocity=velocity)
-    record = methods_recorder(data)
     path, det = write_simdet(data, out=output(out, OutputKind.FILE), split=split, config=cfg)
-    record_simdet(record, path, cfg)
     n_fp = det.column("source_instance_token").null_count
     _console.print(f"[yellow]simulated[/yellow] detections (noisy ground truth, {cfg.velocity.value} "
                    f"velocity), seed {seed}: "
@@ -128,12 +103,8 @@ def track_command(
     """Detections → tracks (CenterPoint's greedy tracker, or --oracle identities)."""
     cfg = TrackerConfig(rule=rule, score_threshold=score_threshold, max_age=max_age,
                         gate_m={"car": max_dist_car_m, "pedestrian": max_dist_pedestrian_m})
-    record = methods_recorder(data)
-    path, tracks, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
+    path, _, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
                                          split=split, method=method, config=cfg, oracle=oracle)
-    done = read_json(path.with_suffix(".json"), "track record")
-    record([done["method"]], producer="track", kind="tracks", output=path,
-           config={"tracker": cfg, "oracle": oracle, "split": split}, source=done["detections"])
     _console.print(f"rule {cfg.rule.value}: {summary.detections} detections → {summary.tracks} tracks in "
                    f"{summary.scenes} scene(s); keyframes not covered (tracks broken there): "
                    f"{summary.breaks}")

@@ -21,7 +21,6 @@ from fd.options import device as parse_device
 from futuredet.config import Preset
 from pipeline.errors import FdInputError
 from pipeline.io import read_json
-from pipeline.methods import methods_recorder
 from pipeline.workspace import OutputKind
 
 Model = enum.Enum("Model", {n.upper(): n for n in NAMES}, type=str)  # the --config choices
@@ -103,7 +102,6 @@ def infer_command(
     """Run a trained model → detections (detector) or predictions (FutureDet, FaF*;
     Trajectron from tracks)."""
     device = parse_device(device)
-    record = methods_recorder(data)
     name = _run_method(run)  # none or unknown: the detector's loader says what is wrong
     fam = family(name if name in NAMES else Model.DETECTOR.value)
     if fam.reads_tracks:
@@ -123,8 +121,6 @@ def infer_command(
     i = fam.infer(run, data, out, split=None if split == "all" else split, method=method,
                   overrides=tuple(set_ or ()), batch_size=batch_size, device=device,
                   tracks=tracks, k=k)
-    record([i.method], producer="infer --tracks" if fam.reads_tracks else "infer",
-           kind=i.kind, output=i.path, config=i.config, source=i.source, run=run)
     r = i.result
     if fam.reads_tracks:
         _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "

@@ -24,8 +24,8 @@ from fd.experiment.report import report_text
 from fd.experiment.resolve import Variant, dependency_order, resolve_experiment, select
 from fd.experiment.spec import ExperimentSpec
 from pipeline.errors import FdInputError
-from pipeline.io import read_json, to_jsonable, write_bytes_atomic, write_json_atomic
-from pipeline.methods import record_methods
+from pipeline.io import read_json, write_bytes_atomic, write_json_atomic
+from pipeline.methods import Provenance
 from pipeline.schemas import KS
 from pipeline.workspace import PREPARE_CONFIG, Workspace
 
@@ -191,9 +191,10 @@ def run_stage(grid: Grid, name: str, data: Path, progress: bool, echo: Echo) -> 
 _DONE = {"infer": "inferred", "baselines": "forecast", "track": "tracked"}
 
 
-def _methods(grid: Grid, v: Variant, names: Sequence[str], **kw: Any) -> None:
-    record_methods(grid.out, names, experiment=grid.spec.name, variant=v.name, role=v.role,
-                   **kw)
+def _provenance(grid: Grid, v: Variant) -> Provenance:
+    """The stage functions record E's methods rows with the grid's labels."""
+    return Provenance(root=grid.out, prefix="experiment ", experiment=grid.spec.name,
+                      variant=v.name, role=v.role)
 
 
 def _train(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> dict:
@@ -218,19 +219,14 @@ def _infer(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> No
     fam = v.family
     if fam.reads_tracks:
         det = grid.by_name[v.spec.tracks]
-        r = fam.infer(run, data, out, split=grid.spec.split, method=v.name,
-                      tracks=grid.tracks_path(det), k=v.spec.k)
-        _methods(grid, v, [v.name], producer="experiment infer --tracks", kind=r.kind,
-                 output=out, config=r.config, source=grid.tracks_path(det),
-                 source_method=grid.tracks_method(det), run=run)
+        fam.infer(run, data, out, split=grid.spec.split, method=v.name,
+                  tracks=grid.tracks_path(det), k=v.spec.k, provenance=_provenance(grid, v))
     else:
         r = fam.infer(run, data, out, split=grid.spec.split, method=v.name,
-                      overrides=v.inference, progress=False)
+                      overrides=v.inference, progress=False, provenance=_provenance(grid, v))
         # the run's config with the variant's inference keys
         if fam.read_settings(r.config) != fam.read_settings(v.config):
             raise FdInputError(f"variant {v.name}: {run} does not hold its settings")
-        _methods(grid, v, [v.name], producer="experiment infer", kind=r.kind, output=out,
-                 config=r.config, run=run)
     echo(f"  inferred → {out}")
 
 
@@ -239,13 +235,8 @@ def _baselines(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -
 
     out, det = grid.final_output(v), grid.output(v)
     config = BaselineConfig()
-    _, preds = write_baselines(data, str(det), parse_baselines(",".join(v.spec.baselines)),
-                               out=out, split=grid.spec.split, config=config)
-    _methods(grid, v, preds.column("method").unique().to_pylist() or list(v.evaluated),
-             producer="experiment run-baselines", kind="predictions", output=out,
-             config={"baselines": list(v.spec.baselines), "split": grid.spec.split,
-                     **to_jsonable(config)},
-             source=det, source_method=v.name)
+    write_baselines(data, str(det), parse_baselines(",".join(v.spec.baselines)), out=out,
+                    split=grid.spec.split, config=config, provenance=_provenance(grid, v))
     echo(f"  forecast ({', '.join(v.spec.baselines)}) → {out}")
 
 
@@ -255,10 +246,7 @@ def _track(grid: Grid, det: Variant, data: Path, progress: bool, echo: Echo) -> 
     out = grid.tracks_path(det)
     cfg = TrackerConfig()
     write_tracks(data, str(grid.output(det)), out=out, split=grid.spec.split,
-                 method=grid.tracks_method(det), config=cfg)
-    _methods(grid, det, [grid.tracks_method(det)], producer="experiment track", kind="tracks",
-             output=out, config={"tracker": cfg, "oracle": False, "split": grid.spec.split},
-             source=grid.output(det), source_method=det.name)
+                 method=grid.tracks_method(det), config=cfg, provenance=_provenance(grid, det))
     echo(f"  tracked → {out}")
 
 
