@@ -408,8 +408,9 @@ def test_stage_runs_exactly_one_stage_after_its_needs(grid, tmp_path, capsys):
     code, err = run([*argv, "--stage", "infer-fdet"], capsys)
     assert code == 0, err
     changed = {k for k, v in mtimes(e).items() if before.get(k) != v}
-    assert changed == {"predictions/fdet.parquet", "state/infer-fdet.json",
-                       "methods/fdet.parquet", "method_settings/fdet.parquet"}
+    assert changed == {"predictions/fdet.parquet", "predictions/fdet.json",
+                       "state/infer-fdet.json", "methods/fdet.parquet",
+                       "method_settings/fdet.parquet"}
     assert (e / "predictions" / "fdet.parquet").read_bytes() == \
         (clean / "predictions" / "fdet.parquet").read_bytes()
     # the evaluation's input key is the same again: evaluate and report are done
