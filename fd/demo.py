@@ -26,6 +26,7 @@ from baselines.constant import Baseline, write_baselines
 from pipeline.evaluate import evaluate_workspace
 from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomic
 from pipeline.prepare import prepare_workspace
+from pipeline.schemas import CLASSES, KS
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.stages import Stage, StageState
 from pipeline.synth import SynthConfig, synthesize
@@ -51,8 +52,8 @@ class DemoConfig:
     seed: int = 0
     workers: int = 2
     split: str = "val"
-    ks: tuple[int, ...] = (1, 5)
-    classes: tuple[str, ...] = ("car", "pedestrian")
+    ks: tuple[int, ...] = KS
+    classes: tuple[str, ...] = CLASSES
 
 
 @dataclass

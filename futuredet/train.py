@@ -51,7 +51,7 @@ from pipeline.checkpoints import (
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
 from pipeline.progress import progress_bar
-from pipeline.schemas import HORIZON_STEPS
+from pipeline.schemas import HORIZON_STEPS, KS
 from pipeline.workspace import Workspace
 
 
@@ -100,18 +100,18 @@ def validate(model, cfg: Config, data: Path, frames, gt=None) -> Validation:
     classes = [c.value for c in cfg.data.classes]
     out = {f"AP_det/{c}": 0.0 for c in classes}
     if forecasting:
-        out.update({f"mAP_f/{c}/K{k}": 0.0 for c in classes for k in (1, 5)})
+        out.update({f"mAP_f/{c}/K{k}": 0.0 for c in classes for k in KS})
     reason = None
     if table.num_rows:
         try:
             res = evaluate_workspace(data, table, split=None, classes=classes,
-                                     ks=(1, 5) if forecasting else (1,),
+                                     ks=KS if forecasting else (1,),
                                      horizon_steps=HORIZON_STEPS if forecasting else 0, gt=gt,
                                      sample_tokens=[f.sample_token for f in frames])
             for c in classes:
                 out[f"AP_det/{c}"] = res.value("AP_det", cls=c, k=1)
                 if forecasting:
-                    for k in (1, 5):
+                    for k in KS:
                         out[f"mAP_f/{c}/K{k}"] = res.value("AP_f", cls=c, subclass="mean", k=k)
         except (FdInputError, KeyError) as exc:  # the evaluator refused, or a row is missing
             reason = f"validation failed: {type(exc).__name__}: {' '.join(str(exc).split())}"

@@ -11,6 +11,7 @@ from fd import terminal
 from fd.options import SEED_MAX, WORKERS_MAX, csv_list, output
 from pipeline.errors import FdInputError
 from pipeline.prepare import prepare_workspace
+from pipeline.schemas import CLASSES
 from pipeline.synth import synthesize
 from pipeline.synth.config import LidarParams, MotionMix, SynthConfig, estimate
 from pipeline.workspace import OutputKind
@@ -96,7 +97,7 @@ def prepare_command(
     scenes: str = typer.Option(None, help="Comma-separated scene names to restrict to."),
     nsweeps: int = typer.Option(10, min=1, max=50,
                                 help="LiDAR sweeps per keyframe, keyframe included."),
-    classes: str = typer.Option("car,pedestrian", help="Comma-separated classes."),
+    classes: str = typer.Option(",".join(CLASSES), help="Comma-separated classes."),
     allow_missing_sweeps: bool = typer.Option(False, help="Record the sweeps that exist instead of failing on missing files."),
     workers: int = typer.Option(1, min=1, max=WORKERS_MAX, help="Parallel writer threads."),
     overwrite: bool = typer.Option(False, help="Rebuild every scene, replacing existing tables."),

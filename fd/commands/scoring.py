@@ -18,7 +18,7 @@ from pipeline.evaluate.config import MAX_K, MAX_RESAMPLES, BootstrapUnit, make_b
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
 from pipeline.io import read_table, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from pipeline.methods import methods_recorder
-from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
+from pipeline.schemas import CLASSES, HORIZON_STEPS, KS, check_method_name, listed_sample_tokens
 from pipeline.workspace import OutputKind, Workspace, resolve_table
 from reports.render import NOTE_DASH, NOTE_MAP_DET, NOTE_SINGLE, SINGLE_MARK
 
@@ -28,8 +28,10 @@ def evaluate_command(
     predictions: Path = typer.Option(..., "--predictions",
                                      help="predictions or detections Parquet file or folder."),
     split: str = typer.Option("val", "--split", help="Split of the workspace to evaluate."),
-    classes: str = typer.Option("car,pedestrian", "--classes", help="Comma-separated classes."),
-    k: str = typer.Option("1,5", "--k", help=f"Comma-separated top-K values, each in 1..{MAX_K}."),
+    classes: str = typer.Option(",".join(CLASSES), "--classes",
+                                help="Comma-separated classes."),
+    k: str = typer.Option(",".join(map(str, KS)), "--k",
+                          help=f"Comma-separated top-K values, each in 1..{MAX_K}."),
     profile: Profile = typer.Option(Profile.PAPER, "--profile", help="Metric profile."),  # noqa: B008
     horizon_steps: int = typer.Option(HORIZON_STEPS, "--horizon-steps", min=0, max=HORIZON_STEPS,
                                       help="Forecast horizon in keyframes (0 = detection only)."),

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.errors import FdInputError
-from pipeline.schemas import HORIZON_STEPS, MAX_BOXES_PER_SAMPLE, ObjectClass
+from pipeline.schemas import CLASSES, HORIZON_STEPS, KS, MAX_BOXES_PER_SAMPLE, ObjectClass
 
 ALL, MEAN = "all", "mean"  # subclass values of metrics rows besides the motion subclasses
 
@@ -104,7 +104,7 @@ class EvalConfig:
 
     profile: Profile
     classes: tuple[ClassConfig, ...]
-    ks: tuple[int, ...] = (1, 5)
+    ks: tuple[int, ...] = KS
     horizon_steps: int = HORIZON_STEPS
     incomplete_future: IncompleteFuture = IncompleteFuture.IGNORE
     # reference: a GT counts only with this many later annotations (t + horizon + 1)
@@ -148,8 +148,8 @@ def check_max_range(value: object, name: str = "--max-range-m") -> float | None:
 
 
 def make_config(profile: Profile | str = Profile.PAPER,
-                classes: Sequence[str] = ("car", "pedestrian"),
-                ks: Sequence[int] = (1, 5), horizon_steps: int = HORIZON_STEPS,
+                classes: Sequence[str] = CLASSES,
+                ks: Sequence[int] = KS, horizon_steps: int = HORIZON_STEPS,
                 max_range_m: float | None = None, bootstrap: BootstrapConfig | None = None) -> EvalConfig:
     """The frozen config of a profile. `max_range_m` caps every class's range (m; None: the
     class ranges, 50 car / 40 pedestrian). Raises FdInputError for unknown names or bad

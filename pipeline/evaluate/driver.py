@@ -30,7 +30,7 @@ from pipeline.evaluate.metrics import class_rows
 from pipeline.evaluate.predictions import Hypotheses, load_hypotheses, read_predictions
 from pipeline.evaluate.result import EvalResult, Timings, check_eval_out
 from pipeline.io import atomic_dir, write_json_atomic, write_parquet_atomic
-from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES, listed_sample_index
+from pipeline.schemas import CLASSES, HORIZON_STEPS, KS, METRICS, SUBCLASSES, listed_sample_index
 
 
 @dataclass(frozen=True)
@@ -303,8 +303,8 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
 
 
 def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str | None = "val",
-                       classes: Sequence[str] = ("car", "pedestrian"),
-                       ks: Sequence[int] = (1, 5), profile: Profile | str = Profile.PAPER,
+                       classes: Sequence[str] = CLASSES,
+                       ks: Sequence[int] = KS, profile: Profile | str = Profile.PAPER,
                        horizon_steps: int = HORIZON_STEPS, allow_subset: bool = False,
                        max_range_m: float | None = None,
                        sample_tokens: Sequence[str] | None = None,
