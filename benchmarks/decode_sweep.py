@@ -149,7 +149,8 @@ def main() -> None:
         name = (f"thr{thr:g}-{rule.value}-{rank.value}-gate{gate:g}" + (f"-cv<{tau:g}" if tau else "")
                 + (f"-beam{beam}" if beam else ""))
         c = replace(cfg, decode=replace(cfg.decode, future_score_threshold=thr,
-                                        cv_hypothesis=rule, rank=rank, gate_car_m=gate,
+                                        cv_hypothesis=rule, rank=rank,
+                                        gate_m=replace(cfg.decode.gate_m, car=gate),
                                         cv_first_below=tau, mode_beam=beam))
         tables.append(predictions_table(frames, cut[thr], c, name))
         names.append(name)

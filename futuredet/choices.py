@@ -96,7 +96,7 @@ def is_inference_key(path: str) -> bool:
 # Version of the config.json record a run writes. Adding, removing or renaming a field bumps
 # it, with a step in `migrate_config` that turns older records into the new layout (giving
 # an added field the value older runs were trained with).
-CONFIG_VERSION = 4
+CONFIG_VERSION = 5
 
 # Version 0 (no config_version: runs written before it existed): keys those runs may lack, with
 # the values they were trained with (they predate the field, whose default differs)
@@ -114,3 +114,4 @@ _V1_ADDED = {("model", "encoder"): Encoder.PILLARS.value, ("model", "map_channel
 _V2_ADDED = {("data", "paste_level"): PasteLevel.TRAJECTORY.value}
 # Version 3 → 4: keys added, with the values version-3 runs were trained with
 _V3_ADDED = {("model", "step_kernel"): 3}
+# Version 4 → 5: the per-class gates keyed by class (`migrate_config` renames them)

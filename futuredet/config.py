@@ -37,7 +37,7 @@ from futuredet.choices import (  # re-exported: `from futuredet.config import Me
 from pipeline import settings
 from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable
-from pipeline.schemas import KEYFRAME_STEP_S, NUM_STEPS, ObjectClass
+from pipeline.schemas import CLASSES, KEYFRAME_STEP_S, NUM_STEPS, ObjectClass, PerClass
 
 
 @dataclass(frozen=True)
@@ -181,8 +181,8 @@ class DecodeConfig:
     nms_kernel: int = 3  # local-maximum window (output cells)
     rank: RankMode = RankMode.LAST
     max_hypotheses: int = 0  # FutureDet hypotheses kept per current detection (0 = all)
-    gate_car_m: float = 2.0  # backcast association gates
-    gate_pedestrian_m: float = 1.0
+    # backcast association gates (m), per class
+    gate_m: PerClass = field(default_factory=lambda: PerClass(car=2.0, pedestrian=1.0))
     cv_hypothesis: CvHypothesis = CvHypothesis.ALWAYS
     # with `always`: a detection whose best chain scores below this is forecast at constant
     # velocity first (0 = chains always first)
@@ -263,8 +263,8 @@ class Config:
             raise FdInputError("decode.cv_first_below must be in [0, 1]")
         if d.mode_beam < 0:
             raise FdInputError("decode.mode_beam must be ≥ 0")
-        if d.gate_car_m <= 0 or d.gate_pedestrian_m <= 0:
-            raise FdInputError("decode.gate_car_m and decode.gate_pedestrian_m must be > 0")
+        if min(d.gate_m.values(CLASSES)) <= 0:
+            raise FdInputError("decode.gate_m.car and decode.gate_m.pedestrian must be > 0")
         if self.data.nsweeps < 1:
             raise FdInputError("data.nsweeps must be ≥ 1")
         if not self.data.classes:
@@ -348,8 +348,9 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
     """A run's config record of any version → the current layout, without config_version.
 
-    Versions 0 … 3: the keys of `_V1_ADDED`, `_V2_ADDED` and `_V3_ADDED` they lack get the
-    values those runs were trained with. Version 0 (unversioned) also: the keys of
+    Versions 0 … 4: `decode.gate_car_m` / `gate_pedestrian_m` become `decode.gate_m.car` /
+    `.pedestrian`. Versions 0 … 3: the keys of `_V1_ADDED`, `_V2_ADDED` and `_V3_ADDED` they
+    lack get the values those runs were trained with. Version 0 (unversioned) also: the keys of
     `_V0_MISSING` likewise, and every other key it lacks its dataclass default, as the
     unversioned reader did. Raises FdInputError for an unknown version."""
     version = record.get("config_version", 0)
@@ -364,6 +365,12 @@ def migrate_config(record: dict[str, Any]) -> dict[str, Any]:
         out = settings.with_missing(out, {**_V1_ADDED, **_V2_ADDED})
     if version <= 3:
         out = settings.with_missing(out, _V3_ADDED)
+    if version <= 4 and isinstance(out.get("decode"), dict):  # 4 → 5: per-class gates keyed
+        d = dict(out["decode"])
+        gates = {c: d.pop(f"gate_{c}_m") for c in CLASSES if f"gate_{c}_m" in d}
+        if gates:
+            d["gate_m"] = {**to_jsonable(DecodeConfig().gate_m), **gates}
+        out = {**out, "decode": d}
     if version == 0:
         out = _with_defaults(settings.with_missing(out, _V0_MISSING), to_jsonable(Config()))
     return out

@@ -227,8 +227,7 @@ def detections_table(frames: list[Frame], results: list[list[dict]], cfg: Config
 
 def class_gates(cfg: Config) -> np.ndarray:
     """(C,) backcast association gate (m) per class index."""
-    return np.array([cfg.decode.gate_car_m if c.value == "car" else cfg.decode.gate_pedestrian_m
-                     for c in cfg.data.classes])
+    return np.array(cfg.decode.gate_m.values(cfg.data.classes))
 
 
 def associate_steps(res: list[dict], cfg: Config) -> Trajectories:

@@ -99,3 +99,35 @@ def test_unreadable_record_is_redone_and_not_ready_refused(tmp_path):
     assert state.get("s") is None and state.get("t") is None
     with pytest.raises(FdInputError, match="a stage it reads is not done"):
         state.run(Stage.of("s", {}, ready=False), lambda: None)
+
+
+def test_per_class_settings_follow_the_class_list():
+    """`PerClass` has one field per class of `CLASSES` (the one class list), so a per-class
+    setting is keyed by class; FutureDet's gates read it in `data.classes` order and a
+    version-4 run record's gate pair migrates to it."""
+    import dataclasses
+
+    from futuredet.config import (
+        Method,
+        apply_overrides,
+        config_from_json,
+        config_to_json,
+        make_config,
+    )
+    from futuredet.infer import class_gates
+    from pipeline.schemas import CLASSES, KS, ObjectClass, PerClass
+
+    assert tuple(f.name for f in dataclasses.fields(PerClass)) == CLASSES == ("car", "pedestrian")
+    assert KS == (1, 5)
+    cfg = apply_overrides(make_config(Method.FUTUREDET), ["decode.gate_m.pedestrian=0.5"])
+    assert cfg.decode.gate_m == PerClass(car=2.0, pedestrian=0.5)
+    ped_first = apply_overrides(cfg, ["data.classes=pedestrian,car"])
+    assert ped_first.data.classes == (ObjectClass.PEDESTRIAN, ObjectClass.CAR)
+    assert class_gates(ped_first).tolist() == [0.5, 2.0]
+    old = config_to_json(cfg)
+    old["config_version"] = 4
+    old["decode"] = {k: v for k, v in old["decode"].items() if k != "gate_m"} | \
+        {"gate_car_m": 3.0, "gate_pedestrian_m": 0.25}
+    assert config_from_json(old).decode.gate_m == PerClass(car=3.0, pedestrian=0.25)
+    with pytest.raises(FdInputError, match="decode.gate_m.car and decode.gate_m.pedestrian"):
+        apply_overrides(cfg, ["decode.gate_m.car=0"])
