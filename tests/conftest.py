@@ -1,10 +1,15 @@
-"""Shared fixtures: the real nuScenes scene in ../shared and a prepared workspace of it."""
+"""Shared fixtures: the real nuScenes scene in ../shared, a prepared workspace of it and the
+toy workspace (toyworld.py); the summary's list of skipped tests (see docs/testing.md).
+
+Session fixtures are read, never written: each fails its teardown when a test changed it.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+import tiny
 
 REAL_ROOT = Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"
 REAL_VERSION = "v1.0-mini"
@@ -35,4 +40,79 @@ def real_workspace(real_root, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("real_ws")
     prepare_workspace(real_root, REAL_VERSION, out, nsweeps=1, progress=False)
-    return out
+    with tiny.unchanged(out, "real_workspace"):
+        yield out
+
+
+@pytest.fixture(scope="session")
+def toy(tmp_path_factory) -> Path:
+    """The toy world of `tiny.TOY` (4 frames, 3 cars, 1 pedestrian), shared by every module
+    that only reads it; a test that writes into a workspace makes its own."""
+    from toyworld import make_toy_workspace
+
+    root = make_toy_workspace(tmp_path_factory.mktemp("toy"), **tiny.TOY)
+    with tiny.unchanged(root, "toy workspace"):
+        yield root
+
+
+# --- skips are loud: each is a guarantee not checked on this machine -------------------------
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    _module_report(terminalreporter, config)
+    skipped = terminalreporter.stats.get("skipped", [])
+    if not skipped:
+        return
+    tr = terminalreporter
+    tr.section(f"{len(skipped)} test(s) SKIPPED: what they check was NOT checked here",
+               sep="!", red=True, bold=True)
+    for rep in skipped:
+        reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
+        tr.line(f"SKIPPED {rep.nodeid}: {reason.removeprefix('Skipped: ')}", red=True)
+    if _no_skip():
+        tr.line("FD_TEST_NO_SKIP=1: the run fails because of these skips", red=True, bold=True)
+
+
+def _no_skip() -> bool:
+    import os
+
+    return os.environ.get("FD_TEST_NO_SKIP", "") not in ("", "0")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """FD_TEST_NO_SKIP=1 (e.g. in CI where the machine can mount): a skip fails the run."""
+    rep = session.config.pluginmanager.get_plugin("terminalreporter")
+    if _no_skip() and rep is not None and rep.stats.get("skipped") and exitstatus == 0:
+        session.exitstatus = 1
+
+
+# --- the fast tier covers every module --------------------------------------------------------
+
+PACKAGES = ("pipeline", "baselines", "futuredet", "trajectron", "reports", "fd")
+
+
+def _fd_modules() -> list[str]:
+    root = Path(__file__).resolve().parents[1]
+    names = []
+    for pkg in PACKAGES:
+        for p in sorted((root / pkg).rglob("*.py")):
+            parts = p.relative_to(root).with_suffix("").parts
+            names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    return names
+
+
+def _module_report(terminalreporter, config) -> None:
+    """With `-m "not slow"`: which of fd's modules this process never imported (a module no
+    fast test reaches); the tier's promise is none."""
+    import sys
+
+    if "not slow" not in (config.getoption("markexpr") or ""):
+        return
+    if terminalreporter.stats.get("failed") or not terminalreporter.stats.get("passed"):
+        return
+    mods = _fd_modules()
+    missing = [m for m in mods if m not in sys.modules]
+    tr = terminalreporter
+    tr.section("fast tier: fd modules reached", sep="-")
+    tr.line(f"{len(mods) - len(missing)} of {len(mods)} fd modules imported by the fast tier"
+            + (f"; NOT reached: {', '.join(missing)}" if missing else ""),
+            red=bool(missing), green=not missing)

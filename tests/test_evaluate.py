@@ -492,14 +492,49 @@ def _metric_dict(res):
              r["final_threshold_m"]): r["value"] for r in res.metrics.to_pylist()}
 
 
+GRID = (0.2, 0.5, 0.8)  # scores drawn from three values: ties in every case
+
+
+def _tied_case(seed: int, n_samples: int = 3):
+    """Cars and pedestrians, 1–3 hypotheses per detection (one step-0 box, futures apart),
+    detection and forecast scores drawn from GRID so that both tie."""
+    rng = np.random.default_rng(seed)
+    objs, preds = [], []
+
+    def hypotheses(s, det, xy, cls, size):
+        score = float(rng.choice(GRID))
+        for h in range(int(rng.integers(1, 4))):
+            drift = rng.normal(0, 0.8, (7, 2)) * np.arange(7)[:, None] * 0.3 * (h > 0)
+            preds.append(Pred(s, det, xy + drift, score, cls=cls, hyp=h,
+                              fscore=float(rng.choice(GRID)), size=size))
+
+    for s in range(n_samples):
+        for j in range(int(rng.integers(2, 6))):
+            cls = "pedestrian" if rng.random() < 0.4 else "car"
+            size = (0.7, 0.7) if cls == "pedestrian" else (2.0, 4.0)
+            v = rng.normal(0, 1.5 if cls == "pedestrian" else 3, 2) * (rng.random() < 0.6)
+            o = Obj(s, f"i{s}-{j}", line(*rng.uniform(-25, 25, 2), *v), cls=cls, size=size)
+            objs.append(o)
+            if rng.random() < 0.85:
+                hypotheses(s, j, np.asarray(o.xy) + rng.normal(0, 0.3, 2), cls, size)
+        for j in range(int(rng.integers(0, 3))):
+            cls = "pedestrian" if rng.random() < 0.4 else "car"
+            hypotheses(s, 100 + j, line(*rng.uniform(-25, 25, 2), *rng.normal(0, 2, 2)), cls,
+                       (0.7, 0.7) if cls == "pedestrian" else (2.0, 4.0))
+    return objs, preds
+
+
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), perm_seed=st.integers(0, 10_000))
-def test_row_permutation_does_not_change_metrics(seed, perm_seed):
-    objs, preds = _random_case(seed)
+@given(seed=st.integers(0, 10_000), perm_seed=st.integers(0, 10_000), tied=st.booleans())
+def test_row_permutation_does_not_change_metrics(seed, perm_seed, tied):
+    """Any row order gives the same metrics: continuous scores (one hypothesis, cars) and the
+    hard case, tied detection and forecast scores over several hypotheses, pedestrians too."""
+    objs, preds = (_tied_case if tied else _random_case)(seed)
     table = predictions_table(preds)
     perm = np.random.default_rng(perm_seed).permutation(table.num_rows)
-    a = _metric_dict(run(objs, table, ks=(1, 5)))
-    b = _metric_dict(run(objs, table.take(pa.array(perm)), ks=(1, 5)))
+    classes = ("car", "pedestrian")
+    a = _metric_dict(run(objs, table, ks=(1, 2, 5), classes=classes))
+    b = _metric_dict(run(objs, table.take(pa.array(perm)), ks=(1, 2, 5), classes=classes))
     assert a.keys() == b.keys()
     for key in a:
         if a[key] is None:

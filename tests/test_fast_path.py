@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tiny
 import torch
 from toyworld import make_toy_workspace
 
@@ -26,10 +27,7 @@ from futuredet.pointcache import CACHE_SUBDIR, PointCache, entry_key
 from futuredet.train import train
 from pipeline.workspace import Workspace
 
-SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
-         "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
-         "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
-         "recurrent_channels=16", "val_split=train", "train.precision=fp32"]
+SMALL = tiny.overrides("recurrent_channels=16", "val_split=train", "train.precision=fp32")
 
 
 def small(*extra: str, method: Method = Method.FUTUREDET):

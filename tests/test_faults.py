@@ -1,9 +1,10 @@
 """Faults and hostile outputs: atomic evaluation sets, workspace guards, one-line errors.
 
-Each CLI case runs `python -m fd.cli` in a subprocess and asserts the exit code (2 = bad input,
-refused before any work; 1 = the system failed the command while writing; 130 = interrupted),
-that stderr's first line starts with `fd: error:`, that no traceback is printed, and that the
-output location is unchanged (hashed before and after).
+Each CLI case runs `fd.cli.main` (in-process, `tiny.run_main`; a subprocess where the process
+is the point: kill -9, Ctrl-C, the umask) and asserts the exit code (2 = bad input, refused
+before any work; 1 = the system failed the command while writing; 130 = interrupted), that
+stderr is exactly one line `fd: error: …`, that no traceback is printed, and that the output
+location is unchanged (hashed before and after).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import tiny
 
 from pipeline.errors import FdInputError
 from pipeline.io import atomic_dir, read_json, read_table, write_bytes_atomic
@@ -52,10 +54,16 @@ def tree_hash(path: Path) -> str:
 
 def assert_one_line_error(proc, code: int = 2, contains: str = "") -> None:
     assert proc.returncode == code, (proc.returncode, proc.stderr)
-    first = proc.stderr.splitlines()[0] if proc.stderr else ""
-    assert first.startswith("fd: error:"), proc.stderr
-    assert "Traceback" not in proc.stderr, proc.stderr
-    assert contains in first, (contains, first)
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fd: error:"), proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr, proc.stderr
+    assert contains in lines[0], (contains, lines[0])
+
+
+@pytest.fixture
+def cli(capfd):
+    """cli(*args): `fd ARGS` in-process (tiny.run_main)."""
+    return lambda *args: tiny.run_main(capfd, *args)
 
 
 @pytest.fixture(scope="module")
@@ -90,10 +98,10 @@ def _set_of(out: Path) -> tuple[list[int], list[int]]:
     return sorted(cfg["ks"]), ks
 
 
-def test_second_evaluation_replaces_the_set(ws, tmp_path):
+def test_second_evaluation_replaces_the_set(ws, tmp_path, cli):
     out = tmp_path / "eval"
     for k in ("1", "1,5"):
-        proc = fd("evaluate", "--data", ws, "--predictions", preds(ws), "--k", k, "--out", out)
+        proc = cli("evaluate", "--data", ws, "--predictions", preds(ws), "--k", k, "--out", out)
         assert proc.returncode == 0, proc.stderr
         want = [int(v) for v in k.split(",")]
         assert _set_of(out) == (want, want)
@@ -163,50 +171,95 @@ def test_atomic_dir_swaps_whole_folders(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["set"]
 
 
-def test_evaluation_refuses_a_folder_with_other_files(ws, tmp_path):
+def test_evaluation_refuses_a_folder_with_other_files(ws, tmp_path, cli):
     (tmp_path / "notes.txt").write_text("mine")
     before = tree_hash(tmp_path)
-    proc = fd("evaluate", "--data", ws, "--predictions", preds(ws), "--out", tmp_path)
+    proc = cli("evaluate", "--data", ws, "--predictions", preds(ws), "--out", tmp_path)
     assert_one_line_error(proc, 2, "notes.txt")
     assert tree_hash(tmp_path) == before
 
 
 # --- 2. no output lands in a workspace table folder ------------------------------------------
 
-def _guard_cases(ws: Path) -> list[list]:
+@pytest.fixture(scope="module")
+def run(toy, tmp_path_factory) -> Path:
+    """A detector run of one step (the tiny model) on the shared toy world: `fd infer`'s
+    guard must refuse a real run, one it would otherwise run."""
+    from futuredet.train import train
+
+    out = tmp_path_factory.mktemp("faults_run") / "run"
+    train(tiny.config(None, "epochs=1", "validate=false", "num_workers=0", tiny.NO_CACHE), toy,
+          out, max_steps=1, progress=False)
+    return out
+
+
+def _guard_cases(ws: Path, run: Path, tmp: Path) -> list[tuple[list, str]]:
+    """(args, the exact error) of each command whose output would land in a workspace's
+    table folders or record; every other input is valid, so without the guard the command
+    would run and write there."""
     p = preds(ws)
+    sub = tmp / "sub.json"
+    if not sub.exists():
+        sub.write_text(json.dumps({"meta": {"use_lidar": True}, "results": {
+            t: [] for t in read_table(ws / "samples").column("sample_token").to_pylist()}}))
+
+    def table(path, folder):
+        return (f"fd: error: --out {path} lies in the table folder {folder}/ of workspace {ws}; "
+                "choose another path")
+
+    root = f"fd: error: --out {ws} is a workspace root; give a folder inside it, e.g. W/eval"
     return [
-        ["evaluate", "--data", ws, "--predictions", p, "--out", ws / "samples"],
-        ["evaluate", "--data", ws, "--predictions", p, "--out", ws / "gt_boxes" / "e"],
-        ["evaluate", "--data", ws, "--predictions", p, "--out", ws],
-        ["evaluate", "--data", ws, "--predictions", p, "--out", ws / "predictions"],
-        ["evaluate", "--data", ws, "--predictions", p, "--out", ws / "detections"],
-        ["export", "--data", ws, "--predictions", p, "--method", "simdet+cv",
-         "--out", ws / "samples" / "sub.json"],
-        ["export", "--data", ws, "--predictions", p, "--method", "simdet+cv",
-         "--out", ws / "prepare.json"],
-        ["detect", "--simulated", "--data", ws, "--out", ws / "gt_tracks" / "toy.parquet"],
-        ["run-baselines", "--data", ws, "--detections", "simdet",
-         "--out", ws / "sweeps" / "toy.parquet"],
-        ["report", "--table", "breakdown", "--eval", ws / "eval",
-         "--out", ws / "gt_boxes" / "r.md"],
-        ["prepare", "--dataroot", ws / "data", "--version", "v1.0-toy",
-         "--out", ws / "samples" / "ws2"],
-        ["synth", "--out", ws / "sweeps" / "d", "--scenes", "1"],
-        ["synth", "--out", ws, "--scenes", "1"],
-        ["train", "--data", ws, "--out", ws / "samples" / "run"],
-        ["train", "--data", ws, "--out", ws],
-        ["infer", "--run", ws / "norun", "--data", ws, "--out", ws / "gt_boxes"],
-        ["demo", "--out", ws / "gt_tracks" / "demo"],
+        (["evaluate", "--data", ws, "--predictions", p, "--out", ws / "samples"],
+         table(ws / "samples", "samples")),
+        (["evaluate", "--data", ws, "--predictions", p, "--out", ws / "gt_boxes" / "e"],
+         table(ws / "gt_boxes" / "e", "gt_boxes")),
+        (["evaluate", "--data", ws, "--predictions", p, "--out", ws], root),
+        (["evaluate", "--data", ws, "--predictions", p, "--out", ws / "predictions"],
+         (f"fd: error: --out {ws / 'predictions'} is the predictions folder of workspace {ws}; "
+          "give another folder")),
+        (["evaluate", "--data", ws, "--predictions", p, "--out", ws / "detections"],
+         (f"fd: error: --out {ws / 'detections'} is the detections folder of workspace {ws}; "
+          "give another folder")),
+        (["export", "--data", ws, "--predictions", p, "--method", "simdet+cv",
+          "--out", ws / "samples" / "sub.json"], table(ws / "samples" / "sub.json", "samples")),
+        (["export", "--data", ws, "--predictions", p, "--method", "simdet+cv",
+          "--out", ws / "prepare.json"],
+         (f"fd: error: --out {ws / 'prepare.json'} would overwrite the record of workspace "
+          f"{ws}; choose another path")),
+        (["detect", "--simulated", "--data", ws, "--out", ws / "gt_tracks" / "toy.parquet"],
+         table(ws / "gt_tracks" / "toy.parquet", "gt_tracks")),
+        (["run-baselines", "--data", ws, "--detections", "simdet",
+          "--out", ws / "sweeps" / "toy.parquet"], table(ws / "sweeps" / "toy.parquet", "sweeps")),
+        (["report", "--table", "breakdown", "--eval", ws / "eval",
+          "--out", ws / "gt_boxes" / "r.md"], table(ws / "gt_boxes" / "r.md", "gt_boxes")),
+        (["prepare", "--dataroot", ws / "data", "--version", "v1.0-toy",
+          "--out", ws / "samples" / "ws2"], table(ws / "samples" / "ws2", "samples")),
+        (["synth", "--out", ws / "sweeps" / "d", "--scenes", "1"],
+         table(ws / "sweeps" / "d", "sweeps")),
+        (["synth", "--out", ws, "--scenes", "1"], root),
+        (["train", "--data", ws, "--out", ws / "samples" / "run"],
+         table(ws / "samples" / "run", "samples")),
+        (["train", "--data", ws, "--out", ws], root),
+        (["infer", "--run", run, "--data", ws, "--out", ws / "gt_boxes"],
+         table(ws / "gt_boxes" / "run.parquet", "gt_boxes")),
+        (["infer", "--run", run, "--data", ws, "--out", ws / "gt_boxes" / "d.parquet"],
+         table(ws / "gt_boxes" / "d.parquet", "gt_boxes")),
+        (["import", sub, "--format", "nuscenes-json", "--method", "m", "--data", ws,
+          "--out", ws / "samples" / "m.parquet"], table(ws / "samples" / "m.parquet", "samples")),
+        (["import", sub, "--format", "nuscenes-json", "--method", "m", "--data", ws,
+          "--out", ws / "prepare.json"],
+         (f"fd: error: --out {ws / 'prepare.json'} would overwrite the record of workspace "
+          f"{ws}; choose another path")),
+        (["demo", "--out", ws / "gt_tracks" / "demo"], table(ws / "gt_tracks" / "demo", "gt_tracks")),
     ]
 
 
-def test_outputs_never_land_in_workspace_tables(ws):
+def test_outputs_never_land_in_workspace_tables(ws, run, tmp_path, cli):
     before = tree_hash(ws)
-    for args in _guard_cases(ws):
-        proc = fd(*args)
+    for args, message in _guard_cases(ws, run, tmp_path):
+        proc = cli(*args)
         assert_one_line_error(proc, 2)
-        assert "workspace" in proc.stderr or "folder" in proc.stderr, (args, proc.stderr)
+        assert proc.stderr.strip() == message, args
         assert tree_hash(ws) == before, args
 
 
@@ -229,9 +282,9 @@ def test_guard_resolves_symlinks(ws, tmp_path):
     (["--horizon-steps", "7"], "horizon-steps"),
     (["--horizon-steps", "99999999999999999999999"], "horizon-steps"),
 ])
-def test_evaluate_bounds(ws, tmp_path, args, contains):
+def test_evaluate_bounds(ws, tmp_path, args, contains, cli):
     out = tmp_path / "e"
-    proc = fd("evaluate", "--data", ws, "--predictions", preds(ws), "--out", out, *args)
+    proc = cli("evaluate", "--data", ws, "--predictions", preds(ws), "--out", out, *args)
     assert_one_line_error(proc, 2, contains)
     assert not out.exists()
 
@@ -252,20 +305,20 @@ def test_evaluate_bounds(ws, tmp_path, args, contains):
     (["detect", "--simulated", "--seed", "99999999999999999999999"], "--seed"),
     (["demo", "--workers", "0"], "--workers"),
 ])
-def test_option_bounds(ws, tmp_path, args, contains):
+def test_option_bounds(ws, tmp_path, args, contains, cli):
     out = tmp_path / "out"
     base = {"train": ["--data", ws, "--out", out],
             "infer": ["--run", tmp_path / "run", "--data", ws, "--out", out / "x.parquet"],
             "prepare": ["--dataroot", ws / "data", "--version", "v1.0-toy", "--out", out],
             "synth": ["--out", out], "detect": ["--data", ws, "--out", out / "d.parquet"],
             "demo": ["--out", out]}[args[0]]
-    proc = fd(args[0], *base, *args[1:])
+    proc = cli(args[0], *base, *args[1:])
     assert_one_line_error(proc, 2, contains)
     assert not out.exists()
 
 
-def test_bounds_are_in_help():
-    text = fd("evaluate", "--help").stdout + fd("train", "--help").stdout
+def test_bounds_are_in_help(cli):
+    text = cli("evaluate", "--help").stdout + cli("train", "--help").stdout
     assert "1..100" in text and "cuda:N" in text and "1<=x<=10000" in text
 
 
@@ -281,7 +334,7 @@ def test_deep_json_is_one_error(tmp_path):
         read_json(tmp_path / "bad.json", "config")
 
 
-def test_corrupt_table_fails_only_queries_that_read_it(ws, tmp_path):
+def test_corrupt_table_fails_only_queries_that_read_it(ws, tmp_path, cli):
     import shutil
 
     w = tmp_path / "w"
@@ -290,21 +343,21 @@ def test_corrupt_table_fails_only_queries_that_read_it(ws, tmp_path):
         (shutil.copytree if src.is_dir() else shutil.copy)(src, w / name)
     bad = w / "gt_tracks" / "toy.parquet"
     bad.write_bytes(bad.read_bytes()[:100])  # truncated: no footer
-    ok = fd("query", "-w", w, "SELECT count(*) AS n FROM samples", "--format", "json")
+    ok = cli("query", "-w", w, "SELECT count(*) AS n FROM samples", "--format", "json")
     assert ok.returncode == 0, ok.stderr
     assert json.loads(ok.stdout)[0]["n"] == 12
-    proc = fd("query", "-w", w, "SELECT sample_token FROM gt_tracks")
+    proc = cli("query", "-w", w, "SELECT sample_token FROM gt_tracks")
     assert_one_line_error(proc, 2, "cannot read table gt_tracks")
     assert str(bad) in proc.stderr
 
 
-def test_report_reads_past_a_corrupt_matches_file(ws, tmp_path):
+def test_report_reads_past_a_corrupt_matches_file(ws, tmp_path, cli):
     import shutil
 
     e = tmp_path / "eval"
     shutil.copytree(ws / "eval", e)
     (e / "matches.parquet").write_bytes(b"PAR1 not parquet")
-    proc = fd("report", "--table", "breakdown", "--eval", e)
+    proc = cli("report", "--table", "breakdown", "--eval", e)
     assert proc.returncode == 0, proc.stderr
     assert "cv" in proc.stdout
 
@@ -334,9 +387,9 @@ def test_stale_temporaries_are_removed_by_the_next_write(tmp_path):
     assert not any(p.exists() for p in stale) and keep.exists()
 
 
-def test_failed_command_leaves_no_output_folder(ws, tmp_path):
+def test_failed_command_leaves_no_output_folder(ws, tmp_path, cli):
     out = tmp_path / "a" / "b" / "eval"
-    proc = fd("evaluate", "--data", ws, "--predictions", tmp_path / "missing.parquet",
+    proc = cli("evaluate", "--data", ws, "--predictions", tmp_path / "missing.parquet",
               "--out", out)
     assert_one_line_error(proc, 2)
     assert not (tmp_path / "a").exists()
@@ -380,33 +433,32 @@ def _write_cases(ws: Path, where: Path) -> list[tuple[list, Path]]:
     ]
 
 
-def test_read_only_output_location(ws, mounts):
+def test_read_only_output_location(ws, mounts, cli):
     ro, _ = mounts
     for args, _target in _write_cases(ws, ro):
-        proc = fd(*args)
+        proc = cli(*args)
         assert_one_line_error(proc, 2)
         assert list(ro.iterdir()) == []
 
 
-def test_full_output_location(ws, mounts, tmp_path):
+def test_full_output_location(ws, mounts, tmp_path, cli):
     _, full = mounts
     (full / "filler").write_bytes(b"x" * 60_000)
     try:
         for args, target in _write_cases(ws, full)[:4]:
-            proc = fd(*args)
+            proc = cli(*args)
             assert_one_line_error(proc, 1, f"cannot write {target}: No space left on device")
             assert sorted(p.name for p in full.iterdir()) == ["filler"]
     finally:
         (full / "filler").unlink()
 
 
-def test_ctrl_c_in_query_exits_130(ws):
+def test_ctrl_c_in_query_exits_130(ws, tmp_path):
     import time
 
-    proc = subprocess.Popen([sys.executable, "-m", "fd.cli", "query", "-w", str(ws),
-                             "SELECT count(*) FROM range(100000000000) t(x) WHERE x % 7 = 3"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3)
+    proc = tiny.start_when_ready(tmp_path / "ready", "query", "-w", ws,
+                                 "SELECT count(*) FROM range(100000000000) t(x) WHERE x % 7 = 3")
+    time.sleep(1.5)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

@@ -1,10 +1,13 @@
-"""Hostile input and faults (issue 16): every command as a subprocess.
+"""Hostile input and faults (issue 16): every command, bad input in-process through
+`fd.cli.main` (as the console script runs it), faults in a subprocess where the process is the
+point (kill -9, Ctrl-C, a full or read-only file system seen by a fresh process).
 
-Bad input: exit 2, stderr's first line `fd: error: …`, no traceback, nothing written or changed
-(every file and folder under the test's folder, the workspace copy included, hashed before and
-after). Faults: read-only and full output locations (tmpfs mounts; skipped where mounting is not
-allowed), corrupt Parquet / checkpoint / config, a truncated scene, Ctrl-C, kill -9 at several
-points of prepare / evaluate / train / infer followed by a rerun equal to a clean run.
+Bad input: exit 2, stderr exactly one line `fd: error: …`, no traceback, nothing written or
+changed (every file and folder under the test's folder, the workspace copy included, hashed
+before and after). Faults: read-only and full output locations (tmpfs mounts; where mounting is
+not allowed they skip, listed loudly in the summary), corrupt Parquet / checkpoint / config, a
+truncated scene, Ctrl-C, kill -9 at several points of prepare / evaluate / train and inside
+infer's write, each followed by a rerun equal to a clean run.
 
 Inputs are built once per module: a 3-scene × 6 s simulated world (8 beams) prepared with 2
 sweeps, its simulated detections, baselines and evaluation; the toy world of toyworld.py and a
@@ -27,19 +30,17 @@ from types import SimpleNamespace
 
 import pyarrow.parquet as pq
 import pytest
+import tiny
 from toyworld import make_toy_workspace
 
 FD = [sys.executable, "-m", "fd.cli"]
 PROGRESS = re.compile(r"\d+%\|")  # a tqdm bar drawn before the error: not a message line
 SYNTH = ["--scenes", "3", "--duration-s", "6", "--beams", "8", "--azimuth-steps", "250"]
 TABLES = ("samples", "sweeps", "gt_tracks", "gt_boxes")
-TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
-       "car_speed_max_mps": 2.0}
-SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
-         "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
-         "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
-         "num_workers=0", "val_split=train", "validate=false"]
-SETS = [a for s in SMALL for a in ("--set", s)]
+TOY = tiny.TOY
+# the shared toy world is read, never written: no point cache in it
+SMALL = tiny.overrides("num_workers=0", "val_split=train", "validate=false", tiny.NO_CACHE)
+SETS = tiny.sets(SMALL)
 
 
 def fd(*args, timeout: float = 120, check: bool = False) -> subprocess.CompletedProcess:
@@ -78,7 +79,18 @@ def assert_one_line_error(proc, code: int | tuple = 2) -> None:
     assert proc.returncode in codes, f"exit {proc.returncode}\n{text[-3000:]}"
     assert "Traceback" not in text, text[-3000:]
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and not PROGRESS.search(ln)]
-    assert lines and lines[0].startswith("fd: error: "), proc.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("fd: error: "), proc.stderr[-3000:]
+
+
+@pytest.fixture
+def cli(capfd):
+    """cli(*args, check=False): `fd ARGS` in-process (tiny.run_main); check: exit 0."""
+    def run(*args, check: bool = False) -> subprocess.CompletedProcess:
+        proc = tiny.run_main(capfd, *args)
+        if check:
+            assert proc.returncode == 0, proc.stderr[-3000:]
+        return proc
+    return run
 
 
 def temp_leftovers(root: Path) -> list[str]:
@@ -116,23 +128,21 @@ def appears(pattern_root: Path, pattern: str):
 def world(tmp_path_factory) -> SimpleNamespace:
     root = tmp_path_factory.mktemp("hostile_world")
     ds, ws = root / "ds", root / "ws"
-    fd("synth", "--out", ds, *SYNTH, "--workers", "2", check=True)
-    fd("prepare", "--dataroot", ds, "--version", "v1.0-synth", "--out", ws, "--nsweeps", "2",
-       check=True)
+    tiny.main_ok("synth", "--out", ds, *SYNTH, "--workers", "2")
+    tiny.main_ok("prepare", "--dataroot", ds, "--version", "v1.0-synth", "--out", ws,
+                 "--nsweeps", "2")
     tables = root / "tables"  # the clean prepare, before anything else is written
     shutil.copytree(ws, tables)
-    fd("detect", "--simulated", "--data", ws, "--split", "val", check=True)
-    fd("run-baselines", "--data", ws, "--detections", "simdet", "--split", "val", check=True)
-    fd("evaluate", "--data", ws, "--predictions", ws / "predictions" / "simdet-baselines.parquet",
-       "--out", ws / "eval", check=True)
+    tiny.main_ok("detect", "--simulated", "--data", ws, "--split", "val")
+    tiny.main_ok("run-baselines", "--data", ws, "--detections", "simdet", "--split", "val")
+    tiny.main_ok("evaluate", "--data", ws, "--predictions",
+                 ws / "predictions" / "simdet-baselines.parquet", "--out", ws / "eval")
     samples = pq.read_table(ws / "samples").to_pylist()
     return SimpleNamespace(ds=ds, ws=ws, tables=tables, samples=samples,
                            val=[s["sample_token"] for s in samples if s["split"] == "val"])
 
 
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory) -> Path:
-    return make_toy_workspace(tmp_path_factory.mktemp("hostile_toy"), **TOY)
+# `toy`: the session's shared toy workspace (conftest.py), read only
 
 
 @pytest.fixture(scope="module")
@@ -140,9 +150,9 @@ def trained(toy, tmp_path_factory) -> SimpleNamespace:
     """A detector run of 4 steps (2 epochs of 2) and its detections on the toy world."""
     root = tmp_path_factory.mktemp("hostile_run")
     run = root / "run"
-    fd("train", "--data", toy, "--out", run, "--max-steps", "4", *SETS, check=True)
+    tiny.main_ok("train", "--data", toy, "--out", run, "--max-steps", "4", *SETS)
     det = root / "det.parquet"
-    fd("infer", "--run", run, "--data", toy, "--split", "train", "--out", det, check=True)
+    tiny.main_ok("infer", "--run", run, "--data", toy, "--split", "train", "--out", det)
     return SimpleNamespace(run=run, det=det)
 
 
@@ -419,11 +429,11 @@ BAD = {
 
 
 @pytest.mark.parametrize("case", list(BAD))
-def test_bad_input_one_line_nothing_written(case, world, tmp_path, request):
+def test_bad_input_one_line_nothing_written(case, world, tmp_path, request, capfd):
     c = Ctx(tmp_path, world, request)
     args = BAD[case](c)
     before = snapshot(tmp_path)
-    proc = fd(*args)
+    proc = tiny.run_main(capfd, *args)
     assert_one_line_error(proc)
     after_ = snapshot(tmp_path)
     changed = sorted(k for k in before.keys() | after_.keys() if before.get(k) != after_.get(k))
@@ -434,24 +444,24 @@ def test_bad_input_one_line_nothing_written(case, world, tmp_path, request):
 # faults: corrupt or truncated files, read-only and full output locations
 
 
-def test_corrupt_parquet_untouched_by_query_and_report(world, tmp_path):
+def test_corrupt_parquet_untouched_by_query_and_report(world, tmp_path, cli):
     """A corrupt file in predictions/ does not break a query or a report that never reads it."""
     ws = shutil.copytree(world.ws, tmp_path / "ws")
     garbage(ws / "predictions" / "bad.parquet")
     before = snapshot(ws)
-    q = fd("query", "-w", ws, "SELECT count(*) AS n FROM samples", "--format", "csv")
+    q = cli("query", "-w", ws, "SELECT count(*) AS n FROM samples", "--format", "csv")
     assert q.returncode == 0, q.stderr
     assert q.stdout.split() == ["n", str(len(world.samples))]
-    r = fd("report", "--table", "results", "--workspace", ws)
+    r = cli("report", "--table", "results", "--workspace", ws)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     assert snapshot(ws) == before
 
 
-def test_truncated_scene_is_rebuilt_on_rerun(world, tmp_path):
+def test_truncated_scene_is_rebuilt_on_rerun(world, tmp_path, cli):
     ws = shutil.copytree(world.tables, tmp_path / "ws")
     victim = min((ws / "samples").glob("*.parquet"))
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
-    proc = fd("prepare", "--dataroot", world.ds, "--version", "v1.0-synth", "--out", ws,
+    proc = cli("prepare", "--dataroot", world.ds, "--version", "v1.0-synth", "--out", ws,
               "--nsweeps", "2")
     assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert_same_prepare(ws, world.tables)
@@ -518,46 +528,46 @@ def _fault_ws(world, tmp_path) -> Path:
 
 
 @pytest.mark.parametrize("command", list(FAULT_OUT))
-def test_read_only_output_location(command, world, tmp_path, mount):
+def test_read_only_output_location(command, world, tmp_path, mount, cli):
     ro = mount("ro", "1m", ro=True)
     ws = _fault_ws(world, tmp_path)
     before = snapshot(ws)
-    proc = fd(*FAULT_OUT[command](ws, ro))
+    proc = cli(*FAULT_OUT[command](ws, ro))
     assert_one_line_error(proc, (1, 2))  # 2: refused up front; 1: an OSError while writing
     assert snapshot(ws) == before and not any(ro.iterdir())
 
 
 @pytest.mark.parametrize("command", ["export", "import", "run-baselines", "prepare", "evaluate"])
-def test_full_output_location(command, world, tmp_path, mount):
+def test_full_output_location(command, world, tmp_path, mount, cli):
     full = mount("full", "256k")
     ws = _fault_ws(world, tmp_path)
     fill(full)
     before = snapshot(ws)
-    proc = fd(*FAULT_OUT[command](ws, full))
+    proc = cli(*FAULT_OUT[command](ws, full))
     assert_one_line_error(proc, (1, 2))  # 2: refused up front; 1: an OSError while writing
     assert snapshot(ws) == before
     assert [p.name for p in full.iterdir()] == ["filler"]  # no temp file, no empty folder
 
 
-def test_full_disk_second_evaluation_keeps_first_set(world, tmp_path, mount):
+def test_full_disk_second_evaluation_keeps_first_set(world, tmp_path, mount, cli):
     full = mount("full", "16m")
     ws = shutil.copytree(world.ws, tmp_path / "ws")
     preds = ws / "predictions" / "simdet-baselines.parquet"
-    fd("evaluate", "--data", ws, "--predictions", preds, "--out", full / "e", check=True)
+    cli("evaluate", "--data", ws, "--predictions", preds, "--out", full / "e", check=True)
     first = snapshot(full / "e")
     fill(full)
-    proc = fd("evaluate", "--data", ws, "--predictions", preds, "--k", "1", "--out", full / "e")
+    proc = cli("evaluate", "--data", ws, "--predictions", preds, "--k", "1", "--out", full / "e")
     assert_one_line_error(proc, (1, 2))  # 2: refused up front; 1: an OSError while writing
     assert snapshot(full / "e") == first
     (full / "filler").unlink()
-    r = fd("report", "--table", "results", "--eval", full / "e", "--k", "5")
+    r = cli("report", "--table", "results", "--eval", full / "e", "--k", "5")
     assert r.returncode == 0, r.stderr
 
 
-def test_ctrl_c_in_query_is_one_line(world):
-    p = start("query", "-w", world.ws,
-              "SELECT count(*) FROM range(100000000000) t(a) WHERE a % 7 = 3")
-    time.sleep(3.0)
+def test_ctrl_c_in_query_is_one_line(world, tmp_path):
+    p = tiny.start_when_ready(tmp_path / "ready", "query", "-w", world.ws,
+                              "SELECT count(*) FROM range(100000000000) t(a) WHERE a % 7 = 3")
+    time.sleep(1.5)
     assert p.poll() is None, p.communicate()
     p.send_signal(signal.SIGINT)
     try:
@@ -571,28 +581,38 @@ def test_ctrl_c_in_query_is_one_line(world):
     assert len(err.strip().splitlines()) == 1, err
 
 
-def test_ctrl_c_in_train_exits_130_after_checkpoint(toy, tmp_path):
-    run = tmp_path / "run"
-    p = start("train", "--data", toy, "--out", run, "--epochs", "200", *SETS)
-    wait_then_kill_ok = False
+def test_ctrl_c_in_train_exits_130_after_checkpoint(tmp_path):
+    """Ctrl-C mid-epoch: exit 130 and a checkpoint of the step reached, not the epoch-end one
+    (12 one-frame steps an epoch, so the interrupt lands inside the second epoch)."""
+    import torch
+
+    toy = make_toy_workspace(tmp_path / "toy", **{**TOY, "frames": 12})
+    run, ckpt = tmp_path / "run", tmp_path / "run" / "checkpoints" / "last.pt"
+    p = start("train", "--data", toy, "--out", run, "--epochs", "200", *SETS,
+              "--set", "batch_size=1")
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 60 and p.poll() is None:
-        if (run / "checkpoints" / "last.pt").exists():
-            wait_then_kill_ok = True
-            break
+    while time.monotonic() - t0 < 300 and p.poll() is None and not ckpt.exists():
         time.sleep(0.02)
-    assert wait_then_kill_ok, "no checkpoint appeared"
+    if not ckpt.exists():
+        p.kill()
+        pytest.fail(f"no checkpoint appeared: {p.communicate()[1][-3000:]}")
+    epoch_end = torch.load(ckpt, weights_only=True)["position"]
+    assert epoch_end["step_in_epoch"] == 0 and epoch_end["global_step"] == 12, epoch_end
+    time.sleep(1.0)  # a few steps into the second epoch
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, err[-3000:]
     assert "Traceback" not in out + err
-    assert (run / "checkpoints" / "last.pt").exists()
-    import torch
-
-    assert torch.load(run / "checkpoints" / "last.pt", weights_only=True)  # a whole checkpoint
+    reached = int(re.search(r"optimizer steps\D+(\d+)", out).group(1))
+    saved = torch.load(ckpt, weights_only=True)["position"]  # a whole checkpoint
+    # the Ctrl-C save: the step the run reached (without it, last.pt stays at step 12)
+    assert saved["global_step"] == reached, (saved, reached)
+    assert saved == {"epoch": reached // 12, "step_in_epoch": reached % 12,
+                     "global_step": reached}
 
 
 def test_dataloader_worker_error_is_one_line(tmp_path):
+    """A subprocess: a DataLoader worker is forked from the command's process."""
     toy = make_toy_workspace(tmp_path / "toy", **TOY)
     victim = sorted((toy / "data" / "sweeps").rglob("*.bin"))[1]
     victim.write_bytes(victim.read_bytes()[:13])  # not a whole number of points
@@ -602,20 +622,26 @@ def test_dataloader_worker_error_is_one_line(tmp_path):
     assert_one_line_error(proc, (1, 2))  # 2: refused up front; 1: an OSError while writing
 
 
-@pytest.mark.parametrize("command", ["detect", "evaluate"])
-def test_outputs_follow_the_umask(command, world, toy, tmp_path):
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_outputs_follow_the_umask(mask, world, tmp_path):
+    """Files 0o666 and folders 0o777 less the umask: a table (detect), an evaluation set (a
+    folder written as a whole) and the folders created on the way."""
     ws = shutil.copytree(world.ws, tmp_path / "ws")
-    args = {"detect": ["detect", "--simulated", "--data", ws, "--split", "val",
-                       "--out", tmp_path / "o" / "d.parquet"],
-            "evaluate": ["evaluate", "--data", ws, "--predictions",
-                         ws / "predictions" / "simdet-baselines.parquet", "--out", tmp_path / "o"],
-            "train": ["train", "--data", toy, "--out", tmp_path / "o", "--max-steps", "1", *SETS]}
-    proc = subprocess.run([*FD, *map(str, args[command])], capture_output=True, text=True,
-                          preexec_fn=lambda: os.umask(0o022), timeout=120, check=False)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    modes = {str(p): oct(p.stat().st_mode & 0o777) for p in (tmp_path / "o").rglob("*")
-             if p.is_file()}
-    assert modes and set(modes.values()) == {"0o644"}, modes
+    o = tmp_path / "o"
+    for args in (["detect", "--simulated", "--data", ws, "--split", "val",
+                  "--out", o / "det" / "d.parquet"],
+                 ["evaluate", "--data", ws, "--predictions",
+                  ws / "predictions" / "simdet-baselines.parquet", "--out", o / "eval"]):
+        proc = subprocess.run([*FD, *map(str, args)], capture_output=True, text=True,
+                              preexec_fn=lambda: os.umask(mask), timeout=120, check=False)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    files = {p.relative_to(o).as_posix(): oct(p.stat().st_mode & 0o777)
+             for p in o.rglob("*") if p.is_file()}
+    dirs = {p.relative_to(tmp_path).as_posix(): oct(p.stat().st_mode & 0o777)
+            for p in (o, *o.rglob("*")) if p.is_dir()}
+    assert {"det/d.parquet", "eval/metrics.parquet", "eval/evaluate.json"} <= files.keys()
+    assert set(files.values()) == {oct(0o666 & ~mask)}, files
+    assert dirs.keys() == {"o", "o/det", "o/eval"} and set(dirs.values()) == {oct(0o777 & ~mask)}, dirs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -634,7 +660,7 @@ def assert_same_prepare(ws: Path, clean: Path) -> None:
 
 
 @pytest.mark.parametrize("point", ["first-samples-file", "first-gt-boxes-file", "1.6s"])
-def test_kill_prepare_then_rerun(point, world, tmp_path):
+def test_kill_prepare_then_rerun(point, world, tmp_path, cli):
     ws = tmp_path / "ws"
     args = ["prepare", "--dataroot", world.ds, "--version", "v1.0-synth", "--out", ws,
             "--nsweeps", "2"]
@@ -642,7 +668,7 @@ def test_kill_prepare_then_rerun(point, world, tmp_path):
              "first-gt-boxes-file": appears(ws, "gt_boxes/*.parquet"),
              "1.6s": after(1.6)}[point]
     assert wait_then_kill(start(*args), until), "prepare ended before the kill"
-    proc = fd(*args)
+    proc = cli(*args)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_prepare(ws, world.tables)
 
@@ -651,13 +677,13 @@ EVAL_FILES = ("metrics.parquet", "matches.parquet")
 
 
 @pytest.mark.parametrize("delay_s", [0.9, 1.2, 1.5])
-def test_kill_evaluate_then_rerun(delay_s, world, tmp_path):
+def test_kill_evaluate_then_rerun(delay_s, world, tmp_path, cli):
     ws = shutil.copytree(world.ws, tmp_path / "ws")
     shutil.rmtree(ws / "eval")
     args = ["evaluate", "--data", ws, "--predictions",
             ws / "predictions" / "simdet-baselines.parquet", "--out", ws / "eval"]
     wait_then_kill(start(*args), after(delay_s))
-    fd(*args, check=True)
+    cli(*args, check=True)
     for f in EVAL_FILES:
         assert (ws / "eval" / f).read_bytes() == (world.ws / "eval" / f).read_bytes(), f
     a, b = (json.loads((p / "eval" / "evaluate.json").read_text()) for p in (ws, world.ws))
@@ -666,11 +692,11 @@ def test_kill_evaluate_then_rerun(delay_s, world, tmp_path):
 
 
 @pytest.mark.parametrize("delay_s", [1.0, 1.3, 1.6])
-def test_kill_second_evaluation_leaves_a_whole_set(delay_s, world, tmp_path):
+def test_kill_second_evaluation_leaves_a_whole_set(delay_s, world, tmp_path, cli):
     """A second evaluation into the same --out, killed: the set is the old one or the new one."""
     ws = shutil.copytree(world.ws, tmp_path / "ws")
     preds = ws / "predictions" / "simdet-baselines.parquet"
-    fd("evaluate", "--data", ws, "--predictions", preds, "--k", "1", "--out", tmp_path / "new",
+    cli("evaluate", "--data", ws, "--predictions", preds, "--k", "1", "--out", tmp_path / "new",
        check=True)
     sets = [{f: (d / f).read_bytes() for f in EVAL_FILES} for d in (ws / "eval", tmp_path / "new")]
     wait_then_kill(start("evaluate", "--data", ws, "--predictions", preds, "--k", "1",
@@ -679,7 +705,7 @@ def test_kill_second_evaluation_leaves_a_whole_set(delay_s, world, tmp_path):
     assert now in sets, "a mixed set of old and new evaluation files"
     ks = json.loads((ws / "eval" / "evaluate.json").read_text())["config"].get("ks")
     assert ks == [[1, 5], [1]][sets.index(now)]  # evaluate.json belongs to the same set
-    r = fd("report", "--table", "results", "--workspace", ws, "--k", "1")
+    r = cli("report", "--table", "results", "--workspace", ws, "--k", "1")
     assert r.returncode == 0, r.stderr
 
 
@@ -698,7 +724,7 @@ def _train_log(run: Path) -> list:
 
 
 @pytest.mark.parametrize("point", ["config", "gt-database", "first-checkpoint"])
-def test_kill_train_then_rerun(point, toy, trained, tmp_path):
+def test_kill_train_then_rerun(point, toy, trained, tmp_path, cli):
     import torch
 
     run = tmp_path / "run"
@@ -708,7 +734,7 @@ def test_kill_train_then_rerun(point, toy, trained, tmp_path):
              "first-checkpoint": appears(run, "checkpoints/last.pt")}[point]
     assert wait_then_kill(start(*args), until), "train ended before the kill"
     resume = ["--resume"] if (run / "checkpoints" / "last.pt").exists() else []
-    fd(*(args[:5] + ["--resume", "--max-steps", "4"] if resume else args), check=True)
+    cli(*(args[:5] + ["--resume", "--max-steps", "4"] if resume else args), check=True)
     clean, got = _weights(trained.run), _weights(run)
     assert clean.keys() == got.keys()
     assert all(torch.equal(clean[k], got[k]) for k in clean)
@@ -716,11 +742,32 @@ def test_kill_train_then_rerun(point, toy, trained, tmp_path):
     assert not temp_leftovers(run), temp_leftovers(run)
 
 
-@pytest.mark.parametrize("delay_s", [2.0, 3.0])
-def test_kill_infer_then_rerun(delay_s, toy, trained, tmp_path):
-    out = tmp_path / "det.parquet"
+# `fd infer` killed from inside its one table write: before the bytes (an empty temp file) or
+# after them, before the rename (a whole temp file). pyarrow's write_table is the write.
+INFER_KILLER = """
+import os, signal, sys
+import pyarrow.parquet as pq
+from fd.cli import main
+real = pq.write_table
+def write_then_die(table, where, *a, **k):
+    if sys.argv[1] == "after-bytes":
+        real(table, where, *a, **k)
+    os.kill(os.getpid(), signal.SIGKILL)
+pq.write_table = write_then_die
+main(sys.argv[2:])
+"""
+
+
+@pytest.mark.parametrize("point", ["before-bytes", "after-bytes"])
+def test_kill_infer_then_rerun(point, toy, trained, tmp_path, cli):
+    out = tmp_path / "out" / "det.parquet"
     args = ["infer", "--run", trained.run, "--data", toy, "--split", "train", "--out", out]
-    wait_then_kill(start(*args), after(delay_s))
-    fd(*args, check=True)
+    proc = subprocess.run([sys.executable, "-c", INFER_KILLER, point, *map(str, args)],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    stale = temp_leftovers(tmp_path)
+    assert not out.exists() and [Path(s).name.startswith(".det.parquet.") for s in stale] == [True]
+    assert (Path(stale[0]).stat().st_size > 0) == (point == "after-bytes")
+    cli(*args, check=True)
     assert out.read_bytes() == trained.det.read_bytes()
     assert not temp_leftovers(tmp_path), temp_leftovers(tmp_path)

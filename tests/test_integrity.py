@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -271,16 +272,19 @@ def test_run_baselines_refuses_invalid_detections(tmp_path):
 
 # --- pictures that agree with the numbers ---------------------------------------------------
 
-def test_pr_plot_draws_the_precision_ap_integrates(real_workspace, tmp_path):
+def test_pr_plot_draws_the_precision_ap_integrates(real_workspace, tmp_path, monkeypatch):
     """On a real evaluation, the plotted precision at the 101 recall points is the precision
     the evaluator's AP_f averages: for every method, threshold pair and subclass panel,
-    mean(max(p − 0.1, 0)) over recall > 0.1, / 0.9, equals the AP_f of metrics.parquet."""
+    mean(max(p − 0.1, 0)) over recall > 0.1, / 0.9, equals the AP_f of metrics.parquet —
+    both for `pr_curve` and for the line `plot_pr` draws (read back from the figure)."""
     import shutil
 
+    import reports.plots as plots_mod
     from pipeline.evaluate import evaluate_workspace
     from pipeline.simdet import write_simdet
     from reports.plots import _PR_SQL, RECALLS, SUBCLASS_PANELS, plot_pr, pr_curve
     from reports.query import connect, execute
+    from reports.render import DAGGER
 
     w = tmp_path / "real"
     shutil.copytree(real_workspace, w)
@@ -308,3 +312,39 @@ def test_pr_plot_draws_the_precision_ap_integrates(real_workspace, tmp_path):
             checked += 1
     assert checked >= 2 * 2 * 4 * 4 and rising
     assert plot_pr(workspace=w, cls="pedestrian").stat().st_size > 20_000
+
+    drawn: list[dict] = []  # per figure: panel → method → (x, y) of its line
+
+    def capture(fig, out):
+        drawn.append({ax.get_title().split(" (")[0]: {
+            ln.get_label().removesuffix(DAGGER): (ln.get_xdata(), ln.get_ydata())
+            for ln in ax.get_lines() if not ln.get_label().startswith("_")}
+            for ax in fig.axes})
+        plots_mod._plt().close(fig)
+        return Path(out)
+
+    monkeypatch.setattr(plots_mod, "_save", capture)
+    drawn_checked = 0
+    for cls in ("car", "pedestrian"):
+        per_threshold = []
+        for t in sorted({r["threshold_m"] for r in metrics
+                         if r["class"] == cls and r["threshold_m"] is not None}):
+            plot_pr(workspace=w, cls=cls, threshold_m=t)
+            panels = drawn[-1]
+            assert sorted(panels) == sorted(SUBCLASS_PANELS)
+            per_threshold.append(panels)
+            for r in metrics:
+                if (r["class"], r["metric"], r["k"], r["threshold_m"]) != (cls, "AP_f", 1, t) \
+                        or r["subclass"] not in SUBCLASS_PANELS:
+                    continue
+                x, y = panels[r["subclass"]][r["method"]]
+                assert np.array_equal(x, RECALLS)
+                ap = float(np.mean(np.maximum(y[RECALLS > 0.1 + 1e-9] - 0.1, 0))) / 0.9
+                assert ap == pytest.approx(r["value"], abs=1e-12), (r, "as drawn")
+                drawn_checked += 1
+        plot_pr(workspace=w, cls=cls)  # the default figure: the mean over thresholds
+        for sub, lines in drawn[-1].items():
+            for method, (_, y) in lines.items():
+                want = np.mean([p[sub][method][1] for p in per_threshold], axis=0)
+                np.testing.assert_allclose(y, want, rtol=0, atol=1e-12)
+    assert drawn_checked >= 2 * 2 * 4 * 4

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tiny
 import torch
+from tiny import unchanged
 from toyworld import add_toy_map, make_toy_workspace
 from typer.testing import CliRunner
 
@@ -39,12 +41,8 @@ from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable
 from pipeline.workspace import Workspace
 
-SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
-         "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
-         "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
-         "num_workers=0", "validate=false"]
-TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
-       "car_speed_max_mps": 2.0, "ego_xy": (40.0, 40.0)}
+SMALL = tiny.overrides("num_workers=0", "validate=false", tiny.NO_CACHE)  # map_world is shared
+TOY = {**tiny.TOY, "ego_xy": (40.0, 40.0)}
 V1_CONFIG = Path(__file__).parent / "data" / "futuredet_config_v1.json"
 
 
@@ -61,7 +59,8 @@ def map_world(tmp_path_factory) -> Path:
     written after it is made."""
     root = make_toy_workspace(tmp_path_factory.mktemp("map_toy"), **TOY)
     add_toy_map(root, _road_mask())
-    return root
+    with unchanged(root, "map_world"):
+        yield root
 
 
 def _args(*extra: str) -> list[str]:

@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+import tiny
 import torch
 import torch.distributed as dist
 from toyworld import make_toy_workspace
@@ -29,21 +30,13 @@ from pipeline.schemas import DETECTIONS, PREDICTIONS, TRAIN_LOG
 from pipeline.workspace import Workspace
 from reports.plots import plot_bev
 
-SMALL = ["x_min_m=-12.8", "x_max_m=12.8", "y_min_m=-12.8", "y_max_m=12.8", "pillar_m=0.2",
-         "pfn_channels=16", "layer_nums=1,1", "layer_strides=1,2", "layer_channels=16,32",
-         "up_channels=32,32", "out_stride=1", "head_channels=32", "head_conv_channels=16",
-         "num_workers=0", "val_split=train"]
+# the shared toy is never written: no point cache in it
+SMALL = tiny.overrides("num_workers=0", "val_split=train", tiny.NO_CACHE)
+TOY = tiny.TOY
 
 
-TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
-       "car_speed_max_mps": 2.0}
-
-
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory) -> Path:
-    """A toy workspace shared by the module's tests: never written after it is made (a test
-    that writes into a workspace makes its own)."""
-    return make_toy_workspace(tmp_path_factory.mktemp("toy"), **TOY)
+# `toy`: the session's shared toy workspace (conftest.py); a test that writes into a
+# workspace makes its own
 
 
 def small(*extra: str, method: Method = Method.DETECTOR):
@@ -375,5 +368,6 @@ def test_failed_validation_is_null_with_a_reason(toy, tmp_path, monkeypatch):
     rows = [row for row in pq.read_table(tmp_path / "run" / "train_log.parquet").to_pylist()
             if row["split"] == "val"]
     assert rows and all(row["value"] is None for row in rows)  # not 0.0: no AP was measured
-    if "note" in TRAIN_LOG.names:
-        assert all("FdInputError: predictions cover 1" in row["note"] for row in rows)
+    assert "note" in TRAIN_LOG.names
+    assert all(row["note"] == "validation failed: FdInputError: predictions cover 1 of the 4 "
+               "samples" for row in rows), rows

@@ -12,6 +12,9 @@ Golden values (history; change only with a reason):
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from unittest import mock
 
 import duckdb
@@ -190,23 +193,32 @@ def test_bad_input_writes_nothing(real_root, tmp_path, kwargs, message):
 
 
 def test_unwritable_output(real_root, tmp_path):
+    """An output folder this process cannot write: chmod 0o500 where that binds (not root);
+    as root (who writes any mode) a read-only tmpfs mounted there."""
     ro = tmp_path / "ro"
     ro.mkdir()
-    ro.chmod(0o500)
+    root = os.geteuid() == 0
+    if root:
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,ro", "tmpfs", str(ro)],
+                           capture_output=True, text=True, check=False)
+        if r.returncode != 0:
+            pytest.skip(f"root cannot mount a read-only tmpfs here, so no folder is read-only "
+                        f"to it: {r.stderr.strip() or r.returncode}")
+    else:
+        ro.chmod(0o500)
     try:
-        import os
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as a user that can write read-only folders")
+        assert not os.access(ro, os.W_OK)
         with pytest.raises(FdInputError, match="not writable"):
             prepare_workspace(real_root, REAL_VERSION, ro / "ws", nsweeps=1, progress=False)
+        assert list(ro.iterdir()) == []
     finally:
-        ro.chmod(0o700)
+        if root:
+            subprocess.run(["umount", str(ro)], capture_output=True, check=False)
+        else:
+            ro.chmod(0o700)
 
 
 def test_cli_exit_code_and_stderr(real_root, tmp_path):
-    import subprocess
-    import sys
-
     proc = subprocess.run([sys.executable, "-m", "fd.cli", "prepare", "--dataroot",
                            str(real_root), "--version", "v9.9", "--out", str(tmp_path / "w")],
                           capture_output=True, text=True)
