@@ -116,3 +116,27 @@ def _module_report(terminalreporter, config) -> None:
     tr.line(f"{len(mods) - len(missing)} of {len(mods)} fd modules imported by the fast tier"
             + (f"; NOT reached: {', '.join(missing)}" if missing else ""),
             red=bool(missing), green=not missing)
+
+
+# --- FD_TEST_CPU=FILE: each test's CPU seconds (this process + its children), load-independent
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    import os
+
+    path = os.environ.get("FD_TEST_CPU")
+    if not path:
+        yield
+        return
+    import resource
+    import time
+
+    def cpu():
+        s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime
+
+    (s0, c0), w0 = cpu(), time.monotonic()
+    yield
+    (s1, c1), w1 = cpu(), time.monotonic()
+    with open(path, "a") as fh:
+        fh.write(f"{item.nodeid}\t{s1 - s0:.2f}\t{c1 - c0:.2f}\t{w1 - w0:.2f}\n")
