@@ -81,7 +81,7 @@ def parse_report(name: str, sql: str) -> SqlReport:
 
 
 def load_report(table: ReportTable, ci: bool = False) -> SqlReport:
-    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results only)."""
+    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results, breakdown)."""
     name = ReportTable(table).value + ("_ci" if ci else "")
     sql = (SQL_DIR / f"{name}.sql").read_text()
     return parse_report(name, sql)
@@ -288,9 +288,11 @@ def report_table(table: ReportTable, *, eval_dir: Path | None = None,
     Ablation: the `base` method (default: the one `methods` records with role base), Δ with
     the paired intervals of `metric_differences`; it reads `method_settings`, so it needs the
     workspace. `noise` is accepted for earlier callers and changes nothing: the paired
-    intervals replaced the seed-pair "Within noise" column. `ci`: results with intervals."""
-    if ci and table is not ReportTable.RESULTS:
-        raise FdInputError("--ci is for --table results (ablation always shows its intervals)")
+    intervals replaced the seed-pair "Within noise" column. `ci`: results or breakdown with
+    intervals."""
+    if ci and table is ReportTable.ABLATION:
+        raise FdInputError("--ci is for --table results or breakdown (ablation always shows "
+                           "its paired intervals)")
     report = load_report(table, ci)
     tables = eval_tables(eval_dir, workspace)
     for name in re.findall(r"\bFROM\s+(methods|method_settings)\b", report.sql):

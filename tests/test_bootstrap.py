@@ -363,6 +363,7 @@ def test_reports_show_intervals_and_paired_deltas(tmp_path, capsys):
     want = m[("worse", "car", "mean", "AP_f", 1, None)]
     assert rows["worse"]["K=1 mAP_f"] == (f"{100 * want['value']:.1f} [{100 * want['ci_low']:.1f}"
                                           f", {100 * want['ci_high']:.1f}]")
+    rows_csv_results_worse = rows["worse"]["K=1 mAP_f"]
 
     text = report_table(ReportTable.ABLATION, workspace=ws, fmt=ReportFormat.CSV, cls="car")
     rows = {r["Method"]: r for r in csv.DictReader(io.StringIO(text))}
@@ -383,8 +384,15 @@ def test_reports_show_intervals_and_paired_deltas(tmp_path, capsys):
                           "subclass = 'all' AND k = 1 AND \"class\" = 'car'", OutputFormat.JSON)
     assert '"value": 0.0' in out and '"ci_low": 0.0' in out
 
-    code, err = fd(["report", "--table", "breakdown", "--ci", "--workspace", ws], capsys)
-    assert code == 2 and "--ci is for --table results" in err
+    text = report_table(ReportTable.BREAKDOWN, workspace=ws, fmt=ReportFormat.CSV, ci=True)
+    rows = {r["Method"]: r for r in csv.DictReader(io.StringIO(text))}
+    ade = m[("base", "car", "all", "ADE", 1, None)]
+    assert rows["base"]["ADE avg"] == (f"{ade['value']:.2f}" if ade["ci_low"] is None else
+                                       f"{ade['value']:.2f} [{ade['ci_low']:.2f}, "
+                                       f"{ade['ci_high']:.2f}]")
+    assert rows["worse"]["mAP_f"] == rows_csv_results_worse
+    code, err = fd(["report", "--table", "ablation", "--ci", "--workspace", ws], capsys)
+    assert code == 2 and "--ci is for --table results or breakdown" in err
     plain = tmp_path / "plain"
     evaluate_workspace(ws, ws / "predictions", out=plain)
     code, err = fd(["report", "--table", "results", "--ci", "--eval", plain], capsys)

@@ -42,7 +42,7 @@ def report_command(
                               help="ablation: no longer used (the paired 95 % intervals of "
                                    "`fd evaluate --bootstrap` replaced the seed-pair column)."),
     ci: bool = typer.Option(False, "--ci",
-                            help="results: each value with its 95 % interval [low, high] "
+                            help="results, breakdown: each value with its 95 % interval [low, high] "
                                  "(`fd evaluate --bootstrap B`)."),
 ) -> None:
     """Paper-style tables (DuckDB SQL over `metrics`) and plots (PR curves, bird's-eye view)."""
