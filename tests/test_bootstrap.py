@@ -397,3 +397,17 @@ def test_reports_show_intervals_and_paired_deltas(tmp_path, capsys):
     evaluate_workspace(ws, ws / "predictions", out=plain)
     code, err = fd(["report", "--table", "results", "--ci", "--eval", plain], capsys)
     assert code == 2 and "--bootstrap" in err and len(err.strip().splitlines()) == 1
+
+
+def test_synth_val_fraction_makes_an_evaluation_world(tmp_path, capsys):
+    """`fd synth --val-fraction`: the share of scenes in val (1 = evaluation only); bad → exit 2."""
+    import json
+
+    code, err = fd(["synth", "--scenes", 3, "--duration-s", 4, "--beams", 1, "--azimuth-steps", 8,
+                    "--val-fraction", 0.5, "--out", tmp_path / "d"], capsys)
+    assert code == 0, err
+    splits = json.loads((tmp_path / "d" / "v1.0-synth" / "splits.json").read_text())
+    assert len(splits["val"]) == 2 and len(splits["train"]) == 1
+    code, err = fd(["synth", "--scenes", 3, "--val-fraction", 1.5, "--out", tmp_path / "e"],
+                   capsys)
+    assert code == 2 and "--val-fraction" in err and not (tmp_path / "e").exists()

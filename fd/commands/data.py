@@ -28,6 +28,11 @@ def synth_command(
     azimuth_steps: int = typer.Option(1000, min=1, max=10_000,
                                       help="LiDAR rays per beam per revolution."),
     motion_mix: MotionMix = typer.Option(MotionMix.DEFAULT, help="Behaviour mix: default (nuScenes-like) or multimodal."),  # noqa: B008
+    val_fraction: float = typer.Option(
+        0.2, "--val-fraction", min=0.0, max=1.0,
+        help="Share of the scenes (the last ⌈share · scenes⌉) in the val split; 1 = an "
+             "evaluation-only world (docs/results/uncertainty.md: how many val scenes a "
+             "comparison needs)."),
     workers: int = typer.Option(1, min=1, max=WORKERS_MAX,
                                 help="Parallel scene workers (processes)."),
     overwrite: bool = typer.Option(False, help="Replace an existing dataset of this version."),
@@ -37,7 +42,7 @@ def synth_command(
 ) -> None:
     """Write a simulated nuScenes-format LiDAR world."""
     config = SynthConfig(scenes=scenes, duration_s=duration_s, seed=seed, version=version,
-                         motion_mix=motion_mix,
+                         motion_mix=motion_mix, val_fraction=val_fraction,
                          lidar=LidarParams(beams=beams, azimuth_steps=azimuth_steps))
     console = terminal.console()
     if preview is not None:
