@@ -45,11 +45,11 @@ def search_rows(rows: np.ndarray, queries: np.ndarray, side: str) -> np.ndarray:
     n_rows, q = rows.shape
     if q == 0:
         return np.zeros(queries.shape, np.int64)
-    lo = min(int(rows.min()), int(queries.min()))
-    span = max(int(rows.max()), int(queries.max())) - lo + 1
-    off = np.arange(n_rows, dtype=np.int64)[:, None] * span
-    flat = (rows.astype(np.int64) - lo + off).ravel()
-    found = np.searchsorted(flat, (queries.astype(np.int64) - lo + off).ravel(), side)
+    lo = min(int(rows[:, 0].min()), int(queries.min()))  # rows are sorted: ends suffice
+    span = max(int(rows[:, -1].max()), int(queries.max())) - lo + 1
+    shift = np.arange(n_rows, dtype=np.int64)[:, None] * span - lo
+    flat = np.add(rows, shift, dtype=np.int64).ravel()
+    found = np.searchsorted(flat, np.add(queries, shift, dtype=np.int64).ravel(), side)
     return found.reshape(queries.shape) - np.arange(n_rows, dtype=np.int64)[:, None] * q
 
 
@@ -195,32 +195,36 @@ def weighted_ap(c: Curve, w: np.ndarray, base_cum: np.ndarray, corr: np.ndarray,
     return out, ctp
 
 
-def weighted_displacements(err_w: np.ndarray, err: np.ndarray, ctp: np.ndarray,
+def weighted_displacements(errors: dict[str, np.ndarray], wt: np.ndarray, ctp: np.ndarray,
                            npos: np.ndarray, config: EvalConfig) -> dict[str, np.ndarray]:
-    """(R,) SPF2 average over recall and @recall means of one error (T,) over the det TPs,
-    as `displacement_avg_recall` / `displacement_at_recall` of the weighted TP list. err_w:
-    (R, T + 1) padded cumulative weighted errors; ctp: (R, T + 1) padded TP weights."""
+    """name → (R,) SPF2 average over recall (`name`) and @recall means (`name@60`, …) of each
+    error (T,) over the det TPs, as `displacement_avg_recall` / `displacement_at_recall` of the
+    weighted TP list. wt: (R, T) TP weights; ctp: (R, T + 1) their padded cumulative sums."""
     total = ctp[:, -1]
     npts = config.recall_points
     r = np.linspace(0, 1, npts)[round((npts - 1) * config.min_recall) + 1:]
     recalls = np.r_[r, np.asarray(config.displacement_recalls, np.float64)]
     m = np.ceil(recalls[None, :] * npos[:, None] - 1e-9).astype(np.int64)  # (R, J)
     valid = (m >= 1) & (m <= total[:, None]) & (npos[:, None] > 0)
-    prefix = np.full(m.shape, np.nan)
-    if err.size:
-        j = np.clip(search_rows(ctp[:, 1:], m, "left"), 0, err.size - 1)  # TP reaching m
+    n_t = next(iter(errors.values())).size
+    if n_t:  # the TP reaching count m, and the count before it
+        j = np.clip(search_rows(ctp[:, 1:], m, "left"), 0, n_t - 1)
         before = np.take_along_axis(ctp, j, axis=1)
-        s = np.take_along_axis(err_w, j, axis=1) + (m - before) * err[j]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            prefix = np.where(valid, s / m, np.nan)
     n_r = r.size
     cnt = valid[:, :n_r].sum(axis=1)
-    with np.errstate(invalid="ignore"):
-        avg = np.where(cnt > 0, np.nansum(prefix[:, :n_r], axis=1) / np.maximum(cnt, 1),
-                       np.nan)
-    out = {"avg": np.where((npos > 0) & (total > 0), avg, np.nan)}
-    for i, rec in enumerate(config.displacement_recalls):
-        out[f"@{round(rec * 100)}"] = prefix[:, n_r + i]
+    out = {}
+    for name, err in errors.items():
+        prefix = np.full(m.shape, np.nan)
+        if n_t:
+            s = np.take_along_axis(padded_cumsum(wt * err), j, axis=1) + (m - before) * err[j]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                prefix = np.where(valid, s / m, np.nan)
+        with np.errstate(invalid="ignore"):
+            avg = np.where(cnt > 0, np.nansum(prefix[:, :n_r], axis=1) / np.maximum(cnt, 1),
+                           np.nan)
+        out[name] = np.where((npos > 0) & (total > 0), avg, np.nan)
+        for i, rec in enumerate(config.displacement_recalls):
+            out[f"{name}@{round(rec * 100)}"] = prefix[:, n_r + i]
     return out
 
 
@@ -237,12 +241,7 @@ def plan_values(plan: ListPlan, w: np.ndarray, base_cum: np.ndarray,
     vals["AP_f"] = weighted_ap(plan.f, w, base_cum, corr, npos, config)[0]
     wt = w[:, plan.det.cl].astype(np.float64)
     total = ctp[:, -1]
-    for name, err in (("ADE", plan.ade), ("FDE", plan.fde)):
-        d = weighted_displacements(padded_cumsum(wt * err), err, ctp, npos, config)
-        vals[name] = d["avg"]
-        for suffix, v in d.items():
-            if suffix != "avg":
-                vals[name + suffix] = v
+    vals |= weighted_displacements({"ADE": plan.ade, "FDE": plan.fde}, wt, ctp, npos, config)
     miss = (wt * (plan.fde > config.miss_threshold_m)).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         vals["MR"] = np.where(total > 0, miss / total, np.nan)
