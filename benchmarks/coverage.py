@@ -149,6 +149,15 @@ def print_study(per_world: list[dict], units: list[str], args) -> None:
               f"{scale * sd:.2f} | " + " | ".join(
                   f"{100 * c[0]:.0f} % / {scale * c[1]:.2f}" + (f" (n={c[2]})" if c[2] < m else "")
                   for c in cells) + " |")
+    summary = {}
+    for u in units:
+        for what, sel in (("AP rows", ("AP_f", "AP_det")), ("all rows", ("AP_f", "AP_det", "ADE"))):
+            c = [t["units"][u]["coverage"] for name, t in table.items()
+                 if name.split()[-2] in sel and not math.isnan(t["units"][u]["coverage"])]
+            summary.setdefault(u, {})[what] = float(np.mean(c))
+    print("\nmean coverage: " + "; ".join(
+        f"{u} " + ", ".join(f"{100 * v:.1f} % ({w})" for w, v in d.items())
+        for u, d in summary.items()))
     need = {}
     for a, b in PAIRS:
         for cls in ("car", "pedestrian"):
@@ -164,7 +173,7 @@ def print_study(per_world: list[dict], units: list[str], args) -> None:
               f"{v['val_scenes_for_1_point']} scenes")
     path = args.worlds / "coverage.json"
     path.write_text(json.dumps({"worlds": m, "resamples": args.resamples, "table": table,
-                                "resolve_1_point": need}, indent=1))
+                                "mean_coverage": summary, "resolve_1_point": need}, indent=1))
     print(f"wrote {path}")
 
 
