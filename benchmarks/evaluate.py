@@ -8,8 +8,9 @@ K = 1 and 5, all subclasses, writes metrics/matches) is timed end to end, then t
 
     python benchmarks/evaluate.py [--samples 6019] [--skip-devkit] [--bootstrap 1000]
 
-With `--bootstrap B` the same evaluation is run a second time with `--bootstrap B`
-(scene unit, 150 scenes) right after the first, and both are printed side by side with the
+With `--bootstrap B` the same evaluation is run a second time with `--bootstrap B
+--bootstrap-unit U` (default segment: 6019 / 8 → 753 segments of 8 keyframes; scene: 150
+scenes) right after the first, and both are printed side by side with the
 ratio of their wall and CPU times and each process's peak resident memory (goal: B = 1000 in
 ≤ 10× the time, ≤ 4 GB).
 
@@ -219,6 +220,7 @@ def main() -> None:
     ap.add_argument("--skip-devkit", action="store_true")
     ap.add_argument("--bootstrap", type=int, default=0,
                     help="also run with --bootstrap B and print the ratio")
+    ap.add_argument("--bootstrap-unit", default="segment", choices=["segment", "scene"])
     args = ap.parse_args()
     t0 = time.perf_counter()
     samples, tracks, boxes, preds, case = build_case(args.samples)
@@ -241,18 +243,20 @@ def main() -> None:
             stages0 = json.loads((Path(tmp) / "eval" / "evaluate.json").read_text())[
                 "summary"]["timings_s"]
             rc, out_b, b_s, b_rss, b_cpu = run_measured(
-                cmd[:-2] + ["--bootstrap", str(args.bootstrap), "--out",
+                cmd[:-2] + ["--bootstrap", str(args.bootstrap), "--bootstrap-unit",
+                            args.bootstrap_unit, "--out",
                             str(Path(tmp) / "eval_boot")], Path(tmp) / "fd_boot.log")
             print(out_b)
             if rc != 0:
                 raise SystemExit(rc)
             b_stages = json.loads((Path(tmp) / "eval_boot" / "evaluate.json").read_text())[
                 "summary"]["timings_s"]
-            print(f"side by side, B = {args.bootstrap}: without {fd_s:.2f} s wall / {cpu_s:.2f} s "
+            print(f"side by side, B = {args.bootstrap} ({args.bootstrap_unit}): without {fd_s:.2f} s wall / {cpu_s:.2f} s "
                   f"CPU / peak RSS {rss_mb:.0f} MB; with {b_s:.2f} s wall / {b_cpu:.2f} s CPU / "
                   f"peak RSS {b_rss:.0f} MB; ratio {b_s / fd_s:.2f}× wall, "
                   f"{b_cpu / cpu_s:.2f}× CPU; stages without {stages0}, with {b_stages}")
-            boot = {"resamples": args.bootstrap, "wall_s": round(b_s, 3),
+            boot = {"resamples": args.bootstrap, "unit": args.bootstrap_unit,
+                    "wall_s": round(b_s, 3),
                     "cpu_s": round(b_cpu, 2), "peak_rss_mb": round(b_rss, 1),
                     "ratio_wall": round(b_s / fd_s, 2), "ratio_cpu": round(b_cpu / cpu_s, 2),
                     "stages_s": b_stages}

@@ -1,7 +1,8 @@
 """`fd demo`: the main job, end to end on the embedded default (the simulated world).
 
 synth (default world) → prepare → simulated detector → baselines (cp, cp-static, cv) →
-evaluate (paper profile, K = 1 and 5) → breakdown report (paper Table 1) and plots. The
+evaluate (paper profile, K = 1 and 5, `RESAMPLES` cluster-bootstrap resamples) → breakdown
+report (paper Table 1, every cell with its 95 % interval) and plots. The
 detections and predictions get their `methods` rows from the stage functions, as `fd detect` /
 `fd run-baselines` do.
 
@@ -24,6 +25,7 @@ from rich.table import Table
 
 from baselines.constant import Baseline, write_baselines
 from pipeline.evaluate import evaluate_workspace
+from pipeline.evaluate.config import make_bootstrap
 from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomic
 from pipeline.prepare import prepare_workspace
 from pipeline.schemas import CLASSES, KS
@@ -38,6 +40,9 @@ DATASET_DIR = "dataset"
 DETECTIONS = "simdet"
 BASELINES = ("cp", "cp-static", "cv")
 STATE_DIR = "state"  # the stages' records (`pipeline.stages`)
+# bootstrap resamples of the demo's evaluation: its breakdown with 95 % intervals for about
+# 3 s of CPU on the default world (docs/results/uncertainty.md)
+RESAMPLES = 200
 LABELS = {"synth": "synth", "prepare": "prepare", "detect": "detect (simulated)",
           "baselines": "baselines", "evaluate": "evaluate", "report": "report"}
 
@@ -82,7 +87,8 @@ def demo_stages(config: DemoConfig) -> tuple[Stage, ...]:
         ("baselines", {"baselines": list(BASELINES), "split": config.split},
          [ws / "predictions" / f"{DETECTIONS}-baselines.parquet"]),
         ("evaluate", {"split": config.split, "classes": list(config.classes),
-                      "ks": list(config.ks)}, [ws / "eval" / "evaluate.json"]),
+                      "ks": list(config.ks), "bootstrap": RESAMPLES},
+         [ws / "eval" / "evaluate.json"]),
         ("report", {"classes": list(config.classes)}, [reports_dir / "breakdown.md"]),
     ]
     out: list[Stage] = []
@@ -136,13 +142,14 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
                                                pred_path, split=config.split))
     stage("evaluate",
           lambda: evaluate_workspace(ws, pred_path, split=config.split, classes=config.classes,
-                                     ks=config.ks, out=eval_dir))
+                                     ks=config.ks, bootstrap=make_bootstrap(RESAMPLES),
+                                     out=eval_dir))
 
     def reports() -> None:
         parts = []
         for cls in config.classes:
             text = report_table(ReportTable.BREAKDOWN, eval_dir=eval_dir,
-                                fmt=ReportFormat.MARKDOWN, k=1, cls=cls)
+                                fmt=ReportFormat.MARKDOWN, k=1, cls=cls, ci=True)
             parts.append(f"### {cls}, K=1\n\n{text}\n")
             write_bytes_atomic(text.encode(), reports_dir / f"breakdown_{cls}.md")
             results = report_table(ReportTable.RESULTS, eval_dir=eval_dir,

@@ -262,11 +262,13 @@ def test_segments_are_contiguous_keyframes_of_one_scene():
     every = np.ones(s.tokens.size, bool)
     seg2 = cluster_ids(s, every, make_bootstrap(10, BootstrapUnit.SEGMENT, 2))
     assert seg2[1] == 4 and seg2[0].tolist() == [0, 0, 1, 2, 2, 3]
-    assert cluster_ids(s, every, make_bootstrap(10))[0].tolist() == [0, 0, 0, 1, 1, 1]
+    assert cluster_ids(s, every, make_bootstrap(10, BootstrapUnit.SCENE))[0].tolist() == \
+        [0, 0, 0, 1, 1, 1]
+    assert cluster_ids(s, every, make_bootstrap(10))[0].tolist() == [0, 0, 0, 1, 1, 1]  # 8 > 3
     one = np.zeros(s.tokens.size, bool)
     one[:3] = True
     with pytest.raises(FdInputError, match="1 cluster"):
-        cluster_ids(s, one, make_bootstrap(10))
+        cluster_ids(s, one, make_bootstrap(10, BootstrapUnit.SCENE))
 
 
 def fd(argv, capsys) -> tuple[int, str]:

@@ -8,6 +8,7 @@ cars is 0 and its mAP_f is below constant velocity's. Runs the whole demo once (
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -53,7 +54,10 @@ def test_table1_finding(demo):
 def test_outputs(demo):
     for name in ("breakdown.md", "breakdown_car.md", "results_car.md", "pr_car_k1.png", "bev.png"):
         assert (demo.out / "reports" / name).stat().st_size > 0, name
-    assert "simdet+cp-static" in (demo.out / "reports" / "breakdown_car.md").read_text()
+    breakdown = (demo.out / "reports" / "breakdown_car.md").read_text()
+    assert "simdet+cp-static" in breakdown
+    # every AP cell with its 95 % interval: "value [low, high]"
+    assert len(re.findall(r"\d+\.\d \[\d+\.\d, \d+\.\d\]", breakdown)) >= 12
     record = json.loads((demo.out / "demo.json").read_text())
     assert record["config"]["scenes"] == 20
     assert demo.skipped == []
@@ -83,6 +87,9 @@ def test_rerun_reuses_every_stage(tmp_path):
     first = run_demo(small)
     assert first.skipped == []
     metrics = (small.out / "eval" / "metrics.parquet").read_bytes()
+    # one val scene of 13 keyframes: 2 segments, so intervals (AP cells "v [low, high]")
+    assert re.search(r"\d \[\d+\.\d, \d+\.\d\]", (small.out / "reports" / "breakdown_car.md")
+                     .read_text())
     again = run_demo(small)
     assert set(again.skipped) == {"synth", "prepare", "detect (simulated)", "baselines",
                                   "evaluate", "report"}

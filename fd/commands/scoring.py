@@ -46,9 +46,9 @@ def evaluate_command(
         help=f"Cluster-bootstrap resamples for 95 % intervals and paired method differences "
              f"(0 = off, else 2 … {MAX_RESAMPLES}; docs/metric.md \"Bootstrap intervals\")."),
     bootstrap_unit: str = typer.Option(
-        BootstrapUnit.SCENE.value, "--bootstrap-unit",
-        help="What a resample draws: scene (whole scenes) or segment (--segment-length "
-             "consecutive keyframes of one scene)."),
+        BootstrapUnit.SEGMENT.value, "--bootstrap-unit",
+        help="What a resample draws: segment (--segment-length consecutive keyframes of one "
+             "scene) or scene (whole scenes)."),
     segment_length: int = typer.Option(8, "--segment-length",
                                        help="Keyframes per segment (--bootstrap-unit segment)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the resamples: same seed, same bytes."),

@@ -69,13 +69,14 @@ class BootstrapConfig:
     """`fd evaluate --bootstrap B --bootstrap-unit U --segment-length N --seed S`."""
 
     resamples: int
-    unit: BootstrapUnit = BootstrapUnit.SCENE
+    # segment: the unit whose 95 % intervals covered nearest 95 % (docs/results/uncertainty.md)
+    unit: BootstrapUnit = BootstrapUnit.SEGMENT
     segment_length: int = 8  # keyframes per segment (unit segment; 1 = single keyframes)
     seed: int = 0
     level: float = 0.95
 
 
-def make_bootstrap(resamples: int, unit: BootstrapUnit | str = BootstrapUnit.SCENE,
+def make_bootstrap(resamples: int, unit: BootstrapUnit | str = BootstrapUnit.SEGMENT,
                    segment_length: int = 8, seed: int = 0) -> BootstrapConfig | None:
     """The validated config (None for resamples = 0: off). Raises FdInputError."""
     for name, v in (("--bootstrap", resamples), ("--segment-length", segment_length),
