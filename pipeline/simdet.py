@@ -42,8 +42,10 @@ from pipeline.errors import FdInputError
 from pipeline.io import write_json_atomic, write_parquet_atomic
 from pipeline.methods import Provenance
 from pipeline.schemas import (
+    CLASSES,
     DETECTIONS,
     ObjectClass,
+    PerClass,
     check_method_name,
     validate,
     with_covered_samples,
@@ -85,8 +87,9 @@ class SimDetConfig:
     vel_sigma_frac: float = 0.10
     quality_scale_m: float = 0.5
     score_noise: float = 0.05
-    fp_car_per_sample: float = 2.0
-    fp_pedestrian_per_sample: float = 1.0
+    # false positives per sample, per class (`fp_per_sample.car` in method_settings)
+    fp_per_sample: PerClass = dataclasses.field(
+        default_factory=lambda: PerClass(car=2.0, pedestrian=1.0))
     fp_vel_sigma_mps: float = 0.5
     velocity: SimVelocity = SimVelocity.PAST
 
@@ -102,8 +105,9 @@ class SimDetConfig:
         for name in ("max_range_m", "range_width_m", "points_scale", "quality_scale_m"):
             if getattr(self, name) <= 0:
                 raise FdInputError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("fp_car_per_sample", "fp_pedestrian_per_sample", "pos_sigma_m",
-                     "vel_sigma_mps", "vel_sigma_frac", "size_sigma_frac", "yaw_sigma_rad", "score_noise"):
+        if min(self.fp_per_sample.values(CLASSES)) < 0:
+            raise FdInputError(f"fp_per_sample must be ≥ 0, got {self.fp_per_sample}")
+        for name in ("pos_sigma_m", "vel_sigma_mps", "vel_sigma_frac", "size_sigma_frac", "yaw_sigma_rad", "score_noise"):
             if getattr(self, name) < 0:
                 raise FdInputError(f"{name} must be ≥ 0, got {getattr(self, name)}")
 
@@ -192,8 +196,7 @@ def simulate_detections(samples: pa.Table, gt_tracks: pa.Table, gt_boxes: pa.Tab
     s_tok = np.asarray(s.column("sample_token").to_pylist(), dtype=object)
     ego_x, ego_y, ego_z = _f(s, "ego_x_m"), _f(s, "ego_y_m"), _f(s, "ego_z_m")
     fp_parts = []
-    for cls, rate in ((ObjectClass.CAR.value, config.fp_car_per_sample),
-                      (ObjectClass.PEDESTRIAN.value, config.fp_pedestrian_per_sample)):
+    for cls, rate in ((c, config.fp_per_sample.of(c)) for c in CLASSES):
         counts = rng.poisson(rate, len(s_tok))
         si = np.repeat(np.arange(len(s_tok)), counts)
         m = len(si)

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.errors import FdInputError
-from pipeline.schemas import DETECTIONS, GT_BOXES, GT_TRACKS, SAMPLES
+from pipeline.schemas import DETECTIONS, GT_BOXES, GT_TRACKS, SAMPLES, PerClass
 from pipeline.simdet import SimDetConfig, detection_probability, simulate_detections, write_simdet
 
 N_SAMPLES, PER_SAMPLE = 20, 100
@@ -161,7 +161,7 @@ def test_no_noise_no_fp_is_identity(world):
     cfg = SimDetConfig(p_max=1.0, range_half_m=1e6, max_range_m=1e6, points_scale=1e-6,
                        pos_sigma_m=0, pos_sigma_per_m=0, z_sigma_m=0, size_sigma_frac=0,
                        yaw_sigma_rad=0, vel_sigma_mps=0, vel_sigma_frac=0,
-                       fp_car_per_sample=0, fp_pedestrian_per_sample=0)
+                       fp_per_sample=PerClass(car=0, pedestrian=0))
     d = simulate_detections(*world, cfg)
     assert d.num_rows == int(0.9 * N_SAMPLES * PER_SAMPLE)  # all but the point-less tenth
     _tp, _, err, _ = _joined(world, d)
@@ -171,8 +171,8 @@ def test_no_noise_no_fp_is_identity(world):
 
 NOISELESS = {"p_max": 1.0, "range_half_m": 1e6, "max_range_m": 1e6, "points_scale": 1e-6,
              "pos_sigma_m": 0, "pos_sigma_per_m": 0, "z_sigma_m": 0, "size_sigma_frac": 0,
-             "yaw_sigma_rad": 0, "vel_sigma_mps": 0, "vel_sigma_frac": 0, "fp_car_per_sample": 0,
-             "fp_pedestrian_per_sample": 0}
+             "yaw_sigma_rad": 0, "vel_sigma_mps": 0, "vel_sigma_frac": 0,
+             "fp_per_sample": PerClass(car=0, pedestrian=0)}
 
 
 def test_past_velocity_is_the_backward_difference():
