@@ -10,7 +10,8 @@ as `slurmd -C` reports them; free ports; no accounting), torn down afterwards.
 The `slurm` fixture in tests/test_executors_slurm.py skips (with the reason, and a warning
 so that it is seen without -rs) when the cluster cannot start. By hand:
 
-    python tests/slurm_cluster.py /path/to/folder      # start, print SLURM_CONF, wait for ^C
+    python tests/slurm_cluster.py /path/to/folder      # start, print SLURM_CONF; stop on
+                                                       # Ctrl-C or SIGTERM
 """
 
 from __future__ import annotations
@@ -211,10 +212,14 @@ def _terminate(pid: int, wait_s: float = 15.0) -> None:
     os.kill(pid, signal.SIGKILL)
 
 
+def _exit(signum: int, _frame: object) -> None:
+    sys.exit(0)  # unwinds the `with`: the cluster is stopped
+
+
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _exit)
+    signal.signal(signal.SIGINT, _exit)  # also when started in the background (`&`)
     with SlurmCluster(Path(sys.argv[1])) as c:
         print(f"export SLURM_CONF={c.conf}", flush=True)
-        try:
+        while True:
             signal.pause()
-        except KeyboardInterrupt:
-            pass

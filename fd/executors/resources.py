@@ -122,6 +122,17 @@ def parse_slurm_table(table: Any, where: str = "[executor.slurm] ") -> SlurmSpec
     return SlurmSpec(default=default, families=families)
 
 
+def parse_executor_table(value: Any, where: str) -> SlurmSpec:
+    """An experiment TOML's `[executor]` value ({} when absent) → the SlurmSpec of its
+    `[executor.slurm]` table. FdInputError (one line starting with `where`) for a bad one."""
+    if not isinstance(value, Mapping):
+        raise FdInputError(f"{where}: [executor] must hold a table [executor.slurm]")
+    bad = sorted(set(value) - {"slurm"})
+    if bad:
+        raise FdInputError(f"{where}: unknown key executor.{bad[0]} (known: executor.slurm)")
+    return parse_slurm_table(value.get("slurm", {}), f"{where}: [executor.slurm] ")
+
+
 def with_options(spec: SlurmSpec, **options: Any) -> SlurmSpec:
     """`spec` with the command line's resource options (None: not given) checked and set."""
     unknown = set(options) - set(KEYS)

@@ -100,8 +100,9 @@ def render_script(job: Job, res: SlurmResources, launcher: Launcher, *, folder: 
              "set -u",
              f"cd {shlex.quote(str(cwd))}",
              f"export OMP_NUM_THREADS={max(1, res.cpus // nproc)}",
-             "# SIGINT / SIGTERM go on to the fd command (a training checkpoints and stops)",
-             "trap 'kill -INT \"$child\" 2>/dev/null' INT TERM",
+             "# SIGINT / SIGTERM to this script (Slurm's warning before the time limit, or",
+             "# scancel --batch --signal=INT) go on as SIGINT: a training checkpoints, stops",
+             "trap 'kill -INT \"${child:-}\" 2>/dev/null' INT TERM",
              f"{cmd} &",
              "child=$!",
              "wait \"$child\"; rc=$?",
@@ -189,21 +190,29 @@ class Submitted:
     queued: dict[str, str]
 
 
-def submit(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
-           launcher: Launcher = DEFAULT_LAUNCHER, cwd: Path | None = None,
-           echo: Callable[[str], None] = print) -> Submitted:
-    """Submit every job of the graph that is neither done nor queued (a failed, timed-out or
-    cancelled one again), each after the jobs it needs. Every distinct request is first
-    tried with `sbatch --test-only`: a refusal (unknown partition, too many GPUs, …) is
-    Slurm's message as FdInputError, with nothing submitted or written."""
+def check_tools() -> None:
+    """FdInputError (one line) unless sbatch and squeue are on PATH."""
     _tool("sbatch")
     _tool("squeue")
+
+
+def _scripts(jobs: Sequence[Job], spec: SlurmSpec, out: Path, title: str, launcher: Launcher,
+             cwd: Path | None) -> dict[str, str]:
+    folder = Path(out).resolve() / FOLDER
+    cwd = Path(cwd or Path.cwd()).resolve()
+    return {j.name: render_script(j, spec.for_job(j), launcher, folder=folder, cwd=cwd,
+                                  title=title) for j in jobs}
+
+
+def check_requests(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
+                   launcher: Launcher = DEFAULT_LAUNCHER, cwd: Path | None = None) -> None:
+    """Try each distinct request of the jobs to submit with `sbatch --test-only` (nothing is
+    submitted or written): a refusal (unknown partition, too many GPUs, …) is Slurm's own
+    message as FdInputError."""
+    check_tools()
     jobs = check_graph(jobs)
-    out, cwd = Path(out).resolve(), Path(cwd or Path.cwd()).resolve()
-    folder = out / FOLDER
-    scripts = {j.name: render_script(j, spec.for_job(j), launcher, folder=folder, cwd=cwd,
-                                     title=title) for j in jobs}
-    todo = [s.name for s in status(jobs, out) if s.state not in ("done", "pending", "running")]
+    scripts = _scripts(jobs, spec, out, title, launcher, cwd)
+    todo = {s.name for s in status(jobs, out) if not s.queued and s.state != "done"}
     tried: set[SlurmResources] = set()
     for j in jobs:
         res = spec.for_job(j)
@@ -213,6 +222,19 @@ def submit(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
             if r.returncode != 0:
                 raise FdInputError(f"sbatch refused job {j.name}: "
                                    f"{_slurm_error(r.stderr, r.stdout)}")
+
+
+def submit(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
+           launcher: Launcher = DEFAULT_LAUNCHER, cwd: Path | None = None,
+           echo: Callable[[str], None] = print) -> Submitted:
+    """Submit every job of the graph that is neither done nor queued (a failed, timed-out or
+    cancelled one again), each after the jobs it needs, once `check_requests` passed (a
+    refusal: FdInputError with nothing submitted or written)."""
+    jobs = check_graph(jobs)
+    check_requests(jobs, spec, out, title=title, launcher=launcher, cwd=cwd)
+    out = Path(out).resolve()
+    folder = out / FOLDER
+    scripts = _scripts(jobs, spec, out, title, launcher, cwd)
     with _locked(folder):  # a concurrent submitter waits, then finds these jobs queued
         record = _read_record(folder)
         current = {s.name: s for s in status(jobs, out)}
@@ -228,7 +250,8 @@ def submit(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
                 echo(f"  {j.name}: job {s.job_id} {s.state}")
                 continue
             if s.job_id is not None and s.slurm and NEVER in s.slurm:
-                subprocess.run([_tool("scancel"), s.job_id], check=False, capture_output=True, timeout=60)
+                subprocess.run([_tool("scancel"), s.job_id], check=False, capture_output=True,
+                               timeout=60)
             after = [ids[n] for n in j.needs if n in ids]
             path = write_bytes_atomic(scripts[j.name].encode(), folder / f"{j.name}.sbatch")
             args = ["--parsable"] + ([f"--dependency=afterok:{':'.join(after)}"]

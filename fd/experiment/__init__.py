@@ -38,11 +38,11 @@ from __future__ import annotations
 
 from fd.experiment.plan import PlannedStage, plan
 from fd.experiment.resolve import Variant, resolve_experiment, select
-from fd.experiment.run import ExperimentResult, run_experiment
+from fd.experiment.run import ExperimentResult, prepare_grid, run_experiment
 from fd.experiment.spec import ExperimentSpec, VariantSpec, load_experiment, parse_experiment
 from fd.experiment.status import experiment_status
 from futuredet.config import INFERENCE_KEYS
 
 __all__ = ["INFERENCE_KEYS", "ExperimentResult", "ExperimentSpec", "PlannedStage", "Variant",
            "VariantSpec", "experiment_status", "load_experiment", "parse_experiment", "plan",
-           "resolve_experiment", "run_experiment", "select"]
+           "prepare_grid", "resolve_experiment", "run_experiment", "select"]

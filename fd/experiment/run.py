@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +96,33 @@ class ExperimentResult:
     report: Path | None
 
 
+def _setup(spec: ExperimentSpec, data: Path, out: Path, only: Sequence[str],
+           max_steps: int | None) -> tuple[Grid, tuple[Variant, ...], dict, Any]:
+    """(grid, chosen variants in order, the record to write, the recorded one or None)."""
+    variants = resolve_experiment(spec)
+    chosen = dependency_order(select(variants, only))
+    record = experiment_record(spec, variants, data, max_steps)
+    old = read_json(out / RECORD, "experiment record") if (out / RECORD).is_file() else None
+    if isinstance(old, dict) and old.get("workspace_sha256") not in (None,
+                                                                     record["workspace_sha256"]):
+        raise FdInputError(f"{out} holds an experiment on another workspace ({old.get('data')}); "
+                           "give another --out")
+    return Grid(spec, variants, out, max_steps), chosen, record, old
+
+
+def prepare_grid(spec: ExperimentSpec, data: Path, out: Path, *, only: Sequence[str] = (),
+                 max_steps: int | None = None) -> tuple[PlannedStage, ...]:
+    """The planning run of an executor (`fd.executors`) that runs the stages as
+    `--stage` jobs: what `run_experiment` checks and records (E/experiment.json) before it
+    runs a stage, then the planned stages. FdInputError (nothing written) as there."""
+    out = Path(out)
+    grid, chosen, record, old = _setup(spec, data, out, only, max_steps)
+    _check_runs(grid, chosen)
+    if old != record:
+        write_json_atomic(record, out / RECORD)
+    return planned(grid, chosen)
+
+
 def run_experiment(spec: ExperimentSpec, data: Path, out: Path, *, only: Sequence[str] = (),
                    stages: Sequence[str] = (), max_steps: int | None = None,
                    progress: bool = True, echo: Echo = print) -> ExperimentResult:
@@ -107,18 +135,10 @@ def run_experiment(spec: ExperimentSpec, data: Path, out: Path, *, only: Sequenc
     for a bad grid, workspace or run folder; Ctrl-C during training checkpoints the run and
     raises KeyboardInterrupt."""
     out = Path(out)
-    variants = resolve_experiment(spec)
-    chosen = dependency_order(select(variants, only))
-    record = experiment_record(spec, variants, data, max_steps)
-    old = read_json(out / RECORD, "experiment record") if (out / RECORD).is_file() else None
-    if isinstance(old, dict) and old.get("workspace_sha256") not in (None,
-                                                                     record["workspace_sha256"]):
-        raise FdInputError(f"{out} holds an experiment on another workspace ({old.get('data')}); "
-                           "give another --out")
-    grid = Grid(spec, variants, out, max_steps)
-    todo = planned(grid, chosen)
+    grid, chosen, record, old = _setup(spec, data, out, only, max_steps)
     if stages:
-        return _run_named(grid, todo, stages, old, record, data, progress, echo)
+        return _run_named(grid, planned(grid, chosen), stages, old, record, data, progress,
+                          echo)
     _check_runs(grid, chosen)
     if old != record:
         write_json_atomic(record, out / RECORD)
@@ -185,6 +205,11 @@ def run_stage(grid: Grid, name: str, data: Path, progress: bool, echo: Echo) -> 
             return False
         raise FdInputError(f"stage {name}: a stage it reads is not done")
     fn = _STAGES[kind]
+    if kind == "train" and _rank() != 0:
+        # a torchrun process of a multi-GPU train job (docs/cluster.md): it trains; rank 0
+        # alone writes the stage's records (two writers of one file race)
+        fn(grid, grid.by_name.get(vname), data, progress, echo)
+        return True
     return grid.state.run(s, lambda: fn(grid, grid.by_name.get(vname), data, progress, echo))
 
 
@@ -195,6 +220,11 @@ def _provenance(grid: Grid, v: Variant) -> Provenance:
     """The stage functions record E's methods rows with the grid's labels."""
     return Provenance(root=grid.out, prefix="experiment ", experiment=grid.spec.name,
                       variant=v.name, role=v.role)
+
+
+def _rank() -> int:
+    """This process's torchrun rank (0 outside torchrun)."""
+    return int(os.environ.get("RANK", "0"))
 
 
 def _train(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> dict:
@@ -209,6 +239,8 @@ def _train(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> di
                   max_steps=grid.max_steps, progress=progress)
     if r.interrupted:
         raise KeyboardInterrupt
+    if _rank() != 0:
+        return {}  # rank 0 reads and records the run
     steps, wall = training_record(run)
     echo(f"  trained: {steps} steps")
     return {"steps": steps, "wall_s": wall, "max_steps": grid.max_steps}

@@ -19,6 +19,7 @@ from typing import Any
 
 import tomllib
 
+from fd.executors.resources import parse_executor_table
 from fd.families import NAMES, same_config_family
 from futuredet.config import Method, Preset
 from pipeline.errors import FdInputError
@@ -164,7 +165,8 @@ def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec
         if m:
             raise FdInputError(f"{where}: two variants named {m.group(1)!r}") from None
         raise FdInputError(f"{where}: TOML syntax error: {msg}") from None
-    _unknown(doc, {"experiment", "base", "variants"}, where, "")
+    _unknown(doc, {"experiment", "base", "variants", "executor"}, where, "")
+    parse_executor_table(doc.get("executor", {}), where)  # docs/cluster.md "Resources"
     exp = doc.get("experiment", {})
     if not isinstance(exp, dict):
         raise FdInputError(f"{where}: [experiment] must be a table")

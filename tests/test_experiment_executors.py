@@ -1,0 +1,281 @@
+"""`fd experiment run --executor local --jobs N | --executor slurm` on the tiny table2 grid
+(tests/data/table2_tiny.toml: every stage kind; toy world; --max-steps 2): `--jobs 2` gives
+the metrics of one process at the same thread count; on a real one-node Slurm
+(tests/slurm_cluster.py) the jobs and their afterok dependencies give the same metrics, a
+failing variant shows failed while the others finish, a training cancelled with scancel
+mid-way resumes on the rerun with the metrics of an uncancelled run; bad input (--jobs 0, no
+sbatch, an unknown partition, a bad [executor.slurm] table) is one line with nothing written
+or submitted."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_executors_slurm import slurm  # noqa: F401 (the module-scoped cluster fixture)
+from toyworld import make_toy_workspace
+
+from fd.cli import main
+from fd.executors.grid import grid_jobs_status
+
+TINY = (Path(__file__).parent / "data" / "table2_tiny.toml").read_text()
+TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
+       "car_speed_max_mps": 2.0}
+STAGES = {"train-futuredet", "infer-futuredet", "infer-futuredet-paper", "train-faf",
+          "infer-faf", "train-voxel", "infer-voxel", "train-detector", "infer-detector",
+          "baselines-detector", "track-detector", "train-trajectron", "infer-trajectron",
+          "evaluate", "report"}
+
+
+FD = [sys.executable, "-m", "fd.cli"]
+
+
+def fd_one_thread(*argv) -> None:
+    """`fd ARGV` in a subprocess with one torch thread (this process's count is fixed)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.run([*FD, *map(str, argv)], capture_output=True, text=True,
+                          timeout=1200, check=False, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def run(argv, capsys) -> tuple[int, str]:
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in argv])
+    return exc.value.code, capsys.readouterr().err
+
+
+def metrics(e: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    return sorted(pq.read_table(e / "eval" / "metrics.parquet").to_pylist(),
+                  key=lambda r: tuple(str(v) for v in r.values()))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The toy workspace, the tiny table2 TOML, and that grid run in one process with one
+    torch thread (the reference every executor must match)."""
+    root = tmp_path_factory.mktemp("tiny")
+    ws = make_toy_workspace(root / "toy", **TOY)
+    toml = root / "table2_tiny.toml"
+    toml.write_text(TINY)
+    e = root / "E1"
+    fd_one_thread("experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2")
+    return ws, toml, e
+
+
+@pytest.fixture
+def one_thread(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).resolve().parents[1]))
+
+
+@pytest.mark.slow
+def test_jobs_2_gives_the_one_process_metrics(tiny, tmp_path, capsys, one_thread):
+    ws, toml, clean = tiny
+    e = tmp_path / "E"
+    t0 = time.monotonic()
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
+                     "--jobs", "2"], capsys)
+    print(f"--jobs 2: {time.monotonic() - t0:.1f} s")
+    assert code == 0, err
+    assert "15 stage(s) to run, up to 2 at once" in err
+    assert metrics(e) == metrics(clean)
+    assert (e / "report.md").read_text() == (clean / "report.md").read_text()
+    assert {p.stem for p in (e / "local" / "logs").glob("*.log")} == STAGES
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
+                     "--jobs", "2"], capsys)
+    assert code == 0 and "0 stage(s) to run" in err  # complete: nothing reruns
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--jobs", "0"], "--jobs: expected an integer in 1..256, got 0"),
+    (["--jobs", "2", "--executor", "slurm"], "--jobs is for --executor local"),
+    (["--partition", "gpu"], "--partition is for --executor slurm"),
+    (["--executor", "slurm", "--gpus", "-1"], "--gpus: expected an integer in 0..64"),
+])
+def test_bad_executor_options_one_line_nothing_written(tiny, tmp_path, capsys, args, msg):
+    ws, toml, _ = tiny
+    e = tmp_path / "E"
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *args], capsys)
+    assert code == 2 and err.count("\n") == 1 and msg in err, err
+    assert not e.exists()
+
+
+def test_slurm_without_sbatch_one_line_nothing_written(tiny, tmp_path, capsys, monkeypatch):
+    ws, toml, _ = tiny
+    monkeypatch.setenv("PATH", str(tmp_path / "nothing"))
+    e = tmp_path / "E"
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--executor",
+                     "slurm"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "`sbatch` not found on PATH" in err
+    assert not e.exists()
+
+
+def test_bad_executor_table_one_line(tiny, tmp_path, capsys):
+    ws, _, _ = tiny
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY + '\n[executor.slurm.futuredet]\ngpus = "eight"\n')
+    e = tmp_path / "E"
+    code, err = run(["experiment", "run", bad, "--data", ws, "--out", e], capsys)
+    assert code == 2 and err.count("\n") == 1, err
+    assert "bad.toml: [executor.slurm.futuredet] gpus: expected an integer" in err
+    assert not e.exists()
+
+
+def test_slurm_unknown_partition_relayed_nothing_submitted(slurm, tiny, tmp_path, capsys):  # noqa: F811
+    ws, toml, _ = tiny
+    before = slurm.queue()
+    e = tmp_path / "E"
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--executor",
+                     "slurm", "--partition", "nope"], capsys)
+    assert code == 2 and err.count("\n") == 1, err
+    assert "fd: error: sbatch refused job train-futuredet: invalid partition specified: nope" \
+        in err
+    assert not e.exists() and slurm.queue() == before
+
+
+def torch_position(ckpt: Path) -> int:
+    """The global step of a run's last checkpoint."""
+    from fd.experiment.run import position
+
+    return position(ckpt.parents[1])["global_step"]
+
+
+def wait_done(toml: Path, e: Path, timeout_s: float = 900.0) -> dict[str, str]:
+    from fd.experiment import load_experiment
+
+    spec = load_experiment(toml)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = grid_jobs_status(spec, e)
+        if not any(s.queued for s in st):
+            return {s.name: s.state for s in st}
+        time.sleep(1.0)
+    raise AssertionError(f"still queued after {timeout_s} s")
+
+
+SLURM = ["--executor", "slurm", "--cpus", "1", "--mem", "2G"]
+
+
+@pytest.mark.slow
+def test_slurm_grid_gives_the_local_metrics(slurm, tiny, tmp_path, capsys, one_thread):  # noqa: F811
+    ws, toml, clean = tiny
+    e = tmp_path / "E"
+    t0 = time.monotonic()
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
+                     *SLURM], capsys)
+    assert code == 0, err
+    print(err)
+    print(slurm.queue())
+    assert err.count("submitted job") == 15
+    assert "report: submitted job" in err
+    states = wait_done(toml, e)
+    print(f"slurm grid: {time.monotonic() - t0:.1f} s")
+    assert states == dict.fromkeys(STAGES, "done"), states
+    assert metrics(e) == metrics(clean)
+    assert (e / "report.md").read_text() == (clean / "report.md").read_text()
+    code, err = run(["experiment", "status", toml, "--out", e], capsys)
+    assert code == 0
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
+                     *SLURM], capsys)
+    assert code == 0 and "submitted" not in err  # all done: nothing submitted
+
+
+@pytest.mark.slow
+def test_slurm_failing_variant_others_finish(slurm, tiny, tmp_path, capsys, one_thread):  # noqa: F811
+    ws, _, _ = tiny
+    toml = tmp_path / "with_bad.toml"
+    toml.write_text(TINY + '\n[variants.bad]\nset = { "model.map_channel" = true }\n')
+    e = tmp_path / "E"
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
+                     *SLURM], capsys)
+    assert code == 0, err
+    states = wait_done(toml, e)
+    print(states)
+    assert states["train-bad"] == "failed"
+    assert states["infer-bad"] == states["evaluate"] == states["report"] == "cancelled"
+    assert all(states[s] == "done" for s in STAGES - {"evaluate", "report"})
+    log = next((e / "slurm" / "logs").glob("train-bad-*.out")).read_text()
+    assert "fd: error: scene table (model.map_channel) not found" in log
+    code, err = run(["experiment", "status", toml, "--out", e], capsys)
+    assert code == 0
+
+
+ONLY = ("train-futuredet", "infer-futuredet", "infer-futuredet-paper", "evaluate", "report")
+CANCEL = TINY.replace("epochs = 1, batch_size = 1", "epochs = 12, batch_size = 1")
+
+
+@pytest.mark.slow
+def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, tiny, tmp_path,  # noqa: F811
+                                                                 capsys, one_thread):
+    ws, _, _ = tiny
+    toml = tmp_path / "long.toml"
+    toml.write_text(CANCEL)
+    only = ["--only", "futuredet-paper"]  # the base's training (48 steps) and its decodings
+    ref = tmp_path / "ref"
+    fd_one_thread("experiment", "run", toml, "--data", ws, "--out", ref, *only)
+    e = tmp_path / "E"
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *only, *SLURM],
+                    capsys)
+    assert code == 0, err
+    ckpt = e / "runs" / "futuredet" / "checkpoints" / "last.pt"
+    deadline = time.monotonic() + 600
+    while not ckpt.exists() and time.monotonic() < deadline:  # an epoch done: mid-training
+        time.sleep(0.05)
+    assert ckpt.exists()
+    from fd.experiment import load_experiment
+
+    spec = load_experiment(toml)
+    st = {s.name: s for s in grid_jobs_status(spec, e)}
+    assert st["train-futuredet"].state == "running"
+    subprocess.run(["scancel", st["train-futuredet"].job_id], check=True, timeout=60)
+    states = wait_done(toml, e)
+    print(f"scancel {st['train-futuredet'].job_id}: {states}; last checkpoint at step "
+          f"{torch_position(ckpt)} of 48")
+    assert {states[s] for s in ONLY} == {"cancelled"}  # the others after it: by Slurm
+    assert not (e / "state" / "train-futuredet.json").exists()
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *only, *SLURM],
+                    capsys)
+    assert code == 0, err
+    print(err)
+    states = wait_done(toml, e)
+    assert {states[s] for s in ONLY} == {"done"}, states
+    log = max((e / "slurm" / "logs").glob("train-futuredet-*.out"),
+              key=lambda p: int(p.stem.rsplit("-", 1)[1])).read_text()  # the last job's
+    said = " ".join(ln.strip() for ln in log.replace("\r", "\n").splitlines()
+                    if "epoch" not in ln and "copy-paste" not in ln)
+    print("resubmitted job:", said)
+    assert "(resuming)" in said and "trained: 48 steps" in said, said
+    assert metrics(e) == metrics(ref)
+
+
+@pytest.mark.slow
+def test_train_stage_under_torchrun(tiny, tmp_path):
+    """The command a multi-GPU training job runs (`torchrun --nproc-per-node=2 -m fd.cli
+    experiment run … --stage train-faf`) on the CPU (gloo): both processes train, rank 0
+    alone records the stage (two writers of E/state/train-faf.json raced: 1 failure in 7
+    tries before)."""
+    from fd.executors import Launcher
+    from fd.executors.stages import stage_argv
+    from fd.experiment import load_experiment, prepare_grid
+
+    ws, toml, _ = tiny
+    e = tmp_path / "E"
+    prepare_grid(load_experiment(toml), ws, e, max_steps=2)
+    argv = Launcher().argv(stage_argv("train-faf", toml, ws, e, 2), nproc=2)
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=900, check=False,
+                          env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stderr.count("train → ") == 2  # both processes trained
+    assert proc.stderr.count("trained: 2 steps") == 1  # rank 0 read and recorded the run
+    rec = __import__("json").loads((e / "state" / "train-faf.json").read_text())
+    assert rec["steps"] == 2
+    assert not list((e / "state").glob("*running*"))
