@@ -24,11 +24,11 @@ from rich.console import Console
 from rich.table import Table
 
 from baselines.constant import Baseline, write_baselines
+from pipeline.classes import CLASSES, KS
 from pipeline.evaluate import evaluate_workspace
 from pipeline.evaluate.config import make_bootstrap
 from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomic
 from pipeline.prepare import prepare_workspace
-from pipeline.schemas import CLASSES, KS
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.stages import Stage, StageState
 from pipeline.synth import SynthConfig, synthesize

@@ -35,9 +35,10 @@ from futuredet.choices import (  # re-exported: `from futuredet.config import Me
     is_inference_key,
 )
 from pipeline import settings
+from pipeline.classes import CLASSES, PerClass
 from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable
-from pipeline.schemas import CLASSES, KEYFRAME_STEP_S, NUM_STEPS, ObjectClass, PerClass
+from pipeline.schemas import KEYFRAME_STEP_S, NUM_STEPS, ObjectClass
 
 
 @dataclass(frozen=True)

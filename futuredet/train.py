@@ -48,10 +48,11 @@ from pipeline.checkpoints import (
     start_run,
     training_config,
 )
+from pipeline.classes import KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate import GroundTruth, evaluate_workspace
 from pipeline.progress import progress_bar
-from pipeline.schemas import HORIZON_STEPS, KS
+from pipeline.schemas import HORIZON_STEPS
 from pipeline.workspace import Workspace
 
 

@@ -30,11 +30,10 @@ write that list; `fd run-baselines` carries it from detections to predictions. R
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import json
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 
 import numpy as np
 import pyarrow as pa
@@ -51,25 +50,6 @@ class ObjectClass(str, enum.Enum):
     CAR = "car"
     PEDESTRIAN = "pedestrian"
 
-
-CLASSES: tuple[str, ...] = tuple(c.value for c in ObjectClass)  # the benchmark's classes, in order
-KS: tuple[int, ...] = (1, 5)  # the top-K every evaluation reports by default (paper: K = 1, 5)
-
-
-@dataclasses.dataclass(frozen=True)
-class PerClass:
-    """A setting with one value per class of `CLASSES`, keyed by class (`decode.gate_m.car`
-    in a config, `--set` and `method_settings`)."""
-
-    car: float
-    pedestrian: float
-
-    def of(self, cls: str | ObjectClass) -> float:
-        return getattr(self, ObjectClass(cls).value)
-
-    def values(self, classes: Sequence[str | ObjectClass]) -> tuple[float, ...]:
-        """The values of `classes`, in their order."""
-        return tuple(self.of(c) for c in classes)
 
 
 class Subclass(str, enum.Enum):

@@ -38,14 +38,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from pipeline.classes import CLASSES, PerClass
 from pipeline.errors import FdInputError
 from pipeline.io import write_json_atomic, write_parquet_atomic
 from pipeline.methods import Provenance
 from pipeline.schemas import (
-    CLASSES,
     DETECTIONS,
     ObjectClass,
-    PerClass,
     check_method_name,
     validate,
     with_covered_samples,

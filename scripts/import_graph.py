@@ -6,7 +6,8 @@
 Rules (imports anywhere in a module, at module level or inside a function):
 - `pipeline` (ground and stages) imports none of `baselines`, `futuredet`, `trajectron`,
   `reports`, `fd`;
-- the ground (`pipeline.{errors, io, geometry, schemas, workspace, settings, keyframes}`)
+- the ground (`pipeline.{errors, io, geometry, schemas, classes, workspace, settings,
+  keyframes}`)
   imports only the ground; `reports` imports only the ground;
 - the methods import neither `reports` nor `fd`; `baselines` and `futuredet` import no other
   method, `trajectron` only `baselines` (the tracks table);
@@ -24,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "baselines", "futuredet", "trajectron", "reports", "fd")
 GROUND = {"pipeline", "pipeline.errors", "pipeline.io", "pipeline.geometry", "pipeline.schemas",
+          "pipeline.classes",
           "pipeline.workspace", "pipeline.settings", "pipeline.keyframes"}
 FORBIDDEN = {"pipeline": {"baselines", "futuredet", "trajectron", "reports", "fd"},
              "reports": {"baselines", "futuredet", "trajectron", "fd"},

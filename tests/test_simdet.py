@@ -11,8 +11,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.classes import PerClass
 from pipeline.errors import FdInputError
-from pipeline.schemas import DETECTIONS, GT_BOXES, GT_TRACKS, SAMPLES, PerClass
+from pipeline.schemas import DETECTIONS, GT_BOXES, GT_TRACKS, SAMPLES
 from pipeline.simdet import SimDetConfig, detection_probability, simulate_detections, write_simdet
 
 N_SAMPLES, PER_SAMPLE = 20, 100

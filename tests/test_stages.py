@@ -115,7 +115,8 @@ def test_per_class_settings_follow_the_class_list():
         make_config,
     )
     from futuredet.infer import class_gates
-    from pipeline.schemas import CLASSES, KS, ObjectClass, PerClass
+    from pipeline.classes import CLASSES, KS, PerClass
+    from pipeline.schemas import ObjectClass
 
     assert tuple(f.name for f in dataclasses.fields(PerClass)) == CLASSES == ("car", "pedestrian")
     assert KS == (1, 5)

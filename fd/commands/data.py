@@ -9,9 +9,9 @@ import typer
 
 from fd import terminal
 from fd.options import SEED_MAX, WORKERS_MAX, csv_list, output
+from pipeline.classes import CLASSES
 from pipeline.errors import FdInputError
 from pipeline.prepare import prepare_workspace
-from pipeline.schemas import CLASSES
 from pipeline.synth import synthesize
 from pipeline.synth.config import LidarParams, MotionMix, SynthConfig, estimate
 from pipeline.workspace import OutputKind

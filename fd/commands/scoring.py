@@ -12,13 +12,14 @@ import typer
 from fd.options import csv_list, int_list, output
 from fd.terminal import console as make_console
 from fd.terminal import print_table
+from pipeline.classes import CLASSES, KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K, MAX_RESAMPLES, BootstrapUnit, make_bootstrap
 from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
 from pipeline.io import read_table, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from pipeline.methods import methods_recorder
-from pipeline.schemas import CLASSES, HORIZON_STEPS, KS, check_method_name, listed_sample_tokens
+from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
 from pipeline.workspace import OutputKind, Workspace, resolve_table
 from reports.render import NOTE_DASH, NOTE_MAP_DET, NOTE_SINGLE, SINGLE_MARK
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from fd.experiment.resolve import Variant, dependency_order, resolve_experiment, select
 from fd.experiment.spec import ExperimentSpec
-from pipeline.schemas import KS
+from pipeline.classes import KS
 from pipeline.stages import Stage, StageState
 
 STATE_DIR = "state"

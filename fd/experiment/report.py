@@ -6,8 +6,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pipeline.classes import KS
 from pipeline.errors import FdInputError
-from pipeline.schemas import KS
 
 if TYPE_CHECKING:
     from fd.experiment.plan import Grid

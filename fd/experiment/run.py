@@ -24,10 +24,10 @@ from fd.experiment.plan import (
 from fd.experiment.report import report_text
 from fd.experiment.resolve import Variant, dependency_order, resolve_experiment, select
 from fd.experiment.spec import ExperimentSpec
+from pipeline.classes import KS
 from pipeline.errors import FdInputError
 from pipeline.io import read_json, write_bytes_atomic, write_json_atomic
 from pipeline.methods import Provenance
-from pipeline.schemas import KS
 from pipeline.workspace import PREPARE_CONFIG, Workspace
 
 Echo = Callable[[str], None]

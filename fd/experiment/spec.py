@@ -22,9 +22,10 @@ import tomllib
 from fd.executors.resources import parse_executor_table
 from fd.families import NAMES, same_config_family
 from futuredet.config import Method, Preset
+from pipeline.classes import CLASSES
 from pipeline.errors import FdInputError
 from pipeline.evaluate.config import check_max_range
-from pipeline.schemas import CLASSES, check_method_name
+from pipeline.schemas import check_method_name
 
 TABLES = ("results", "breakdown", "ablation")
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,60}$")  # no `+`: `<name>+cv`, `<name>+track` stay unique

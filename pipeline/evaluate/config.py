@@ -9,8 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.classes import CLASSES, KS
 from pipeline.errors import FdInputError
-from pipeline.schemas import CLASSES, HORIZON_STEPS, KS, MAX_BOXES_PER_SAMPLE, ObjectClass
+from pipeline.schemas import HORIZON_STEPS, MAX_BOXES_PER_SAMPLE, ObjectClass
 
 ALL, MEAN = "all", "mean"  # subclass values of metrics rows besides the motion subclasses
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from pipeline.classes import CLASSES, KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate.bootstrap import Bootstrap
 from pipeline.evaluate.config import (
@@ -30,7 +31,7 @@ from pipeline.evaluate.metrics import class_rows
 from pipeline.evaluate.predictions import Hypotheses, load_hypotheses, read_predictions
 from pipeline.evaluate.result import EvalResult, Timings, check_eval_out
 from pipeline.io import atomic_dir, write_json_atomic, write_parquet_atomic
-from pipeline.schemas import CLASSES, HORIZON_STEPS, KS, METRICS, SUBCLASSES, listed_sample_index
+from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES, listed_sample_index
 
 
 @dataclass(frozen=True)
