@@ -40,7 +40,7 @@ from baselines.constant import Baseline, write_baselines
 from pipeline.evaluate import GroundTruth, evaluate_workspace, read_predictions
 from pipeline.evaluate.config import make_bootstrap
 from pipeline.prepare import prepare_workspace
-from pipeline.simdet import SimDetConfig, write_simdet
+from pipeline.simdet import SimDetConfig, SimVelocity, write_simdet
 from pipeline.synth import SynthConfig, synthesize
 
 SCENES, VAL_FRACTION = 5, 0.75  # 4 val scenes, as the default world's 20 × 0.2
@@ -62,20 +62,25 @@ def build_world(root: Path, seed: int, workers: int = 1) -> Path:
     shutil.rmtree(data / "sweeps", ignore_errors=True)
     det = ws / "detections" / "simdet.parquet"
     if not det.exists():
-        write_simdet(ws, det, split="val", config=SimDetConfig(seed=seed))
+        write_simdet(ws, det, split="val",
+                     config=SimDetConfig(seed=seed, velocity=SimVelocity.CENTRAL))
     write_baselines(ws, "simdet", [Baseline.CP, Baseline.CV], ws / PREDICTIONS, split="val")
     return ws
 
 
 def second_detector(ws: Path, seed: int) -> Path:
     """W/predictions/simdet2-baselines.parquet: cv on a second simulated detector (seed
-    1000 + the world's), a method as good as simdet+cv but with its own errors."""
+    1000 + the world's), a method as good as simdet+cv but with its own errors. Both with the
+    central-difference velocity (`--velocity central`; the default became past-only while
+    the worlds were built with the central one); one made otherwise is made again."""
     out = ws / "predictions" / "simdet2-baselines.parquet"
-    if not out.exists():
-        det = ws / "detections" / "simdet2.parquet"
-        write_simdet(ws, det, split="val", config=SimDetConfig(method="simdet2",
-                                                               seed=1000 + seed))
+    det = ws / "detections" / "simdet2.parquet"
+    made = json.loads(det.with_suffix(".json").read_text())["config"] if det.exists() else {}
+    if not out.exists() or made.get("velocity", "central") != "central":
+        write_simdet(ws, det, split="val", config=SimDetConfig(
+            method="simdet2", seed=1000 + seed, velocity=SimVelocity.CENTRAL))
         write_baselines(ws, "simdet2", [Baseline.CV], out, split="val")
+        (ws / "coverage_eval.json").unlink(missing_ok=True)
     return out
 
 
@@ -221,6 +226,7 @@ def cached_evaluation(ws: Path, units: dict, args) -> dict:
     evaluation is deterministic: same seed, same resamples)."""
     path = ws / "coverage_eval.json"
     tag = {"resamples": args.resamples, "segment_length": args.segment_length}
+    second_detector(ws, int(ws.name[1:]))  # (re)made first: it drops a stale cache
     if path.exists():
         saved = json.loads(path.read_text())
         if saved["tag"] == tag:
