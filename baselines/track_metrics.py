@@ -33,7 +33,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from baselines.tracking import CLASSES, TRACKS
+from baselines.tracking import TRACKS
+from pipeline.classes import CLASSES
 from pipeline.errors import FdInputError
 from pipeline.formats import yaw_to_quaternion
 from pipeline.schemas import METRICS

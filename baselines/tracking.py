@@ -43,13 +43,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from pipeline.classes import CLASSES, PerClass
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_json_atomic, write_parquet_atomic
 from pipeline.methods import Provenance
 from pipeline.schemas import (
     DETECTIONS,
     SAMPLES,
-    ObjectClass,
     check_method_name,
     conform,
     listed_sample_tokens,
@@ -67,9 +67,8 @@ TRACKS = pa.schema(list(DETECTIONS) + [
 ])
 
 
-CLASSES = tuple(c.value for c in ObjectClass)  # class codes of the tracker: 0 car, 1 pedestrian
-# CenterPoint's NUSCENE_CLS_VELOCITY_ERROR for fd's classes, m
-CENTERPOINT_GATE_M = {ObjectClass.CAR.value: 4.0, ObjectClass.PEDESTRIAN.value: 1.0}
+# CenterPoint's NUSCENE_CLS_VELOCITY_ERROR for fd's classes, m (class codes: CLASSES order)
+CENTERPOINT_GATE_M = PerClass(car=4.0, pedestrian=1.0)
 
 
 class TrackRule(str, enum.Enum):
@@ -94,18 +93,21 @@ class TrackerConfig:
     rule: TrackRule = TrackRule.CENTERPOINT
     score_threshold: float = 0.0  # detections below it are not tracked (and get no row)
     # per class: the largest distance (m) between a cast-back detection and a track it joins
-    gate_m: dict[str, float] = dataclasses.field(
-        default_factory=lambda: dict(CENTERPOINT_GATE_M))
+    # (a {class: m} mapping is accepted and kept as PerClass)
+    gate_m: PerClass = CENTERPOINT_GATE_M
     max_age: int = 3  # CenterPoint's max_age: a track may miss max_age − 1 keyframes
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rule", parse_rule(self.rule))
         if not self.max_age >= 1:
             raise FdInputError(f"max_age must be ≥ 1, got {self.max_age}")
-        if set(self.gate_m) != set(CLASSES):
-            raise FdInputError(f"gate_m must give one gate per class ({', '.join(CLASSES)}), "
-                               f"got {', '.join(map(str, self.gate_m)) or 'none'}")
-        for cls, gate in self.gate_m.items():
+        if isinstance(self.gate_m, dict):
+            if set(self.gate_m) != set(CLASSES):
+                raise FdInputError(f"gate_m must give one gate per class ({', '.join(CLASSES)}),"
+                                   f" got {', '.join(map(str, self.gate_m)) or 'none'}")
+            object.__setattr__(self, "gate_m", PerClass(**{c: float(self.gate_m[c])
+                                                           for c in CLASSES}))
+        for cls, gate in zip(CLASSES, self.gate_m.values(CLASSES)):
             if not (np.isfinite(gate) and gate > 0):
                 raise FdInputError(f"gate_m[{cls}] must be a number > 0, got {gate}")
         if not np.isfinite(self.score_threshold):
@@ -113,7 +115,7 @@ class TrackerConfig:
 
     def gates(self) -> np.ndarray:
         """(n_classes,) m by class code (`CLASSES` order)."""
-        return np.array([float(self.gate_m[c]) for c in CLASSES])
+        return np.array(self.gate_m.values(CLASSES), np.float64)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -60,7 +60,7 @@ def reference(det: pa.Table, samples: pa.Table, cfg: TrackerConfig) -> dict:
     for r in rows:
         by_tok.setdefault(r["sample_token"], []).append(r)
     order = sorted(samples.to_pylist(), key=lambda s: (s["scene_name"], s["frame_idx"]))
-    gate = cfg.gate_m
+    gate = {"car": cfg.gate_m.car, "pedestrian": cfg.gate_m.pedestrian}
     out, next_id, tracks, scene, last_t = {}, 0, [], None, 0
     for s in order:
         if s["scene_name"] != scene:

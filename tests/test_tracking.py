@@ -21,6 +21,7 @@ from baselines.tracking import (
     tracks_as_detections,
     write_tracks,
 )
+from pipeline.classes import PerClass
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_parquet_atomic
 from pipeline.schemas import DETECTIONS, with_covered_samples
@@ -143,6 +144,9 @@ def _pub_tracker(det: pa.Table, samples: pa.Table, gate: dict, max_age: int = 3)
     return out
 
 
+GATES = {"car": 4.0, "pedestrian": 1.0}
+
+
 def _uneven(times_s: list[float]) -> pa.Table:
     s = samples_table(len(times_s))
     return s.set_column(s.schema.get_field_index("timestamp_us"), "timestamp_us",
@@ -173,7 +177,7 @@ def test_coast_by_stored_displacement_uneven_dt(rule, joined):
     assert _same(got, ("s-0", 0), ("s-1", 0))
     assert _same(got, ("s-1", 0), ("s-3", 0)) is joined
     if rule == "centerpoint":
-        assert got == _pub_tracker(det_table(rows), samples, TrackerConfig().gate_m)
+        assert got == _pub_tracker(det_table(rows), samples, GATES)
 
 
 @pytest.mark.parametrize("rule,joined", [("centerpoint", False), ("fd", True)])
@@ -270,13 +274,14 @@ def test_centerpoint_rule_equals_pub_tracker_on_random_scenes():
         det = det_table(rows)
         covered = set(samples.column("sample_token").to_pylist())
         got = ids(track(det, samples, TrackerConfig(), covered=covered)[0])
-        assert got == _pub_tracker(det, samples, TrackerConfig().gate_m)
+        assert got == _pub_tracker(det, samples, GATES)
 
 
 def test_config_by_class_and_rule():
     cfg = TrackerConfig(rule="fd", gate_m={"car": 2.0, "pedestrian": 0.5})
     assert cfg.rule is TrackRule.FD and cfg.gates().tolist() == [2.0, 0.5]
-    assert TrackerConfig().gate_m == {"car": 4.0, "pedestrian": 1.0}
+    assert TrackerConfig().gate_m == PerClass(car=4.0, pedestrian=1.0)
+    assert cfg.gate_m == PerClass(car=2.0, pedestrian=0.5)  # a mapping is kept as PerClass
     with pytest.raises(FdInputError, match="unknown tracker rule 'hungarian'"):
         TrackerConfig(rule="hungarian")
     with pytest.raises(FdInputError, match="one gate per class"):

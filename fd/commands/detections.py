@@ -12,6 +12,7 @@ from rich.console import Console
 from baselines.constant import BaselineConfig, parse_baselines, write_baselines
 from baselines.tracking import TrackerConfig, write_tracks
 from fd.options import SEED_MAX, output
+from pipeline.classes import PerClass
 from pipeline.errors import FdInputError
 from pipeline.simdet import SimDetConfig, write_simdet
 from pipeline.workspace import OutputKind
@@ -102,7 +103,7 @@ def track_command(
 ) -> None:
     """Detections → tracks (CenterPoint's greedy tracker, or --oracle identities)."""
     cfg = TrackerConfig(rule=rule, score_threshold=score_threshold, max_age=max_age,
-                        gate_m={"car": max_dist_car_m, "pedestrian": max_dist_pedestrian_m})
+                        gate_m=PerClass(car=max_dist_car_m, pedestrian=max_dist_pedestrian_m))
     path, _, summary = write_tracks(data, detections, out=output(out, OutputKind.FILE),
                                          split=split, method=method, config=cfg, oracle=oracle)
     _console.print(f"rule {cfg.rule.value}: {summary.detections} detections → {summary.tracks} tracks in "
