@@ -140,3 +140,21 @@ def pytest_runtest_protocol(item, nextitem):
     (s1, c1), w1 = cpu(), time.monotonic()
     with open(path, "a") as fh:
         fh.write(f"{item.nodeid}\t{s1 - s0:.2f}\t{c1 - c0:.2f}\t{w1 - w0:.2f}\n")
+
+
+# --- slow tests of files other sessions own, marked here (their owners may move the marks in
+# place): tests that build a whole demo or experiment grid, and the node ids in SLOW
+
+SLOW_FIXTURES = {"tests/test_demo.py": {"demo"}, "tests/test_experiment.py": {"grid"}}
+SLOW: tuple[str, ...] = (
+    "tests/test_demo.py::test_rerun_reuses_every_stage",
+    "tests/test_demo.py::test_demo_keys_follow_every_setting_but_workers",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        path = item.nodeid.split("::", 1)[0]
+        uses = set(getattr(item, "fixturenames", ()))
+        if item.nodeid.startswith(SLOW) or uses & SLOW_FIXTURES.get(path, set()):
+            item.add_marker(pytest.mark.slow)

@@ -201,6 +201,7 @@ def test_training_fills_the_cache_and_point_cache_false_leaves_none(toy, tmp_pat
 
 # --- torch.compile ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_compiled_and_eager_give_the_same_loss(toy):
     """inductor vs eager on one fixed batch of the detector (one step: a few graphs to
     compile): the loss to 1e-4 relative, each parameter's gradient to 1e-2 of its norm —

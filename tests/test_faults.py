@@ -121,6 +121,7 @@ KILLER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_kill_during_evaluation_keeps_the_old_set_and_rerun_cleans(ws, tmp_path):
     out = tmp_path / "eval"
     args = ["evaluate", "--data", ws, "--predictions", preds(ws), "--out", out]
@@ -362,6 +363,7 @@ def test_report_reads_past_a_corrupt_matches_file(ws, tmp_path, cli):
     assert "cv" in proc.stdout
 
 
+@pytest.mark.slow
 def test_written_files_follow_the_umask(ws, tmp_path):
     for mask, mode in ((0o022, 0o644), (0o077, 0o600), (0o002, 0o664)):
         out = tmp_path / f"sub{mask:o}.json"

@@ -457,6 +457,7 @@ def test_corrupt_parquet_untouched_by_query_and_report(world, tmp_path, cli):
     assert snapshot(ws) == before
 
 
+@pytest.mark.slow
 def test_truncated_scene_is_rebuilt_on_rerun(world, tmp_path, cli):
     ws = shutil.copytree(world.tables, tmp_path / "ws")
     victim = min((ws / "samples").glob("*.parquet"))
@@ -549,6 +550,7 @@ def test_full_output_location(command, world, tmp_path, mount, cli):
     assert [p.name for p in full.iterdir()] == ["filler"]  # no temp file, no empty folder
 
 
+@pytest.mark.slow
 def test_full_disk_second_evaluation_keeps_first_set(world, tmp_path, mount, cli):
     full = mount("full", "16m")
     ws = shutil.copytree(world.ws, tmp_path / "ws")
@@ -581,6 +583,7 @@ def test_ctrl_c_in_query_is_one_line(world, tmp_path):
     assert len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_train_exits_130_after_checkpoint(tmp_path):
     """Ctrl-C mid-epoch: exit 130 and a checkpoint of the step reached, not the epoch-end one
     (12 one-frame steps an epoch, so the interrupt lands inside the second epoch)."""
@@ -611,6 +614,7 @@ def test_ctrl_c_in_train_exits_130_after_checkpoint(tmp_path):
                      "global_step": reached}
 
 
+@pytest.mark.slow
 def test_dataloader_worker_error_is_one_line(tmp_path):
     """A subprocess: a DataLoader worker is forked from the command's process."""
     toy = make_toy_workspace(tmp_path / "toy", **TOY)
@@ -622,6 +626,7 @@ def test_dataloader_worker_error_is_one_line(tmp_path):
     assert_one_line_error(proc, (1, 2))  # 2: refused up front; 1: an OSError while writing
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
 def test_outputs_follow_the_umask(mask, world, tmp_path):
     """Files 0o666 and folders 0o777 less the umask: a table (detect), an evaluation set (a
@@ -659,6 +664,7 @@ def assert_same_prepare(ws: Path, clean: Path) -> None:
     assert not temp_leftovers(ws), temp_leftovers(ws)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", ["first-samples-file", "first-gt-boxes-file", "1.6s"])
 def test_kill_prepare_then_rerun(point, world, tmp_path, cli):
     ws = tmp_path / "ws"
@@ -676,6 +682,7 @@ def test_kill_prepare_then_rerun(point, world, tmp_path, cli):
 EVAL_FILES = ("metrics.parquet", "matches.parquet")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay_s", [0.9, 1.2, 1.5])
 def test_kill_evaluate_then_rerun(delay_s, world, tmp_path, cli):
     ws = shutil.copytree(world.ws, tmp_path / "ws")
@@ -691,6 +698,7 @@ def test_kill_evaluate_then_rerun(delay_s, world, tmp_path, cli):
     assert not temp_leftovers(ws), temp_leftovers(ws)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay_s", [1.0, 1.3, 1.6])
 def test_kill_second_evaluation_leaves_a_whole_set(delay_s, world, tmp_path, cli):
     """A second evaluation into the same --out, killed: the set is the old one or the new one."""
@@ -723,6 +731,7 @@ def _train_log(run: Path) -> list:
             if r["metric"] not in ("samples_per_s", "data_share")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", ["config", "gt-database", "first-checkpoint"])
 def test_kill_train_then_rerun(point, toy, trained, tmp_path, cli):
     import torch
@@ -758,6 +767,7 @@ main(sys.argv[2:])
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", ["before-bytes", "after-bytes"])
 def test_kill_infer_then_rerun(point, toy, trained, tmp_path, cli):
     out = tmp_path / "out" / "det.parquet"

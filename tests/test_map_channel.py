@@ -268,6 +268,7 @@ def test_dataset_pastes_cars_only_on_the_map(map_world, tmp_path, monkeypatch):
 
 # --- runs -----------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_cli_train_and_infer_with_the_map_channel(map_world, map_run, tmp_path):
     saved = json.loads((map_run / "config.json").read_text())
     assert saved["config_version"] == CONFIG_VERSION == 4
@@ -298,6 +299,7 @@ def test_version_2_record_without_the_encoder_keys_loads_as_pillars():
     assert cfg.model.encoder is Encoder.PILLARS and cfg.model.map_channel is False
 
 
+@pytest.mark.slow
 def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
     """tests/data/futuredet_config_v1.json is the config.json `fd train --config futuredet
     --max-steps 1` wrote (version 1, the toy settings of SMALL) before these keys existed: it

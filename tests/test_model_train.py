@@ -163,6 +163,7 @@ def test_missing_sweeps_message(tmp_path):
     assert [len(f.paths) for f in ok] == [1, 2, 2, 2]
 
 
+@pytest.mark.slow
 def test_infer_on_real_scene(real_workspace, toy, tmp_path):
     """Real LiDAR path: a toy-trained model on the real scene (one sweep) writes detections."""
     cfg = small("epochs=1", "validate=false", "nsweeps=1", "score_threshold=0.0",
@@ -190,6 +191,7 @@ def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes(toy, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -202,6 +204,7 @@ def test_ddp_two_cpu_processes(toy, tmp_path):
     assert st["scheduler"]["total_steps"] == 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", [Method.FUTUREDET, Method.FAF])
 def test_forecasting_runs_write_predictions(toy, tmp_path, method):
     cfg = small("epochs=1", "validate=true", "score_threshold=0.05", "max_per_class=10",

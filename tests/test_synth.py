@@ -292,6 +292,7 @@ def test_motion_mix_multimodal():
     assert all(choices[c] >= 0.2 * total for c in (0, 1, 2)), choices
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_any_workers(tiny, tmp_path):
     other = tmp_path / "b"
     synthesize(TINY, other, workers=2, progress=False)
@@ -302,6 +303,7 @@ def test_same_seed_same_bytes_any_workers(tiny, tmp_path):
         assert (tiny / rel).read_bytes() == (other / rel).read_bytes(), rel
 
 
+@pytest.mark.slow
 def test_other_seed_differs_and_overwrite(tmp_path):
     small = SynthConfig(scenes=1, duration_s=3.5, seed=0, lidar=LidarParams(beams=4, azimuth_steps=64))
     synthesize(small, tmp_path, progress=False)

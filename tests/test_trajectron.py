@@ -215,6 +215,7 @@ def _weights(run):
     return torch.load(run / "checkpoints/last.pt", weights_only=True)["model"]
 
 
+@pytest.mark.slow
 def test_training_loss_goes_down_and_resume_continues_exactly(toy, toy_run, tmp_path):
     out, res = toy_run
     steps = 2 * math.ceil(res.train_agents / 16)
@@ -432,6 +433,7 @@ def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes(toy, tmp_path):
     """Two ranks share each step's batch (8 agents each of 16): after 3 steps rank 0's
     checkpoint holds the weights of the same 3 steps in one process."""

@@ -119,6 +119,7 @@ def test_voxel_config_bounds_and_detector():
     assert outs["voxel"] == outs["pillars"]  # same backbone and heads behind either encoder
 
 
+@pytest.mark.slow
 def test_cli_trains_and_infers_a_voxel_run(tmp_path):
     """`fd train --set model.encoder=voxel` (2 steps) records the encoder; `fd infer` loads it."""
     from toyworld import make_toy_workspace
