@@ -63,7 +63,8 @@ def _loss(cfg, batch: dict, *, fmt=None, compiled: bool = False) -> tuple[float,
     return float(loss.detach()), grads
 
 
-@pytest.mark.parametrize("method", [Method.DETECTOR, Method.FUTUREDET])
+@pytest.mark.parametrize("method", [Method.DETECTOR,
+                                    pytest.param(Method.FUTUREDET, marks=pytest.mark.slow)])
 def test_layouts_give_the_same_loss_and_gradients(toy, method):
     """channels_last and NCHW are the same network. The detector: loss to 1e-5 relative and
     every gradient to 1e-4 of its scale (float sums in another order). FutureDet: loss to
@@ -189,6 +190,7 @@ def test_an_unwritable_cache_falls_back_to_uncached_loading(toy, tmp_path):
     assert got.tobytes() == load_points(frame, cfg).tobytes()
 
 
+@pytest.mark.slow
 def test_training_fills_the_cache_and_point_cache_false_leaves_none(toy, tmp_path):
     train(small("epochs=1", "validate=false", "data.point_cache=false"), toy, tmp_path / "a",
           max_steps=1, progress=False)
