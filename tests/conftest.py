@@ -107,7 +107,7 @@ def _module_report(terminalreporter, config) -> None:
 
     if "not slow" not in (config.getoption("markexpr") or ""):
         return
-    if terminalreporter.stats.get("failed") or not terminalreporter.stats.get("passed"):
+    if not terminalreporter.stats.get("passed"):
         return
     mods = _fd_modules()
     missing = [m for m in mods if m not in sys.modules]
@@ -146,9 +146,11 @@ def pytest_runtest_protocol(item, nextitem):
 # place): tests that build a whole demo or experiment grid, and the node ids in SLOW
 
 SLOW_FIXTURES = {"tests/test_demo.py": {"demo"}, "tests/test_experiment.py": {"grid"}}
+# (test_bootstrap.py's enumerated distributions: 3 s CPU each, FD_TEST_CPU)
 SLOW: tuple[str, ...] = (
     "tests/test_demo.py::test_rerun_reuses_every_stage",
     "tests/test_demo.py::test_demo_keys_follow_every_setting_but_workers",
+    "tests/test_bootstrap.py::test_interval_matches_the_enumerated_bootstrap_distribution",
 )
 
 

@@ -114,6 +114,7 @@ def test_raster_of_a_hand_made_mask_under_a_known_pose():
     assert bev_raster(layer, far, grid).sum() == 0
 
 
+@pytest.mark.slow
 def test_real_scene_mask_matches_devkit_mapmask(real_root, real_nusc, real_workspace):
     """fd's reader and lookup against MapMask.is_on_mask on the real scene's semantic prior
     (decoded twice: ≈ 15 s, 1.5 GB), and every keyframe's raster has the LiDAR cell on the

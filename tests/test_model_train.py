@@ -73,6 +73,7 @@ def _state(run: Path) -> dict:
     return torch.load(run / "checkpoints" / "last.pt", weights_only=True)
 
 
+@pytest.mark.slow
 def test_resume_is_exact(toy, tmp_path):
     cfg = small("epochs=2", "batch_size=1", "validate=false", "log_every=1")
     full = train(cfg, toy, tmp_path / "full", progress=False)
@@ -94,6 +95,7 @@ def test_resume_is_exact(toy, tmp_path):
     assert steps == sorted(steps) and len(steps) == 8
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_resumable_checkpoint(toy, tmp_path, monkeypatch):
     cfg = small("epochs=1", "batch_size=1", "validate=false")
     real_loss = train_mod.detection_loss
@@ -115,6 +117,7 @@ def test_ctrl_c_leaves_resumable_checkpoint(toy, tmp_path, monkeypatch):
     assert r.global_step == 4 and r.epochs_done == 1 and not r.interrupted
 
 
+@pytest.mark.slow
 def test_infer_writes_global_detections(toy, tmp_path):
     cfg = small("epochs=1", "validate=false", "max_objects=8", "score_threshold=0.0")
     train(cfg, toy, tmp_path / "run", progress=False)
@@ -360,6 +363,7 @@ def test_worker_traceback_reduced_to_one_line():
     assert _first_line(msg) == "sweep file missing: a.bin"  # was "Caught … 0. pipeline.errors.…"
 
 
+@pytest.mark.slow
 def test_failed_validation_is_null_with_a_reason(toy, tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise FdInputError("predictions cover 1 of the 4 samples")

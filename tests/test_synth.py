@@ -284,6 +284,7 @@ def test_motion_mix_default_resembles_nuscenes():
     assert 0.03 <= frac["nonlinear"] <= 0.15
 
 
+@pytest.mark.slow
 def test_motion_mix_multimodal():
     frac, n, choices = _mix(MotionMix.MULTIMODAL, 6)
     assert n > 800
