@@ -80,8 +80,7 @@ def load_frames(ws: Workspace, cfg: Config, split: str | None) -> list[Frame]:
         splits = sorted(set(_col(samples, "split").tolist()))
         samples = samples.filter(pc.equal(samples.column("split"), split))
         if samples.num_rows == 0:
-            raise FdInputError(f"split {split!r} has no samples in {ws.root} "
-                               f"(splits: {', '.join(map(str, splits))})")
+            raise FdInputError(ws.missing_split(split, splits))
     order = np.lexsort((_col(samples, "frame_idx"), _col(samples, "scene_name").astype(str)))
     samples = samples.take(pa.array(order))
     tokens = _col(samples, "sample_token").astype(str)

@@ -108,8 +108,12 @@ def load_run(run: Path, device: torch.device | None = None) -> tuple[Config, Det
     run = Path(run)
     cfg_path, ckpt = run / CONFIG_FILE, run / CHECKPOINT
     if not cfg_path.exists() or not ckpt.exists():
+        if (run / "prepare.json").exists():  # the workspace given where the run belongs
+            raise FdInputError(f"{run} is a workspace (it holds prepare.json), not a training "
+                               "run folder: --run takes the folder `fd train --data "
+                               f"{run} --out runs/NAME` writes, and --data the workspace")
         raise FdInputError(f"{run} is not a training run folder (needs {CONFIG_FILE} and "
-                           f"{CHECKPOINT}); run `fd train --out {run}` first")
+                           f"{CHECKPOINT}); train one: `fd train --data W --out {run}`")
     cfg = read_run_config(cfg_path)
     device = device or resolve_device(None)
     state = load_checkpoint(ckpt, device)

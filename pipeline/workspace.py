@@ -110,6 +110,22 @@ class Workspace:
         cfg = self.prepare_config()
         return Path(cfg.get("dataroot") or cfg["config"]["dataroot"])
 
+    def missing_split(self, split: str, splits: Sequence[str]) -> str:
+        """The message for a split the workspace has no sample of, with the `fd prepare` line
+        that labels every scene by its split (from the workspace's own record)."""
+        have = ", ".join(sorted(map(str, splits))) or "none"
+        msg = f"split {split!r} has no samples in {self.root} (splits: {have})"
+        try:
+            cfg = self.prepare_config().get("config", {})
+        except FdInputError:
+            return msg
+        if cfg.get("split"):
+            return (f"{msg}: it was prepared with --split {cfg['split']}; prepare every split "
+                    f"into it: `fd prepare --dataroot {cfg.get('dataroot')} --version "
+                    f"{cfg.get('version')} --out {self.root} --overwrite` (no --split)")
+        return (f"{msg}: its dataset defines no {split!r} split "
+                "(<dataroot>/<version>/splits.json for a non-official version)")
+
     def require_dataset(self) -> None:
         self.prepare_config()
         for name in DATASET_TABLES:

@@ -249,3 +249,51 @@ def test_pr_plot_twelve_methods_distinct_styles_legend_clear_of_axes():
     assert not any(ax.get_tightbbox(r).overlaps(legend) for ax in fig.axes)
     colours = {(ln.get_color(), ln.get_linestyle()) for ln in fig.axes[0].get_lines()[:12]}
     assert len(colours) == 12
+
+
+def test_own_detector_round_trip_gives_identical_metrics(toy, tmp_path):
+    """README "Your own detector": fd's detections exported as a nuScenes submission and
+    imported under another name score exactly as the originals (AP, ADE, … to the last bit)."""
+    import pyarrow.compute as pc
+
+    w = shutil.copytree(toy, tmp_path / "w")
+    sub = tmp_path / "mine.json"
+    assert _run(["export", "--data", str(w), "--predictions", str(w / "detections" / "simdet.parquet"),
+                 "--split", "train", "--out", str(sub)]) == 0
+    assert _run(["import", str(sub), "--format", "nuscenes-json", "--method", "mine",
+                 "--data", str(w)]) == 0
+    write_baselines(w, "mine", [Baseline.CV])
+    res = evaluate_workspace(w, w / "predictions", split=None, ks=(1,), out=None)
+
+    def values(method):
+        t = res.metrics.filter(pc.equal(res.metrics["method"], method))
+        return sorted((r["class"], r["subclass"], r["metric"], r["threshold_m"] or -1,
+                       r["value"]) for r in t.to_pylist())
+
+    a, b = values("simdet+cv"), values("mine+cv")
+    assert len(a) > 100 and a == b
+
+
+def test_train_on_a_val_only_workspace_says_how_to_prepare_train(tmp_path, capsys):
+    w = make_toy_workspace(tmp_path / "valonly", split="val", **TOY)
+    rec = json.loads((w / "prepare.json").read_text())
+    rec["config"] = dict(rec.get("config", {}), split="val", dataroot="/data/nuscenes",
+                         version="v1.0-trainval")
+    (w / "prepare.json").write_text(json.dumps(rec))
+    for cfg in ("detector", "trajectron"):
+        assert _run(["train", "--data", str(w), "--out", str(tmp_path / f"run-{cfg}"),
+                     "--config", cfg, "--max-steps", "1"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        assert f"split 'train' has no samples in {w} (splits: val): it was prepared with " \
+               "--split val; prepare every split into it: `fd prepare --dataroot " \
+               f"/data/nuscenes --version v1.0-trainval --out {w} --overwrite` (no --split)" in err
+        assert not (tmp_path / f"run-{cfg}").exists()
+
+
+def test_infer_with_a_workspace_as_run_says_which_is_which(toy, tmp_path, capsys):
+    assert _run(["infer", "--run", str(toy), "--data", str(toy), "--split", "train",
+                 "--out", str(tmp_path / "d.parquet")]) == 2
+    err = capsys.readouterr().err
+    assert "is a workspace (it holds prepare.json), not a training run folder" in err
+    assert f"fd train --data {toy} --out runs/NAME" in err and "--out " + str(toy) + "`" not in err

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import torch
 
 from pipeline.checkpoints import (
@@ -68,6 +69,9 @@ def epoch_order(n: int, epoch: int, seed: int, batch_size: int) -> np.ndarray:
 
 
 def load_agents(ws: Workspace, cfg: Config, split: str) -> Agents:
+    samples_split = ws.read("samples", columns=["split"]).column("split")
+    if not pc.any(pc.equal(samples_split, split)).as_py():
+        raise FdInputError(ws.missing_split(split, pc.unique(samples_split).to_pylist()))
     return gt_agents(ws.read("samples"), ws.read("gt_tracks"), ws.read("gt_boxes"), split,
                      drop_parked=cfg.data.drop_parked, radii=cfg.data.radii(),
                      history=cfg.data.history_steps,
