@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rich.console import Console
-from rich.table import Table
 
 from baselines.constant import Baseline, write_baselines
+from fd.terminal import print_table, print_text
 from pipeline.classes import CLASSES, KS
 from pipeline.evaluate import evaluate_workspace
 from pipeline.evaluate.config import make_bootstrap
@@ -180,16 +180,14 @@ def _busiest_val_sample(ws: Path, split: str) -> str:
 
 
 def print_summary(result: DemoResult, console: Console) -> None:
+    """The breakdown (markdown, never wrapped), the stage times and how to query them."""
     console.rule("[bold]fd demo: summary")
-    console.print(result.breakdown)
-    table = Table(title="outputs")
-    table.add_column("stage")
-    table.add_column("seconds", justify="right")
-    table.add_column("output")
-    for name, path in result.outputs.items():
-        secs = "reused" if name in result.skipped else f"{result.seconds.get(name, 0):.1f}"
-        table.add_row(name, secs, str(path))
-    console.print(table)
-    console.print(f"Query it: fd query -w {result.out} \"SELECT * FROM metrics WHERE metric='AP_f' "
-                  "AND subclass='mean'\"")
-    console.print("† methods built on the simulated detector (noisy ground truth), not a learned model.")
+    print_text(console, result.breakdown)
+    print_table(console, "outputs", ["stage", "seconds", "output"],
+                [[name, "reused" if name in result.skipped else
+                  f"{result.seconds.get(name, 0):.1f}", str(path)]
+                 for name, path in result.outputs.items()], right=["seconds"])
+    print_text(console, f"Query it: fd query -w {result.out} \"SELECT * FROM metrics WHERE "
+                        "metric='AP_f' AND subclass='mean'\"")
+    print_text(console, "† methods built on the simulated detector (noisy ground truth), not a "
+                        "learned model.")

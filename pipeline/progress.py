@@ -28,6 +28,14 @@ class _Lines:
         self._stream.flush()
 
 
+class _LogBar(tqdm):
+    """A bar in a log: `set_postfix` updates the text without printing a line (tqdm's
+    default refreshes, bypassing `mininterval`: a line per training step)."""
+
+    def set_postfix(self, ordered_dict=None, refresh=False, **kwargs):
+        super().set_postfix(ordered_dict, refresh=refresh, **kwargs)
+
+
 def progress_bar(*, total: int | None, desc: str, unit: str, disable: bool = False,
                  initial: int = 0, stream=None) -> tqdm:
     """A tqdm bar on `stream` (default stderr): live and as wide as the terminal on a TTY;
@@ -38,8 +46,9 @@ def progress_bar(*, total: int | None, desc: str, unit: str, disable: bool = Fal
     if getattr(stream, "isatty", lambda: False)():
         return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=stream,
                     dynamic_ncols=True)
-    return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=_Lines(stream),
-                mininterval=LOG_INTERVAL_S, maxinterval=LOG_INTERVAL_S, ncols=100, ascii=True)
+    return _LogBar(total=total, initial=initial, desc=desc, unit=unit, file=_Lines(stream),
+                   mininterval=LOG_INTERVAL_S, maxinterval=LOG_INTERVAL_S, ncols=100,
+                   ascii=True)
 
 
 def close_open_bars() -> None:

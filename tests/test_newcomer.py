@@ -126,7 +126,8 @@ def test_progress_off_a_tty_is_lines_not_carriage_returns():
 
     buf = io.StringIO()
     bar = progress_bar(total=1000, desc="epoch 1/1", unit="step", stream=buf)
-    for _ in range(1000):
+    for i in range(1000):
+        bar.set_postfix(loss=f"{1 / (i + 1):.3f}")  # as the trainers do every step
         bar.update(1)
     bar.close()
     text = buf.getvalue()
@@ -297,3 +298,35 @@ def test_infer_with_a_workspace_as_run_says_which_is_which(toy, tmp_path, capsys
     err = capsys.readouterr().err
     assert "is a workspace (it holds prepare.json), not a training run folder" in err
     assert f"fd train --data {toy} --out runs/NAME" in err and "--out " + str(toy) + "`" not in err
+
+
+def test_experiment_status_of_a_missing_folder_is_an_error(tmp_path, capsys):
+    assert _run(["experiment", "status", str(Path(__file__).parents[1] / "experiments" /
+                                             "table2.toml"), "--out", str(tmp_path / "TYPO")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "experiment folder not found" in err
+    assert "fd experiment run" in err and not (tmp_path / "TYPO").exists()
+
+
+def test_experiment_status_to_a_pipe_keeps_whole_names(tmp_path, capsys):
+    (tmp_path / "E").mkdir()
+    toml = Path(__file__).parents[1] / "experiments" / "table2.toml"
+    assert _run(["experiment", "status", str(toml), "--out", str(tmp_path / "E")]) == 0
+    out = capsys.readouterr().out
+    assert "| futuredet-paper | variant |" in out and "| voxel-map | variant |" in out
+    assert "…" not in out  # was `futuredet-pa…` in a pipe
+
+
+def test_demo_summary_to_a_pipe_is_never_wrapped():
+    from fd.demo import DemoResult, print_summary
+
+    row = "| simdet+cp-static† | 0.38 | 0.63 | 0.48 | 0.76 | 0.37 | 0.64 | 66.3 | 0.0 | 0.0 | 22.1 |"
+    res = DemoResult(out=Path("ws/demo"), outputs={"evaluate": Path("ws/demo/eval/metrics.parquet")},
+                     seconds={"evaluate": 2.0}, breakdown="| Method | ADE@60 ↓ |\n" + row + "\n")
+    buf = io.StringIO()
+    print_summary(res, Console(file=buf, width=80, force_terminal=False))
+    lines = buf.getvalue().splitlines()
+    assert row in lines  # whole, though longer than 80
+    assert "| evaluate | 2.0 | ws/demo/eval/metrics.parquet |" in lines
+    assert any(ln.startswith("Query it: fd query -w ws/demo \"SELECT") and ln.endswith("'mean'\"")
+               for ln in lines)

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
 from fd.demo import DemoConfig, print_summary, run_demo
 from fd.options import SEED_MAX, WORKERS_MAX, output
+from fd.terminal import console as make_console
 from pipeline.workspace import OutputKind
 
 
@@ -22,7 +22,7 @@ def demo_command(
                                 help="Parallel workers for synth and prepare."),
 ) -> None:
     """Main job: synth → prepare → simulated detector → baselines → evaluate → report."""
-    console = Console()
+    console = make_console()
     result = run_demo(DemoConfig(out=output(out, OutputKind.WORKSPACE), scenes=scenes,
                                  duration_s=duration_s, seed=seed,
                                  workers=workers), console)

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from fd.experiment import ExperimentSpec, experiment_status, load_experiment, run_experiment
 from fd.options import output
+from fd.terminal import console as make_console
+from fd.terminal import print_table
 from pipeline.errors import FdInputError
 from pipeline.workspace import OutputKind
 
@@ -132,21 +133,18 @@ def status_command(
 ) -> None:
     """Per variant: trained (steps / planned), inferred, evaluated; per stage, where E holds
     Slurm jobs: the job id and its state. Writes nothing."""
-    rows = experiment_status(load_experiment(file), out)
-    t = Table(title=f"fd experiment status — {out}")
-    for c in ("variant", "role", "model", "trained", "inferred", "evaluated"):
-        t.add_column(c)
-    for r in rows:
-        t.add_row(*(r[c] for c in ("variant", "role", "model", "trained", "inferred",
-                                   "evaluated")))
-    Console().print(t)
+    spec = load_experiment(file)
+    if not Path(out).is_dir():  # a typo would list "no" everywhere and exit 0
+        raise FdInputError(f"experiment folder not found: {out} (`fd experiment run {file} "
+                           f"--data W --out {out}` makes it)")
+    rows = experiment_status(spec, out)
+    cols = ("variant", "role", "model", "trained", "inferred", "evaluated")
+    console = make_console()
+    print_table(console, f"fd experiment status — {out}", cols,
+                [[r[c] for c in cols] for r in rows])
     from fd.executors.grid import grid_jobs_status
 
-    jobs = grid_jobs_status(load_experiment(file), out)
+    jobs = grid_jobs_status(spec, out)
     if jobs is not None:
-        t = Table(title=f"Slurm jobs — {out / 'slurm'}")
-        for c in ("stage", "job", "state", "slurm"):
-            t.add_column(c)
-        for j in jobs:
-            t.add_row(j.name, j.job_id or "", j.state, j.slurm or "")
-        Console().print(t)
+        print_table(console, f"Slurm jobs — {Path(out) / 'slurm'}", ("stage", "job", "state", "slurm"),
+                    [[j.name, j.job_id or "", j.state, j.slurm or ""] for j in jobs])

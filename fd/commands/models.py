@@ -12,12 +12,12 @@ import enum
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from fd.families import NAMES, family
 from fd.options import DEVICE_HELP, EXIT_INTERRUPTED, output
 from fd.options import device as parse_device
+from fd.terminal import console as make_console
+from fd.terminal import print_pairs
 from futuredet.config import Preset
 from pipeline.errors import FdInputError
 from pipeline.io import read_json
@@ -33,7 +33,7 @@ def _run_method(run: Path) -> str | None:
     record = read_json(path, "run config") if path.is_file() else None
     return record.get("method") if isinstance(record, dict) else None
 
-_console = Console()
+_console = make_console()
 
 
 def train_command(
@@ -64,18 +64,15 @@ def train_command(
     r = fam.train(cfg, data, out, resume=resume, max_steps=max_steps, device=device)
     rate = ("agents / s", f"{r.agents_per_s:.0f}") if fam.reads_tracks else \
         ("samples / s", f"{r.samples_per_s:.2f}")
-    t = Table(title=f"fd train → {r.run}", show_header=False)
-    t.add_row("epochs done", str(r.epochs_done))
-    t.add_row("optimizer steps", str(r.global_step))
-    t.add_row("last loss", f"{r.last_loss:.4f}")
-    t.add_row(*rate)
+    pairs = [("epochs done", str(r.epochs_done)), ("optimizer steps", str(r.global_step)),
+             ("last loss", f"{r.last_loss:.4f}"), rate]
     if not fam.reads_tracks:
-        t.add_row("data loading share", f"{100 * r.data_share:.1f} %")
-    for k, v in r.val.items():
-        t.add_row(f"val {k}", "– (validation failed)" if v is None else f"{v:.4f}")
+        pairs.append(("data loading share", f"{100 * r.data_share:.1f} %"))
+    pairs += [(f"val {k}", "– (validation failed)" if v is None else f"{v:.4f}")
+              for k, v in r.val.items()]
     if r.interrupted:
-        t.add_row("status", "[yellow]interrupted — resumable with --resume[/yellow]")
-    _console.print(t)
+        pairs.append(("status", "interrupted — resumable with --resume"))
+    print_pairs(_console, f"fd train → {r.run}", pairs)
     if r.interrupted:  # scripts must not carry on as if training had finished
         raise typer.Exit(EXIT_INTERRUPTED)
 
@@ -126,15 +123,12 @@ def infer_command(
         _console.print(f"fd infer → {r.path}: {r.method}, {r.agents} agents × {r.hypotheses} "
                        f"hypotheses, {r.rows} rows, {r.agents_per_s:,.0f} agents/s")
         return
-    t = Table(title=f"fd infer → {r.out}", show_header=False)
-    t.add_row("method", r.method)
-    t.add_row("frames", str(r.frames))
-    t.add_row(r.kind, str(r.rows))
-    t.add_row("throughput", f"{r.frames_per_s:.2f} frames/s")
     tot = max(r.timings["total_s"], 1e-9)
-    t.add_row("time share data / model / decode / association",
-              " / ".join(f"{100 * r.timings[k] / tot:.0f} %"
-                         for k in ("data_s", "model_s", "decode_s", "assoc_s")))
-    _console.print(t)
+    print_pairs(_console, f"fd infer → {r.out}", [
+        ("method", r.method), ("frames", str(r.frames)), (r.kind, str(r.rows)),
+        ("throughput", f"{r.frames_per_s:.2f} frames/s"),
+        ("time share data / model / decode / association",
+         " / ".join(f"{100 * r.timings[k] / tot:.0f} %"
+                    for k in ("data_s", "model_s", "decode_s", "assoc_s")))])
 
 
