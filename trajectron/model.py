@@ -54,7 +54,8 @@ map encoding) without the ego node (the ego vehicle is not an agent). One Gaussi
 - the history's velocities are past-only (`data.history_velocity` = past, config version 3):
   backward differences of positions, as the original computes them after its fix of the
   central-difference leak (issues #26 / #40).
-Not measured against the original's settings: docs/results/tracking.md says what was run.
+The KL schedule and clamp against fd's constant β were measured (docs/results/tracking.md: the
+original's settings keep K = 1 and lose most of the K = 5 gain on fd's 840-step schedule).
 """
 
 from __future__ import annotations
