@@ -26,6 +26,7 @@ from baselines.constant import Baseline, write_baselines
 from fd.terminal import print_table, print_text
 from pipeline.classes import CLASSES, KS
 from pipeline.evaluate import evaluate_workspace
+from pipeline.evaluate.bootstrap import TooFewClusters
 from pipeline.evaluate.config import make_bootstrap
 from pipeline.io import check_writable_dir, write_bytes_atomic, write_json_atomic
 from pipeline.prepare import prepare_workspace
@@ -140,16 +141,23 @@ def run_demo(config: DemoConfig, console: Console | None = None) -> DemoResult:
                                                              seed=config.seed)))
     stage("baselines", lambda: write_baselines(ws, DETECTIONS, [Baseline(b) for b in BASELINES],
                                                pred_path, split=config.split))
-    stage("evaluate",
-          lambda: evaluate_workspace(ws, pred_path, split=config.split, classes=config.classes,
-                                     ks=config.ks, bootstrap=make_bootstrap(RESAMPLES),
-                                     out=eval_dir))
+    def evaluate() -> None:
+        settings = {"split": config.split, "classes": config.classes, "ks": config.ks,
+                    "out": eval_dir}
+        try:
+            evaluate_workspace(ws, pred_path, bootstrap=make_bootstrap(RESAMPLES), **settings)
+        except TooFewClusters as exc:  # a world too small to resample: no intervals
+            console.print(f"[yellow]no intervals: {exc}[/yellow]")
+            evaluate_workspace(ws, pred_path, **settings)
+
+    stage("evaluate", evaluate)
 
     def reports() -> None:
         parts = []
+        ci = (eval_dir / "metric_differences.parquet").exists()  # resampled
         for cls in config.classes:
             text = report_table(ReportTable.BREAKDOWN, eval_dir=eval_dir,
-                                fmt=ReportFormat.MARKDOWN, k=1, cls=cls, ci=True)
+                                fmt=ReportFormat.MARKDOWN, k=1, cls=cls, ci=ci)
             parts.append(f"### {cls}, K=1\n\n{text}\n")
             write_bytes_atomic(text.encode(), reports_dir / f"breakdown_{cls}.md")
             results = report_table(ReportTable.RESULTS, eval_dir=eval_dir,

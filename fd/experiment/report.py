@@ -31,8 +31,9 @@ def report_text(grid: Grid, evaluated: Sequence[str]) -> str:
     if missing:
         lines += [f"Not evaluated yet: {', '.join(missing)}.", ""]
     if noise is not None:
-        lines += [(f"Noise: `{noise.name}` is the base trained with another seed; a difference "
-                  "to the base smaller than theirs is listed under *Within noise*."), ""]
+        lines += [(f"Noise: `{noise.name}` is the base trained with another seed: its Δ to the "
+                  "base is training noise; the ablation's 95 % intervals (paired, cluster "
+                  "bootstrap) cover only the evaluation's."), ""]
     for table in spec.tables:
         for cls in spec.classes:
             for k in (KS if table == "breakdown" else (1,)):

@@ -15,6 +15,7 @@ from typing import Any
 from fd.experiment.plan import (
     CHECKPOINT,
     EVAL_DIR,
+    EVAL_RESAMPLES,
     RECORD,
     Grid,
     PlannedStage,
@@ -286,6 +287,8 @@ def _evaluate(grid: Grid, _v: None, data: Path, progress: bool, echo: Echo) -> d
     import pyarrow as pa
 
     from pipeline.evaluate import evaluate_workspace
+    from pipeline.evaluate.bootstrap import TooFewClusters
+    from pipeline.evaluate.config import make_bootstrap
     from pipeline.evaluate.predictions import read_predictions
     from pipeline.schemas import listed_sample_tokens, with_covered_samples
 
@@ -296,8 +299,13 @@ def _evaluate(grid: Grid, _v: None, data: Path, progress: bool, echo: Echo) -> d
     table = with_covered_samples(pa.concat_tables(
         [t.replace_schema_metadata(None) for t in tables], promote_options="default"), covered)
     echo(f"evaluate {len(current)} variant(s), K = {', '.join(map(str, KS))} → {out}")
-    evaluate_workspace(data, table, split=grid.spec.split, classes=grid.spec.classes, ks=KS,
-                       max_range_m=grid.spec.max_range_m, out=out)
+    settings = {"split": grid.spec.split, "classes": grid.spec.classes, "ks": KS,
+                "max_range_m": grid.spec.max_range_m, "out": out}
+    try:
+        evaluate_workspace(data, table, bootstrap=make_bootstrap(EVAL_RESAMPLES), **settings)
+    except TooFewClusters as exc:  # a tiny world: the metrics without intervals
+        echo(f"  no intervals ({exc})")
+        evaluate_workspace(data, table, **settings)
     return {"methods": sorted(m for v, _ in current for m in v.evaluated)}
 
 

@@ -20,6 +20,10 @@ from pipeline.evaluate.resample import interval, method_resamples
 from pipeline.schemas import METRIC_DIFFERENCES, SUBCLASSES
 
 
+class TooFewClusters(FdInputError):
+    """The evaluated samples form fewer than 2 clusters of the unit: nothing to resample."""
+
+
 def cluster_ids(s: Samples, in_eval: np.ndarray, cfg: BootstrapConfig) -> tuple[np.ndarray, int]:
     """((S,) cluster of each evaluated sample, −1 elsewhere; the number of clusters C).
     A segment is `segment_length` consecutive keyframes of one scene (by timestamp)."""
@@ -37,7 +41,7 @@ def cluster_ids(s: Samples, in_eval: np.ndarray, cfg: BootstrapConfig) -> tuple[
     out = np.full(s.tokens.size, -1, np.int64)
     used, out[in_eval] = np.unique(key[in_eval], return_inverse=True)
     if used.size < 2:
-        raise FdInputError(f"--bootstrap-unit {cfg.unit.value}: the evaluated samples form "
+        raise TooFewClusters(f"--bootstrap-unit {cfg.unit.value}: the evaluated samples form "
                            f"{used.size} cluster; resampling needs at least 2")
     return out, int(used.size)
 
