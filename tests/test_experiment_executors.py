@@ -57,14 +57,21 @@ def metrics(e: Path) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """The toy workspace, the tiny table2 TOML, and that grid run in one process with one
-    torch thread (the reference every executor must match)."""
+def toy(tmp_path_factory):
+    """The toy workspace and the tiny table2 TOML."""
     root = tmp_path_factory.mktemp("tiny")
     ws = make_toy_workspace(root / "toy", **TOY)
     toml = root / "table2_tiny.toml"
     toml.write_text(TINY)
-    e = root / "E1"
+    return ws, toml
+
+
+@pytest.fixture(scope="module")
+def tiny(toy):
+    """`toy` and its grid run in one process with one torch thread (the reference every
+    executor must match; slow tests only)."""
+    ws, toml = toy
+    e = toml.parent / "E1"
     fd_one_thread("experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2")
     return ws, toml, e
 
@@ -99,16 +106,16 @@ def test_jobs_2_gives_the_one_process_metrics(tiny, tmp_path, capsys, one_thread
     (["--partition", "gpu"], "--partition is for --executor slurm"),
     (["--executor", "slurm", "--gpus", "-1"], "--gpus: expected an integer in 0..64"),
 ])
-def test_bad_executor_options_one_line_nothing_written(tiny, tmp_path, capsys, args, msg):
-    ws, toml, _ = tiny
+def test_bad_executor_options_one_line_nothing_written(toy, tmp_path, capsys, args, msg):
+    ws, toml = toy
     e = tmp_path / "E"
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *args], capsys)
     assert code == 2 and err.count("\n") == 1 and msg in err, err
     assert not e.exists()
 
 
-def test_slurm_without_sbatch_one_line_nothing_written(tiny, tmp_path, capsys, monkeypatch):
-    ws, toml, _ = tiny
+def test_slurm_without_sbatch_one_line_nothing_written(toy, tmp_path, capsys, monkeypatch):
+    ws, toml = toy
     monkeypatch.setenv("PATH", str(tmp_path / "nothing"))
     e = tmp_path / "E"
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--executor",
@@ -117,8 +124,8 @@ def test_slurm_without_sbatch_one_line_nothing_written(tiny, tmp_path, capsys, m
     assert not e.exists()
 
 
-def test_bad_executor_table_one_line(tiny, tmp_path, capsys):
-    ws, _, _ = tiny
+def test_bad_executor_table_one_line(toy, tmp_path, capsys):
+    ws, _ = toy
     bad = tmp_path / "bad.toml"
     bad.write_text(TINY + '\n[executor.slurm.futuredet]\ngpus = "eight"\n')
     e = tmp_path / "E"
@@ -128,8 +135,8 @@ def test_bad_executor_table_one_line(tiny, tmp_path, capsys):
     assert not e.exists()
 
 
-def test_slurm_unknown_partition_relayed_nothing_submitted(slurm, tiny, tmp_path, capsys):  # noqa: F811
-    ws, toml, _ = tiny
+def test_slurm_unknown_partition_relayed_nothing_submitted(slurm, toy, tmp_path, capsys):  # noqa: F811
+    ws, toml = toy
     before = slurm.queue()
     e = tmp_path / "E"
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--executor",
@@ -188,8 +195,8 @@ def test_slurm_grid_gives_the_local_metrics(slurm, tiny, tmp_path, capsys, one_t
 
 
 @pytest.mark.slow
-def test_slurm_failing_variant_others_finish(slurm, tiny, tmp_path, capsys, one_thread):  # noqa: F811
-    ws, _, _ = tiny
+def test_slurm_failing_variant_others_finish(slurm, toy, tmp_path, capsys, one_thread):  # noqa: F811
+    ws, _ = toy
     toml = tmp_path / "with_bad.toml"
     toml.write_text(TINY + '\n[variants.bad]\nset = { "model.map_channel" = true }\n')
     e = tmp_path / "E"
@@ -212,9 +219,9 @@ CANCEL = TINY.replace("epochs = 1, batch_size = 1", "epochs = 12, batch_size = 1
 
 
 @pytest.mark.slow
-def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, tiny, tmp_path,  # noqa: F811
+def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, toy, tmp_path,  # noqa: F811
                                                                  capsys, one_thread):
-    ws, _, _ = tiny
+    ws, _ = toy
     toml = tmp_path / "long.toml"
     toml.write_text(CANCEL)
     only = ["--only", "futuredet-paper"]  # the base's training (48 steps) and its decodings
@@ -256,7 +263,7 @@ def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, tiny, tm
 
 
 @pytest.mark.slow
-def test_train_stage_under_torchrun(tiny, tmp_path):
+def test_train_stage_under_torchrun(toy, tmp_path):
     """The command a multi-GPU training job runs (`torchrun --nproc-per-node=2 -m fd.cli
     experiment run … --stage train-faf`) on the CPU (gloo): both processes train, rank 0
     alone records the stage (two writers of E/state/train-faf.json raced: 1 failure in 7
@@ -265,7 +272,7 @@ def test_train_stage_under_torchrun(tiny, tmp_path):
     from fd.executors.stages import stage_argv
     from fd.experiment import load_experiment, prepare_grid
 
-    ws, toml, _ = tiny
+    ws, toml = toy
     e = tmp_path / "E"
     prepare_grid(load_experiment(toml), ws, e, max_steps=2)
     argv = Launcher().argv(stage_argv("train-faf", toml, ws, e, 2), nproc=2)
