@@ -252,7 +252,9 @@ def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, toy, tmp
     assert code == 0, err
     print(err)
     states = wait_done(toml, e)
-    assert {states[s] for s in ONLY} == {"done"}, states
+    logs = {p.name: p.read_text()[-300:] for p in (e / "slurm" / "logs").glob("*.out")
+            if states.get(p.name.rsplit("-", 1)[0]) != "done"}
+    assert {states[s] for s in ONLY} == {"done"}, (states, logs)
     log = max((e / "slurm" / "logs").glob("train-futuredet-*.out"),
               key=lambda p: int(p.stem.rsplit("-", 1)[1])).read_text()  # the last job's
     said = " ".join(ln.strip() for ln in log.replace("\r", "\n").splitlines()
