@@ -161,7 +161,7 @@ def test_generic_settings_overrides_and_strict_records():
 def test_config_json_round_trip():
     cfg = apply_overrides(make_config(Method.FUTUREDET, Preset.NUSCENES), ["classes=pedestrian"])
     record = config_to_json(cfg)
-    assert record["config_version"] == CONFIG_VERSION == 4
+    assert record["config_version"] == CONFIG_VERSION == 5
     assert config_from_json(record) == cfg
 
 
@@ -193,9 +193,9 @@ def test_unknown_or_missing_config_keys_are_errors_naming_them():
     record["model"]["warp_carry"] = "median"
     with pytest.raises(FdInputError, match="model.warp_carry = 'median' is not one of"):
         config_from_json(record)
-    with pytest.raises(FdInputError, match="config_version 5: this fd reads run configs of "
-                       "version 0 … 4 only"):
-        config_from_json({**config_to_json(make_config()), "config_version": 5})
+    with pytest.raises(FdInputError, match="config_version 6: this fd reads run configs of "
+                       "version 0 … 5 only"):
+        config_from_json({**config_to_json(make_config()), "config_version": 6})
 
 
 # --- geometry / augmentation ----------------------------------------------------------------
@@ -766,7 +766,8 @@ def test_old_run_config_loads_to_the_values_it_loaded_to_before():
     """tests/data/futuredet_config_v0.json is the config.json the code before config_version
     wrote for `fd train --config futuredet --max-steps 3` on a toy world (small grid); it
     loaded to exactly its own values (and, since version 2, the pillar encoder without a map;
-    since version 3, trajectory-level copy-paste; since version 4, the 3 × 3 step conv)."""
+    since version 3, trajectory-level copy-paste; since version 4, the 3 × 3 step conv; since version 5, its two gates as
+    `decode.gate_m`)."""
     old = json.loads(V0_CONFIG.read_text())
     assert "config_version" not in old
     cfg = config_from_json(old)
@@ -778,8 +779,13 @@ def test_old_run_config_loads_to_the_values_it_loaded_to_before():
     # and the loader / layout keys, with the values those runs ran with
     later = {"train": {"memory_format": "channels_last", "compile": False},
              "data": {"point_cache": False, "paste_level": "trajectory"}}
+    # version 5 keys the gates by class: the same two values under decode.gate_m
+    decode = dict(old["decode"])
+    later["decode"] = {"gate_m": {"car": decode.pop("gate_car_m"),
+                                  "pedestrian": decode.pop("gate_pedestrian_m")}}
+    expect = {**old, "decode": decode}
     assert now == {k: {**v, **later.get(k, {})} if isinstance(v, dict) else v
-                   for k, v in old.items()}
+                   for k, v in expect.items()}
     assert cfg.method is Method.FUTUREDET and cfg.grid.pillar_m == 0.2
     assert (cfg.model.warp_modes, cfg.model.warp_carry) == (2, WarpCarry.STRONGEST)
 
