@@ -272,7 +272,7 @@ def test_dataset_pastes_cars_only_on_the_map(map_world, tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_cli_train_and_infer_with_the_map_channel(map_world, map_run, tmp_path):
     saved = json.loads((map_run / "config.json").read_text())
-    assert saved["config_version"] == CONFIG_VERSION == 4
+    assert saved["config_version"] == CONFIG_VERSION == 5
     assert saved["model"]["map_channel"] is True and saved["model"]["encoder"] == "pillars"
     cfg, model = load_run(map_run)
     assert cfg.model.map_channel and model.backbone.blocks[0][0][0].in_channels == 16 + 5 + 1
@@ -317,6 +317,11 @@ def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
     assert (now["train"].pop("memory_format"), now["train"].pop("compile"),
             now["data"].pop("point_cache"), now["data"].pop("paste_level")) == \
         ("channels_last", False, False, "trajectory")
+    # version 5 keys the gates by class: the same two values under decode.gate_m
+    gates = now["decode"].pop("gate_m")
+    assert gates == {"car": old["decode"]["gate_car_m"],
+                     "pedestrian": old["decode"]["gate_pedestrian_m"]}
+    now["decode"].update(gate_car_m=gates["car"], gate_pedestrian_m=gates["pedestrian"])
     assert now == {k: v for k, v in old.items() if k != "config_version"}
     run = tmp_path / "old"
     train(cfg, map_world, run, max_steps=1, progress=False)
@@ -324,9 +329,9 @@ def test_old_run_record_loads_as_pillars_without_a_map(map_world, tmp_path):
     res = CliRunner().invoke(app, ["infer", "--run", str(run), "--data", str(map_world),
                                    "--split", "train", "--out", str(tmp_path / "p.parquet")])
     assert res.exit_code == 0, res.output
-    with pytest.raises(FdInputError, match="config_version 5: this fd reads run configs of "
-                       "version 0 … 4 only"):
-        config_from_json({**old, "config_version": 5})
+    with pytest.raises(FdInputError, match="config_version 6: this fd reads run configs of "
+                       "version 0 … 5 only"):
+        config_from_json({**old, "config_version": 6})
 
 
 def _run_cli(args: list[str], capsys) -> str:
