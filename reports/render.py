@@ -282,14 +282,12 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
 def report_table(table: ReportTable, *, eval_dir: Path | None = None,
                  workspace: Path | None = None, fmt: ReportFormat = ReportFormat.MARKDOWN,
                  k: int = 1, cls: str = "car", base: str | None = None,
-                 noise: str | None = None, ci: bool = False) -> str:
+                 ci: bool = False) -> str:
     """The rendered report `table` for one class and K, from W/eval or an eval folder.
     `k` must be one of the evaluated K (also for the tables that show K=1 and K=5).
     Ablation: the `base` method (default: the one `methods` records with role base), Δ with
     the paired intervals of `metric_differences`; it reads `method_settings`, so it needs the
-    workspace. `noise` is accepted for earlier callers and changes nothing: the paired
-    intervals replaced the seed-pair "Within noise" column. `ci`: results or breakdown with
-    intervals."""
+    workspace. `ci`: results or breakdown with intervals."""
     if ci and table is ReportTable.ABLATION:
         raise FdInputError("--ci is for --table results or breakdown (ablation always shows "
                            "its paired intervals)")
@@ -310,7 +308,7 @@ def report_table(table: ReportTable, *, eval_dir: Path | None = None,
         raise FdInputError(f"K={k} was not evaluated (available: {avail})")
     if ci:
         _check_intervals(tables)
-    result = run_report(report, tables, {"class": cls, "k": k, "base": base, "noise": noise})
+    result = run_report(report, tables, {"class": cls, "k": k, "base": base})
     if result.num_rows == 0:
         what = f"no metrics for class {cls!r}, k={k}"
         if table is ReportTable.ABLATION:

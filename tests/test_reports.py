@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import tiny
 
 from baselines.constant import Baseline, write_baselines
 from fd.cli import main
@@ -219,6 +220,19 @@ def test_cli_query_and_report(tmp_path, ws, capsys):
     assert out.read_text() == BREAKDOWN_MD
     assert _run(["report", "--table", "nope", "--workspace", str(ws)]) == 2
     assert _run(["report", "--workspace", str(ws)]) == 2
+
+
+def test_report_noise_option_is_gone(tmp_path, ws, capfd):
+    """`--noise` was dead (it changed nothing): an old command line gets typer's own one
+    line, exit 2, and writes nothing."""
+    out = tmp_path / "t.md"
+    r = tiny.run_main(capfd, "report", "--table", "ablation", "--workspace", ws, "--noise",
+                      "x", "--out", out)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "No such option: --noise" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+    with pytest.raises(TypeError):
+        report_table(ReportTable.ABLATION, workspace=ws, noise="x")
 
 
 # ----------------------------------------------------------------------------- plots

@@ -38,9 +38,6 @@ def report_command(
                                     help="bev: draw detections scoring at least this."),
     base: str = typer.Option(None, "--base",
                              help="ablation: the base method [the methods row with role base]."),
-    noise: str = typer.Option(None, "--noise",
-                              help="ablation: no longer used (the paired 95 % intervals of "
-                                   "`fd evaluate --bootstrap` replaced the seed-pair column)."),
     ci: bool = typer.Option(False, "--ci",
                             help="results, breakdown: each value with its 95 % interval [low, high] "
                                  "(`fd evaluate --bootstrap B`)."),
@@ -52,7 +49,7 @@ def report_command(
     output(out, OutputKind.FILE)
     if table is not None:
         text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls,
-                            base=base, noise=noise, ci=ci)
+                            base=base, ci=ci)
         if out is None:
             sys.stdout.write(text)
         else:

@@ -40,9 +40,7 @@ def report_text(grid: Grid, evaluated: Sequence[str]) -> str:
                 head = f"## {table} — {cls}" + (f", K={k}" if table == "breakdown" else "")
                 try:
                     body = report_table(ReportTable(table), workspace=grid.out, k=k, cls=cls,
-                                        base=base.evaluated[0] if table == "ablation" else None,
-                                        noise=(noise.evaluated[0] if noise else None)
-                                        if table == "ablation" else None)
+                                        base=base.evaluated[0] if table == "ablation" else None)
                 except FdInputError as exc:
                     body = f"_not available: {exc}_\n"
                 lines += [head, "", body]
