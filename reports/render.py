@@ -80,11 +80,36 @@ def parse_report(name: str, sql: str) -> SqlReport:
     return SqlReport(name, sql, title, lower, higher, tuple(decimals))
 
 
+CELL = "{cell}"  # a pivot SQL's placeholder for its cell expression (one metrics row)
+
+
+def _directive(sql: str, key: str) -> str | None:
+    for line in sql.splitlines():
+        m = _DIRECTIVE.match(line.strip())
+        if m and m.group(1) == key:
+            return m.group(3).strip()
+    return None
+
+
 def load_report(table: ReportTable, ci: bool = False) -> SqlReport:
-    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results, breakdown)."""
+    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results, breakdown).
+
+    A pivot SQL writes `{cell}` where each cell's expression goes and gives its own in
+    `-- @cell: EXPR`; a file with `-- @pivot: NAME` is NAME's pivot with its own body (the
+    lines that are not comments) as the cell expression, and its own directives."""
     name = ReportTable(table).value + ("_ci" if ci else "")
-    sql = (SQL_DIR / f"{name}.sql").read_text()
-    return parse_report(name, sql)
+    text = (SQL_DIR / f"{name}.sql").read_text()
+    report = parse_report(name, text)
+    pivot = _directive(text, "pivot")
+    if pivot is None:
+        cell, body = _directive(text, "cell"), text
+    else:
+        cell = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("--"))
+        body = (SQL_DIR / f"{pivot}.sql").read_text()
+    if cell is not None:
+        body = "\n".join(ln if ln.lstrip().startswith("--") else
+                         ln.replace(CELL, f"({cell.strip()})") for ln in body.splitlines())
+    return dataclasses.replace(report, sql=body)
 
 
 # tables a report may read that an evaluation without --bootstrap does not write

@@ -118,6 +118,29 @@ def test_results_table(ws):
                    "**36.5** |")
 
 
+@pytest.mark.parametrize("table", [ReportTable.RESULTS, ReportTable.BREAKDOWN])
+def test_ci_report_is_the_plain_pivot_with_its_own_cells(ws, table):
+    """results_ci / breakdown_ci reuse the plain report's pivot (written once): the same
+    columns and rows; without intervals each cell is the plain value as text."""
+    from reports.render import eval_tables, run_report
+
+    plain, ci = load_report(table), load_report(table, ci=True)
+    assert "AS cell" in plain.sql and "{cell} AS" not in plain.sql + ci.sql
+    assert "printf" in ci.sql and "printf" not in plain.sql
+    assert ci.title != plain.title and not ci.higher and plain.higher
+    tables = eval_tables(workspace=ws)
+    a = run_report(plain, tables, {"class": "car", "k": 1})
+    b = run_report(ci, tables, {"class": "car", "k": 1})
+    assert a.column_names == b.column_names and a.num_rows == b.num_rows == 3
+    for ra, rb in zip(a.to_pylist(), b.to_pylist()):
+        for col, v in ra.items():
+            if col == "Method" or v is None:
+                assert rb[col] == v
+            else:
+                digits = 2 if ("ADE" in col or "FDE" in col) else 1
+                assert rb[col] == f"{v:.{digits}f}"
+
+
 def test_simulated_methods_marked(ws):
     (ws / "detections").mkdir()
     (ws / "detections" / "sim.json").write_text(json.dumps(

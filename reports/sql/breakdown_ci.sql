@@ -4,33 +4,14 @@
 -- e.g. ADE@60 when some resample never reaches 60 % recall). ADE/FDE in metres (averaged over
 -- the matching thresholds: threshold_m IS NULL); AP in percent. "ADE avg"/"FDE avg" are the
 -- metrics ADE/FDE (averaged over recall, SPF2 style); mAP_f is the subclass 'mean' row.
+-- The pivot is breakdown.sql's; this file's body is the cell expression over one metrics row.
 -- Parameters: $class (e.g. 'car'), $k (1 or 5).
 -- @title: Metric breakdown with 95 % cluster-bootstrap intervals (paper Table 1)
-WITH m AS (
-    SELECT
-        method, subclass, metric,
-        CASE WHEN value IS NULL THEN NULL
-             WHEN metric LIKE 'AP%' AND ci_low IS NULL THEN printf('%.1f', 100 * value)
-             WHEN metric LIKE 'AP%'
-                 THEN printf('%.1f [%.1f, %.1f]', 100 * value, 100 * ci_low, 100 * ci_high)
-             WHEN ci_low IS NULL THEN printf('%.2f', value)
-             ELSE printf('%.2f [%.2f, %.2f]', value, ci_low, ci_high)
-        END AS cell
-    FROM metrics
-    WHERE "class" = $class AND k = $k AND threshold_m IS NULL
-)
-SELECT
-    method AS "Method",
-    max(cell) FILTER (WHERE metric = 'ADE@60' AND subclass = 'all') AS "ADE@60",
-    max(cell) FILTER (WHERE metric = 'FDE@60' AND subclass = 'all') AS "FDE@60",
-    max(cell) FILTER (WHERE metric = 'ADE@90' AND subclass = 'all') AS "ADE@90",
-    max(cell) FILTER (WHERE metric = 'FDE@90' AND subclass = 'all') AS "FDE@90",
-    max(cell) FILTER (WHERE metric = 'ADE' AND subclass = 'all') AS "ADE avg",
-    max(cell) FILTER (WHERE metric = 'FDE' AND subclass = 'all') AS "FDE avg",
-    max(cell) FILTER (WHERE metric = 'AP_f' AND subclass = 'static') AS "AP_f static",
-    max(cell) FILTER (WHERE metric = 'AP_f' AND subclass = 'linear') AS "AP_f linear",
-    max(cell) FILTER (WHERE metric = 'AP_f' AND subclass = 'nonlinear') AS "AP_f non-linear",
-    max(cell) FILTER (WHERE metric = 'AP_f' AND subclass = 'mean') AS "mAP_f"
-FROM m
-GROUP BY method
-ORDER BY method
+-- @pivot: breakdown
+CASE WHEN value IS NULL THEN NULL
+     WHEN metric LIKE 'AP%' AND ci_low IS NULL THEN printf('%.1f', 100 * value)
+     WHEN metric LIKE 'AP%'
+         THEN printf('%.1f [%.1f, %.1f]', 100 * value, 100 * ci_low, 100 * ci_high)
+     WHEN ci_low IS NULL THEN printf('%.2f', value)
+     ELSE printf('%.2f [%.2f, %.2f]', value, ci_low, ci_high)
+END
