@@ -194,7 +194,33 @@ def test_max_range_re_evaluates_only(grid, tmp_path, capsys):
         full["ground_truth"]["car"]["positives"]["all"]
 
 
+def test_bootstrap_key_re_evaluates_only_and_is_recorded(grid, tmp_path, capsys):
+    """experiment.bootstrap (default 1000) reaches the evaluation and experiment.json; 0 turns
+    the intervals off, redoing the evaluation and the report only."""
+    ws, _, clean = grid
+    assert json.loads((clean / "experiment.json").read_text())["bootstrap"] == 1000
+    e = tmp_path / "E"
+    shutil.copytree(clean, e)
+    off = tmp_path / "off.toml"
+    off.write_text(GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = 0'))
+    kept = {k: v for k, v in mtimes(e).items() if k.startswith(("runs/", "predictions/"))}
+    code, err = run(["experiment", "run", off, "--data", ws, "--out", e, "--max-steps", "2"],
+                    capsys)
+    assert code == 0, err
+    # the toy world is one segment: B = 1000 said "no intervals"; B = 0 does not try
+    assert "train →" not in err and "evaluate 2 variant(s)" in err, err
+    assert "no intervals" not in err
+    assert {k: v for k, v in mtimes(e).items() if k in kept} == kept
+    assert json.loads((e / "experiment.json").read_text())["bootstrap"] == 0
+    assert metrics(e) == metrics(clean)
+
+
 BAD = {
+    "bootstrap-negative": GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = -1'),
+    "bootstrap-too-large": GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = 10001'),
+    "bootstrap-one": GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = 1'),
+    "bootstrap-text": GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = "1000"'),
+    "bootstrap-float": GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = 1000.0'),
     "max-range-zero": GRID.replace('name = "tiny"', 'name = "tiny"\nmax_range_m = 0'),
     "max-range-text": GRID.replace('name = "tiny"', 'name = "tiny"\nmax_range_m = "25"'),
     "unknown-key": GRID.replace('name = "tiny"', 'name = "tiny"\nepochs = 3'),

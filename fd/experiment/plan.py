@@ -23,9 +23,6 @@ from pipeline.stages import Stage, StageState
 STATE_DIR = "state"
 RECORD = "experiment.json"
 EVAL_DIR = "eval"
-# cluster-bootstrap resamples of the grid's evaluation: every method on the same resamples,
-# so the ablation table's Δ to the base has its paired 95 % interval (docs/metric.md)
-EVAL_RESAMPLES = 1000
 REPORT = "report.md"
 CHECKPOINT = "checkpoints/last.pt"  # pipeline.checkpoints.CHECKPOINT (that module loads torch)
 
@@ -128,7 +125,7 @@ class Grid:
                "split": self.spec.split, "classes": list(self.spec.classes), "ks": list(KS)}
         if self.spec.max_range_m is not None:  # absent: the keys of grids run before it
             cfg["max_range_m"] = self.spec.max_range_m
-        cfg["bootstrap"] = EVAL_RESAMPLES  # new with the intervals: older grids re-evaluate
+        cfg["bootstrap"] = self.spec.bootstrap  # new with the intervals: older grids re-evaluate
         return Stage.of("evaluate", cfg, [self.out / EVAL_DIR / "metrics.parquet"],
                         bool(current))
 

@@ -15,7 +15,6 @@ from typing import Any
 from fd.experiment.plan import (
     CHECKPOINT,
     EVAL_DIR,
-    EVAL_RESAMPLES,
     RECORD,
     Grid,
     PlannedStage,
@@ -49,6 +48,7 @@ def experiment_record(spec: ExperimentSpec, variants: Sequence[Variant], data: P
             "max_steps": max_steps, "smoke": max_steps is not None,
             "split": spec.split, "classes": list(spec.classes), "ks": list(KS),
             "tables": list(spec.tables), "noise": spec.noise, "max_range_m": spec.max_range_m,
+            "bootstrap": spec.bootstrap,
             "variants": [{"name": v.name, "role": v.role, "model": v.model, "run": v.run,
                           "decode_only": not v.trains, "evaluated": list(v.evaluated),
                           "baselines": list(v.spec.baselines) if v.detects else None,
@@ -301,8 +301,9 @@ def _evaluate(grid: Grid, _v: None, data: Path, progress: bool, echo: Echo) -> d
     echo(f"evaluate {len(current)} variant(s), K = {', '.join(map(str, KS))} → {out}")
     settings = {"split": grid.spec.split, "classes": grid.spec.classes, "ks": KS,
                 "max_range_m": grid.spec.max_range_m, "out": out}
+    boot = make_bootstrap(grid.spec.bootstrap)
     try:
-        evaluate_workspace(data, table, bootstrap=make_bootstrap(EVAL_RESAMPLES), **settings)
+        evaluate_workspace(data, table, bootstrap=boot, **settings)
     except TooFewClusters as exc:  # a tiny world: the metrics without intervals
         echo(f"  no intervals ({exc})")
         evaluate_workspace(data, table, **settings)

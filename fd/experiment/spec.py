@@ -1,7 +1,7 @@
 """Parsing an experiment TOML (pure): `parse_experiment` / `load_experiment` → ExperimentSpec.
 
     [experiment]   name, split, classes, tables (results | breakdown | ablation), noise,
-                   max_range_m
+                   max_range_m, bootstrap
     [base]         name, model, preset, set = {key = value, …}, baselines, tracks, k
     [variants.N]   model, preset, set, retrain, baselines, tracks, k
 
@@ -24,13 +24,16 @@ from fd.families import NAMES, same_config_family
 from futuredet.config import Method, Preset
 from pipeline.classes import CLASSES
 from pipeline.errors import FdInputError
-from pipeline.evaluate.config import check_max_range
+from pipeline.evaluate.config import check_max_range, make_bootstrap
 from pipeline.schemas import check_method_name
 
 TABLES = ("results", "breakdown", "ablation")
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,60}$")  # no `+`: `<name>+cv`, `<name>+track` stay unique
 
-_EXPERIMENT_KEYS = {"name", "split", "classes", "tables", "noise", "max_range_m"}
+_EXPERIMENT_KEYS = {"name", "split", "classes", "tables", "noise", "max_range_m", "bootstrap"}
+# cluster-bootstrap resamples of the grid's evaluation: every method on the same resamples, so
+# the ablation table's Δ to the base has its paired 95 % interval (docs/metric.md)
+BOOTSTRAP = 1000
 _BASE_KEYS = {"name", "model", "preset", "set", "baselines", "tracks", "k"}
 _VARIANT_KEYS = _BASE_KEYS - {"name"} | {"retrain"}
 
@@ -64,6 +67,7 @@ class ExperimentSpec:
     tables: tuple[str, ...] = ("results",)
     noise: str | None = None  # a variant: the base with another train.seed
     max_range_m: float | None = None  # evaluation: every class's range capped at this (m)
+    bootstrap: int = BOOTSTRAP  # evaluation: cluster-bootstrap resamples (0: no intervals)
 
 
 
@@ -203,13 +207,17 @@ def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec
         noise = _string(noise, "experiment.noise", where)
         if noise not in names[1:]:
             raise FdInputError(f"{where}: experiment.noise {noise!r} is not a variant")
+    bootstrap = exp.get("bootstrap", BOOTSTRAP)
     try:
         max_range_m = check_max_range(exp.get("max_range_m"), "experiment.max_range_m")
+        make_bootstrap(bootstrap)
     except FdInputError as exc:
-        raise FdInputError(f"{where}: {exc}") from None
+        raise FdInputError(f"{where}: {str(exc).replace('--bootstrap', 'experiment.bootstrap')}"
+                           ) from None
     return ExperimentSpec(name=name, path=str(path), text=text, base=base, variants=variants,
                           split=_string(exp.get("split", "val"), "experiment.split", where),
-                          classes=classes, tables=tables, noise=noise, max_range_m=max_range_m)
+                          classes=classes, tables=tables, noise=noise, max_range_m=max_range_m,
+                          bootstrap=int(bootstrap))
 
 
 def load_experiment(path: Path) -> ExperimentSpec:
