@@ -25,7 +25,8 @@ import pyarrow as pa
 
 from pipeline.errors import FdInputError
 from pipeline.geometry import yaw_from_quaternion
-from pipeline.io import write_bytes_atomic
+from pipeline.io import write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from pipeline.methods import Provenance
 from pipeline.schemas import (
     DETECTIONS,
     MAX_BOXES_PER_SAMPLE,
@@ -34,9 +35,11 @@ from pipeline.schemas import (
     ObjectClass,
     as_predictions,
     check_method_name,
+    listed_sample_tokens,
     validate,
     with_covered_samples,
 )
+from pipeline.workspace import Workspace
 
 _CLASSES = {c.value for c in ObjectClass}
 
@@ -218,6 +221,40 @@ def read_futuredet_json(path: Path, method: str) -> tuple[pa.Table, dict]:
                    "steps": n_steps or 0, "skipped_classes": skipped}
 
 
+def import_submission(file: Path, format: Format, method: str, workspace: Path,
+                      out: Path | None = None,
+                      provenance: Provenance | None = None) -> tuple[Path, pa.Table, dict]:
+    """`fd import`: read a submission JSON (nuscenes-json → detections, futuredet-json →
+    predictions) whose sample tokens W knows; write W/<kind>/<method>.parquet (or `out`) and its
+    record <out stem>.json beside it; record the methods rows (producer `import`, the JSON file as
+    source). Returns (path, table, the reader's summary)."""
+    check_method_name(method)
+    if format is Format.NUSCENES_TRACKING:
+        raise FdInputError("--format nuscenes-tracking is an export format; import takes "
+                           "nuscenes-json or futuredet-json")
+    reader, kind = ((read_nuscenes_json, "detections") if format is Format.NUSCENES_JSON
+                    else (read_futuredet_json, "predictions"))
+    table, summary = reader(file, method)
+    ws = Workspace(Path(workspace))
+    if not ws.table_path("samples").exists():
+        raise FdInputError(f"workspace {workspace} has no samples table; run `fd prepare` first")
+    known = set(ws.read("samples").column("sample_token").to_pylist())
+    tokens = set(table.column("sample_token").to_pylist()) | set(listed_sample_tokens(table))
+    bad = sorted(tokens - known)
+    if bad:
+        raise FdInputError(f"{len(bad)} sample token(s) not in workspace {workspace}, e.g. "
+                           f"{', '.join(bad[:3])}")
+    record = (provenance or Provenance()).recorder(ws.root)
+    path = Path(out) if out is not None else ws.root / kind / f"{method}.parquet"
+    config = {"format": format.value, "file": str(file), "method": method}
+    write_parquet_atomic(table, path)
+    write_json_atomic({"command": "import", "workspace": str(ws.root), "config": config},
+                      path.with_suffix(".json"))
+    record(table.column("method").unique().to_pylist() or [method], producer="import",
+           kind=kind, output=path, config=config, source=file)
+    return path, table, summary
+
+
 def yaw_to_quaternion(yaw: np.ndarray) -> np.ndarray:
     """(N,) yaw about +z → (N, 4) quaternions w, x, y, z."""
     yaw = np.asarray(yaw, np.float64)
@@ -289,6 +326,7 @@ def write_nuscenes_json(table: pa.Table, sample_tokens: Sequence[str], path: Pat
 
 __all__ = [
     "Format",
+    "import_submission",
     "read_futuredet_json",
     "read_nuscenes_json",
     "to_nuscenes_json",

@@ -143,6 +143,9 @@ def test_every_writer_command_records_its_methods(ws, tmp_path, capsys):
     assert (r["producer"], r["kind"], r["source"]) == ("import", "detections", str(sub))
     assert settings(ws, "imp")["format"] == "nuscenes-json"
     assert r["simulated"] is False
+    rec = json.loads((ws / "detections" / "imp.json").read_text())  # the README's <stem>.json
+    assert (rec["command"], rec["config"]["file"], rec["config"]["method"]) == \
+        ("import", str(sub), "imp")
 
     run_dir = tmp_path / "det"
     train(apply_overrides(make_config(Method.DETECTOR), SMALL), ws, run_dir, max_steps=1,
@@ -204,6 +207,7 @@ def test_python_api_records_the_same_rows_as_the_cli(ws, tmp_path, capsys):
 
     from baselines.constant import Baseline, write_baselines
     from baselines.tracking import write_tracks
+    from pipeline.formats import Format, import_submission, write_nuscenes_json
     from pipeline.simdet import SimDetConfig, write_simdet
 
     api = tmp_path / "api"
@@ -215,12 +219,19 @@ def test_python_api_records_the_same_rows_as_the_cli(ws, tmp_path, capsys):
     write_simdet(api, config=SimDetConfig(method="py", seed=5))
     write_baselines(api, "py", [Baseline.CV], split="train")
     write_tracks(api, "py")
+    sub = tmp_path / "sub.json"
+    samples = pq.read_table(api / "samples").column("sample_token").to_pylist()
+    write_nuscenes_json(pq.read_table(api / "detections" / "py.parquet"), samples, sub)
+    import_submission(sub, Format.NUSCENES_JSON, "imp", api)
     for argv in (["detect", "--simulated", "--method", "py", "--seed", "5"],
                  ["run-baselines", "--detections", "py", "--methods", "cv", "--split", "train"],
-                 ["track", "--detections", "py"]):
+                 ["track", "--detections", "py"],
+                 ["import", sub, "--format", "nuscenes-json", "--method", "imp"]):
         code, err = run([*argv, "--data", cli], capsys)
         assert code == 0, err
-    for m in ("py", "py+cv", "py-track"):
+    assert (json.loads((api / "detections" / "imp.json").read_text())["config"]
+            == json.loads((cli / "detections" / "imp.json").read_text())["config"])
+    for m in ("py", "py+cv", "py-track", "imp"):
         a, c = row(api, m), row(cli, m)
         for r, w in ((a, api), (c, cli)):
             r["output"], r["source"] = (None if v is None else v.replace(str(w), "W")

@@ -16,10 +16,9 @@ from pipeline.classes import CLASSES, KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K, MAX_RESAMPLES, BootstrapUnit, make_bootstrap
-from pipeline.formats import Format, read_futuredet_json, read_nuscenes_json, write_nuscenes_json
+from pipeline.formats import Format, import_submission, write_nuscenes_json
 from pipeline.io import read_table, write_bytes_atomic, write_json_atomic, write_parquet_atomic
-from pipeline.methods import methods_recorder
-from pipeline.schemas import HORIZON_STEPS, check_method_name, listed_sample_tokens
+from pipeline.schemas import HORIZON_STEPS, check_method_name
 from pipeline.workspace import OutputKind, Workspace, resolve_table
 from reports.render import NOTE_DASH, NOTE_MAP_DET, NOTE_SINGLE, SINGLE_MARK
 
@@ -142,43 +141,16 @@ def import_command(
 ) -> None:
     """Read a submission JSON into a `detections` or `predictions` table."""
     check_method_name(method)
-    if format is Format.NUSCENES_TRACKING:
-        raise FdInputError("--format nuscenes-tracking is an export format; import takes "
-                           "nuscenes-json or futuredet-json")
-    if format is Format.NUSCENES_JSON:
-        table, summary = read_nuscenes_json(file, method)
-        kind = "detections"
-    else:
-        table, summary = read_futuredet_json(file, method)
-        kind = "predictions"
-    _check_tokens(data, table)
-    record = methods_recorder(data)
-    path = output(out if out is not None else Path(data) / kind / f"{method}.parquet",
-                  OutputKind.FILE)
-    write_parquet_atomic(table, path)
-    record(table.column("method").unique().to_pylist() or [method], producer="import",
-           kind=kind, output=path, config={"format": format.value, "file": str(file)},
-           source=file)
+    kind = "detections" if format is Format.NUSCENES_JSON else "predictions"
+    target = output(out if out is not None else Path(data) / kind / f"{method}.parquet",
+                    OutputKind.FILE)
+    path, table, summary = import_submission(file, format, method, data, out=target)
     skipped = summary.get("skipped_classes") or {}
     what = ", ".join(f"{n} {c}" for c, n in sorted(skipped.items()))
     make_console().print(f"imported {summary.get('samples', 0)} samples, {table.num_rows} rows "
                          f"→ {kind} table {path}" + (f" (skipped boxes of other classes: {what})"
                                                      if what else ""),
                          markup=False, highlight=False)
-
-
-def _check_tokens(data: Path, table) -> None:
-    """Fail early on sample tokens the workspace does not know (when it has samples)."""
-    ws = Workspace(Path(data))
-    if not ws.table_path("samples").exists():
-        raise FdInputError(f"workspace {data} has no samples table; run `fd prepare` first")
-    known = set(ws.read("samples").column("sample_token").to_pylist())
-    toks = set(pc.unique(table.column("sample_token")).to_pylist()) | set(
-        listed_sample_tokens(table))
-    bad = sorted(toks - known)
-    if bad:
-        raise FdInputError(f"{len(bad)} sample token(s) not in workspace {data}, e.g. "
-                           f"{', '.join(bad[:3])}")
 
 
 def export_command(
