@@ -27,6 +27,7 @@ from futuredet.association import ranks_within
 from futuredet.config import CvHypothesis, Method, RankMode
 from futuredet.frames import load_frames, transform_boxes
 from futuredet.infer import load_run, predict, predictions_table
+from pipeline.classes import KS
 from pipeline.evaluate import MEAN, GroundTruth, evaluate, make_config
 from pipeline.io import write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS, SUBCLASSES
@@ -171,7 +172,7 @@ def main() -> None:
         cells = []
         for cls, sub in cols:
             k1, k5 = (100 * res.value("AP_f", method=name, cls=cls, subclass=sub, k=k)
-                      for k in (1, 5))
+                      for k in KS)
             cells.append(f"{k1:5.1f} / {k5:5.1f}".ljust(len(f"{cls[:3]} {sub[:6]} K1/K5")))
         multi = 100 * multi_hypothesis_share(table, "car")
         print(f"{name:<40} | " + " | ".join(cells) + f" | {multi:4.1f} %")

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from pipeline.classes import KS
 from pipeline.io import write_parquet_atomic
 from pipeline.schemas import GT_BOXES, GT_TRACKS, PREDICTIONS
 
@@ -232,7 +233,7 @@ def main() -> None:
             write_parquet_atomic(t, ws / name / "bench.parquet")
         write_parquet_atomic(preds, ws / "predictions" / "bench.parquet")
         cmd = [sys.executable, "-m", "fd.cli", "evaluate", "--data", str(ws),
-               "--predictions", str(ws / "predictions"), "--classes", "car", "--k", "1,5",
+               "--predictions", str(ws / "predictions"), "--classes", "car", "--k", ",".join(map(str, KS)),
                "--out", str(Path(tmp) / "eval")]
         rc, output, fd_s, rss_mb, cpu_s = run_measured(cmd, Path(tmp) / "fd.log")
         print(output)

@@ -24,6 +24,7 @@ from evaluate_fixtures import (
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from pipeline.classes import KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate import (
     GroundTruth,
@@ -680,7 +681,7 @@ def test_matches_file_equals_the_in_memory_table_and_timings_are_reported(tmp_pa
     objs, preds = _random_case(7, n_samples=3)
     ws = _workspace(tmp_path, objs, preds, 3)
     out = tmp_path / "eval"
-    res = evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=(1, 5), out=out)
+    res = evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=KS, out=out)
     back = read_table(out / "matches.parquet")  # streamed one part per row group
     assert back.schema.equals(MATCHES)
     assert res.num_matches == back.num_rows == res.matches.num_rows > 0
@@ -700,7 +701,7 @@ def test_matches_file_is_byte_reproducible_and_dictionary_encoded(tmp_path):
     ws = _workspace(tmp_path, objs, preds, 3)
     files = []
     for name in ("a", "b"):
-        evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=(1, 5), out=tmp_path / name)
+        evaluate_workspace(ws, ws / "predictions", classes=("car",), ks=KS, out=tmp_path / name)
         files.append(tmp_path / name / "matches.parquet")
     assert files[0].read_bytes() == files[1].read_bytes()
     meta = pq.ParquetFile(files[0]).metadata

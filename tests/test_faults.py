@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import tiny
 
+from pipeline.classes import KS
 from pipeline.errors import FdInputError
 from pipeline.io import atomic_dir, read_json, read_table, write_bytes_atomic
 from pipeline.workspace import OutputKind, check_output_path
@@ -151,7 +152,7 @@ def test_failed_evaluation_changes_nothing(ws, tmp_path, monkeypatch):
 
     monkeypatch.setattr(EvalResult, "write_matches", fail)
     with pytest.raises(OSError, match="No space left"):
-        evaluate_workspace(ws, preds(ws), ks=(1, 5), out=out)
+        evaluate_workspace(ws, preds(ws), ks=KS, out=out)
     assert tree_hash(out) == before
     assert [p.name for p in tmp_path.iterdir()] == ["eval"]
 

@@ -18,6 +18,7 @@ from toyworld import make_toy_workspace
 from baselines.constant import Baseline, write_baselines
 from fd.cli import app, main
 from fd.commands.scoring import print_summary
+from pipeline.classes import KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate import evaluate_workspace
 from pipeline.simdet import write_simdet
@@ -44,7 +45,7 @@ def toy(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def result(toy):
-    return evaluate_workspace(toy, toy / "predictions", split=None, ks=(1, 5), out=None)
+    return evaluate_workspace(toy, toy / "predictions", split=None, ks=KS, out=None)
 
 
 # --- help ---------------------------------------------------------------------------------
@@ -106,7 +107,7 @@ def test_render_marks_single_hypothesis_methods_and_footnotes(toy, tmp_path):
     from reports.render import ReportFormat, ReportTable, report_table
 
     w = shutil.copytree(toy, tmp_path / "w")
-    evaluate_workspace(w, w / "predictions", split=None, ks=(1, 5), out=w / "eval")
+    evaluate_workspace(w, w / "predictions", split=None, ks=KS, out=w / "eval")
     rec = json.loads((w / "eval" / "evaluate.json").read_text())["summary"]["methods"]
     assert {m: v["max_hypotheses"] for m, v in rec.items()} == {
         "simdet+cp": 1, "simdet+cv": 1, "simdet+cv-multi": 5}
