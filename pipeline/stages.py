@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,12 @@ from pipeline.errors import FdInputError
 from pipeline.io import to_jsonable, write_json_atomic
 
 RUNNING = ".running"
+
+
+def records_here() -> bool:
+    """Whether this process writes stage records: any process outside torchrun, rank 0 inside
+    (every rank of a multi-GPU training runs the stage; two writers of one record race)."""
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 def stage_key(config: Any) -> str:
@@ -130,11 +137,15 @@ class StageState:
 
     def run(self, stage: Stage, fn: Callable[[], dict | None]) -> bool:
         """Run `fn` unless `stage` is done; record it (with the dict `fn` returns). Returns
-        whether it ran. The caller has `check`ed for foreign outputs first."""
+        whether it ran. The caller has `check`ed for foreign outputs first. Outside rank 0 of a
+        torchrun group (`records_here`) `fn` runs and nothing is recorded."""
         if stage.key is None:
             raise FdInputError(f"stage {stage.name}: a stage it reads is not done")
         if self.done(stage):
             return False
+        if not records_here():
+            fn()
+            return True
         self.begin(stage)
         info = fn() or {}
         self.finish(stage, **info)

@@ -132,3 +132,26 @@ def test_per_class_settings_follow_the_class_list():
     assert config_from_json(old).decode.gate_m == PerClass(car=3.0, pedestrian=0.25)
     with pytest.raises(FdInputError, match="decode.gate_m.car and decode.gate_m.pedestrian"):
         apply_overrides(cfg, ["decode.gate_m.car=0"])
+
+
+@pytest.mark.parametrize("rank", ["1", "3"])
+def test_only_rank_0_of_a_torchrun_group_writes_records(tmp_path, monkeypatch, rank):
+    """Every rank runs the stage; only rank 0 (or a process outside torchrun) records it."""
+    out = tmp_path / "o.txt"
+    stage = Stage.of("train-x", {"a": 1}, [out])
+    calls = []
+
+    def fn():
+        calls.append(1)
+        out.write_text("x")
+        return {"steps": 2}
+
+    monkeypatch.setenv("RANK", rank)
+    assert StageState(tmp_path / "state").run(stage, fn) is True
+    assert calls == [1] and not (tmp_path / "state").exists()
+    monkeypatch.setenv("RANK", "0")
+    state = StageState(tmp_path / "state")
+    assert state.run(stage, fn) is True and calls == [1, 1]
+    assert state.get("train-x")["steps"] == 2 and state.done(stage)
+    monkeypatch.delenv("RANK")
+    assert StageState(tmp_path / "state").run(stage, fn) is False and calls == [1, 1]

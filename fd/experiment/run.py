@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from pipeline.classes import KS
 from pipeline.errors import FdInputError
 from pipeline.io import read_json, write_bytes_atomic, write_json_atomic
 from pipeline.methods import Provenance
+from pipeline.stages import records_here
 from pipeline.workspace import PREPARE_CONFIG, Workspace
 
 Echo = Callable[[str], None]
@@ -206,11 +206,6 @@ def run_stage(grid: Grid, name: str, data: Path, progress: bool, echo: Echo) -> 
             return False
         raise FdInputError(f"stage {name}: a stage it reads is not done")
     fn = _STAGES[kind]
-    if kind == "train" and _rank() != 0:
-        # a torchrun process of a multi-GPU train job (docs/cluster.md): it trains; rank 0
-        # alone writes the stage's records (two writers of one file race)
-        fn(grid, grid.by_name.get(vname), data, progress, echo)
-        return True
     return grid.state.run(s, lambda: fn(grid, grid.by_name.get(vname), data, progress, echo))
 
 
@@ -221,11 +216,6 @@ def _provenance(grid: Grid, v: Variant) -> Provenance:
     """The stage functions record E's methods rows with the grid's labels."""
     return Provenance(root=grid.out, prefix="experiment ", experiment=grid.spec.name,
                       variant=v.name, role=v.role)
-
-
-def _rank() -> int:
-    """This process's torchrun rank (0 outside torchrun)."""
-    return int(os.environ.get("RANK", "0"))
 
 
 def _train(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> dict:
@@ -240,7 +230,7 @@ def _train(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> di
                   max_steps=grid.max_steps, progress=progress)
     if r.interrupted:
         raise KeyboardInterrupt
-    if _rank() != 0:
+    if not records_here():
         return {}  # rank 0 reads and records the run
     steps, wall = training_record(run)
     echo(f"  trained: {steps} steps")
