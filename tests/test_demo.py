@@ -16,7 +16,7 @@ import sys
 import pytest
 
 from fd.cli import main
-from fd.demo import DemoConfig, demo_stages, run_demo
+from fd.demo import LABELS, DemoConfig, demo_stages, run_demo
 from reports.query import connect_workspace
 
 
@@ -108,6 +108,38 @@ def test_rerun_reuses_every_stage(tmp_path):
     code, err = _cli(["demo", "--out", small.out, "--scenes", "3", "--duration-s", "6"])
     assert code == 2 and err.count("\n") == 1 and "recorded no stage key" in err, err
     assert _mtimes(small.out) == before
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", ["prepare"])
+def test_kill_9_inside_a_stage_then_rerun_equals_a_clean_run(tmp_path, stage):
+    """`fd demo` killed with -9 while a stage runs (its .running.json is there, its record not):
+    the rerun keeps the stages before it, reruns it and those after, and the metrics equal a
+    clean run's to the byte."""
+    import signal
+    import time
+
+    args = ["--scenes", "3", "--duration-s", "6"]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "fd.cli", "demo", "--out", killed, *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    running = killed / "state" / f"{stage}.running.json"
+    t0 = time.monotonic()
+    while not running.exists():
+        assert proc.poll() is None and time.monotonic() - t0 < 600, proc.stderr.read()[-2000:]
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    assert not (killed / "state" / f"{stage}.json").exists()
+    assert not (killed / "eval" / "metrics.parquet").exists()
+    order = [s.name for s in demo_stages(DemoConfig(out=killed))]
+    rerun = run_demo(DemoConfig(out=killed, scenes=3, duration_s=6.0))
+    assert rerun.skipped == [LABELS[n] for n in order[:order.index(stage)]]
+    assert not running.exists()
+    clean = run_demo(DemoConfig(out=tmp_path / "clean", scenes=3, duration_s=6.0))
+    assert clean.skipped == []
+    assert ((killed / "eval" / "metrics.parquet").read_bytes()
+            == (tmp_path / "clean" / "eval" / "metrics.parquet").read_bytes())
 
 
 def test_demo_keys_follow_every_setting_but_workers(tmp_path):
