@@ -6,10 +6,24 @@ Session fixtures are read, never written: each fails its teardown when a test ch
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 import tiny
+
+
+def _split_threads() -> None:
+    """Under pytest-xdist (`-n N`), each worker's torch gets cores // N threads, before any test
+    module imports torch, unless the user set OMP_NUM_THREADS: N workers × all cores each would
+    oversubscribe the machine (OpenMP's spin-waits make that several times slower)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
+        threads = str(max(1, len(os.sched_getaffinity(0)) // workers))
+        os.environ.update(OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
+
+
+_split_threads()
 
 REAL_ROOT = Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"
 REAL_VERSION = "v1.0-mini"
@@ -78,13 +92,6 @@ def _no_skip() -> bool:
     return os.environ.get("FD_TEST_NO_SKIP", "") not in ("", "0")
 
 
-def pytest_sessionfinish(session, exitstatus):
-    """FD_TEST_NO_SKIP=1 (e.g. in CI where the machine can mount): a skip fails the run."""
-    rep = session.config.pluginmanager.get_plugin("terminalreporter")
-    if _no_skip() and rep is not None and rep.stats.get("skipped") and exitstatus == 0:
-        session.exitstatus = 1
-
-
 # --- the fast tier covers every module --------------------------------------------------------
 
 PACKAGES = ("pipeline", "baselines", "futuredet", "trajectron", "reports", "fd")
@@ -100,17 +107,41 @@ def _fd_modules() -> list[str]:
     return names
 
 
-def _module_report(terminalreporter, config) -> None:
-    """With `-m "not slow"`: which of fd's modules this process never imported (a module no
-    fast test reaches); the tier's promise is none."""
+_IMPORTED: set[str] = set()  # the controller's union of its xdist workers' fd modules
+
+
+def _imported_fd_modules() -> list[str]:
     import sys
 
+    return [m for m in _fd_modules() if m in sys.modules]
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """A worker (pytest-xdist) sends the fd modules it imported to the controller; FD_TEST_NO_SKIP=1
+    (e.g. in CI where the machine can mount): a skip fails the run."""
+    if hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["fd_modules"] = _imported_fd_modules()
+        return
+    rep = session.config.pluginmanager.get_plugin("terminalreporter")
+    if _no_skip() and rep is not None and rep.stats.get("skipped") and exitstatus == 0:
+        session.exitstatus = 1
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    _IMPORTED.update(getattr(node, "workeroutput", {}).get("fd_modules", ()))
+
+
+def _module_report(terminalreporter, config) -> None:
+    """With `-m "not slow"`: which of fd's modules no test process imported (a module no
+    fast test reaches); the tier's promise is none."""
     if "not slow" not in (config.getoption("markexpr") or ""):
         return
     if not terminalreporter.stats.get("passed"):
         return
     mods = _fd_modules()
-    missing = [m for m in mods if m not in sys.modules]
+    seen = _IMPORTED | set(_imported_fd_modules())
+    missing = [m for m in mods if m not in seen]
     tr = terminalreporter
     tr.section("fast tier: fd modules reached", sep="-")
     tr.line(f"{len(mods) - len(missing)} of {len(mods)} fd modules imported by the fast tier"
@@ -154,9 +185,28 @@ SLOW: tuple[str, ...] = (
 )
 
 
+# --- pytest-xdist (`-n 2 --dist loadgroup`, docs/testing.md): tests that share a module-scoped
+# fixture run on one worker (built once, not once per worker); the two files that start a
+# Slurm cluster share one worker, so two clusters never start at once on one machine
+
+SLURM_FILES = ("tests/test_executors_slurm.py", "tests/test_experiment_executors.py")
+
+
+def _group(item) -> str | None:
+    path = item.nodeid.split("::", 1)[0]
+    if path in SLURM_FILES:
+        return "slurm"
+    info = getattr(item, "_fixtureinfo", None)
+    defs = info.name2fixturedefs.values() if info is not None else ()
+    return path if any(d and d[-1].scope == "module" for d in defs) else None
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         path = item.nodeid.split("::", 1)[0]
         uses = set(getattr(item, "fixturenames", ()))
         if item.nodeid.startswith(SLOW) or uses & SLOW_FIXTURES.get(path, set()):
             item.add_marker(pytest.mark.slow)
+        group = _group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
