@@ -1,7 +1,8 @@
 """`fd track` at nuScenes-val size beside a reference: CenterPoint's tracker loop as published
-(per-detection Python dictionaries, one greedy pass per keyframe), on the same detections.
+(per-detection Python dictionaries, one greedy pass per keyframe; tests/pub_tracker.py), on the
+same detections. Run from the repository root:
 
-    python benchmarks/track.py [--scenes 150] [--frames 40] [--per-frame 100] [--reference-scenes 15]
+    python -m benchmarks.track [--scenes 150] [--frames 40] [--per-frame 100] [--reference-scenes 15]
 
 Prints detections per second of both, their ratio, and checks that both give the same tracks
 on the scenes the reference runs (the reference is slow: it runs on the first scenes only).
@@ -17,6 +18,7 @@ import pyarrow as pa
 
 from baselines.tracking import TrackerConfig, track
 from pipeline.schemas import DETECTIONS
+from tests.pub_tracker import pub_tracker
 
 
 def make_case(scenes: int, frames: int, per_frame: int, seed: int = 0) -> tuple[pa.Table, pa.Table]:
@@ -51,57 +53,6 @@ def make_case(scenes: int, frames: int, per_frame: int, seed: int = 0) -> tuple[
     return det, samples
 
 
-def reference(det: pa.Table, samples: pa.Table, cfg: TrackerConfig) -> dict:
-    """CenterPoint's pub_tracker loop (per-detection dictionaries; its rules: the detector's
-    order, float32 distances, coasting by the displacement stored at the last match, an empty
-    keyframe resets): (sample_token, detection_id) → track number in order of creation."""
-    rows = det.to_pylist()
-    by_tok: dict[str, list] = {}
-    for r in rows:
-        by_tok.setdefault(r["sample_token"], []).append(r)
-    order = sorted(samples.to_pylist(), key=lambda s: (s["scene_name"], s["frame_idx"]))
-    gate = {"car": cfg.gate_m.car, "pedestrian": cfg.gate_m.pedestrian}
-    out, next_id, tracks, scene, last_t = {}, 0, [], None, 0
-    for s in order:
-        if s["scene_name"] != scene:
-            scene, tracks = s["scene_name"], []
-            last_t = s["timestamp_us"]
-        lag = (s["timestamp_us"] - last_t) / 1e6
-        last_t = s["timestamp_us"]
-        dets = sorted(by_tok.get(s["sample_token"], []),
-                      key=lambda r: (-r["score"], r["detection_id"]))
-        if not dets:
-            tracks = []
-            continue
-        used, matched, new = set(), [], []
-        for r in dets:
-            cx = np.float32(r["x_m"] + np.float32(-r["vx_mps"] * lag))
-            cy = np.float32(r["y_m"] + np.float32(-r["vy_mps"] * lag))
-            best, best_d = None, np.float32(np.inf)
-            for j, t in enumerate(tracks):
-                if j in used or t["cls"] != r["class"]:
-                    continue
-                d = np.sqrt((np.float32(t["x"]) - cx) ** 2 + (np.float32(t["y"]) - cy) ** 2)
-                if d <= np.float32(gate[r["class"]]) and d < best_d:
-                    best, best_d = j, d
-            item = {"cls": r["class"], "x": r["x_m"], "y": r["y_m"], "age": 1,
-                    "ox": r["vx_mps"] * lag, "oy": r["vy_mps"] * lag}
-            if best is None:
-                new.append((r, item))
-            else:
-                used.add(best)
-                item["id"] = tracks[best]["id"]
-                matched.append(item)
-                out[(r["sample_token"], r["detection_id"])] = item["id"]
-        for r, item in new:
-            item["id"], next_id = next_id, next_id + 1
-            out[(r["sample_token"], r["detection_id"])] = item["id"]
-        coast = [{**t, "x": t["x"] + t["ox"], "y": t["y"] + t["oy"], "age": t["age"] + 1}
-                 for j, t in enumerate(tracks) if j not in used and t["age"] < cfg.max_age]
-        tracks = matched + [item for _, item in new] + coast
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=150)
@@ -122,7 +73,8 @@ def main() -> None:
     mask = pa.array([t in sub_tok for t in det.column("sample_token").to_pylist()])
     sub_det, sub_s = det.filter(mask), samples.slice(0, args.reference_scenes * args.frames)
     t0 = time.perf_counter()
-    ref = reference(sub_det, sub_s, cfg)
+    ref = pub_tracker(sub_det, sub_s, {"car": cfg.gate_m.car, "pedestrian": cfg.gate_m.pedestrian},
+                      cfg.max_age)
     ref_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     mine, _ = track(sub_det, sub_s, cfg)

@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
+from pub_tracker import pub_tracker
 
 from baselines.tracking import (
     TRACKS,
@@ -100,50 +101,6 @@ def test_missed_frame_bridged_by_max_age(rule):
     assert broken[("s-3", 0)] != broken[("s-1", 0)]
 
 
-def _pub_tracker(det: pa.Table, samples: pa.Table, gate: dict, max_age: int = 3) -> dict:
-    """PubTracker's rules written out one detection at a time (a reference for the vectorised
-    rule centerpoint): (sample_token, detection_id) → track number in order of creation."""
-    by_tok: dict[str, list] = {}
-    for r in det.to_pylist():
-        by_tok.setdefault(r["sample_token"], []).append(r)
-    out, next_id, tracks, last_t = {}, 0, [], None
-    for s in sorted(samples.to_pylist(), key=lambda s: s["frame_idx"]):
-        lag = 0.0 if last_t is None else (s["timestamp_us"] - last_t) / 1e6
-        last_t = s["timestamp_us"]
-        dets = sorted(by_tok.get(s["sample_token"], []),
-                      key=lambda r: (-r["score"], r["detection_id"]))
-        if not dets:
-            tracks = []
-            continue
-        taken, matched, new = set(), [], []
-        for r in dets:
-            bx = np.float32(r["x_m"] + np.float32(-r["vx_mps"] * lag))
-            by = np.float32(r["y_m"] + np.float32(-r["vy_mps"] * lag))
-            best, best_d = None, None
-            for j, t in enumerate(tracks):
-                d = np.sqrt((np.float32(t["x"]) - bx) ** 2 + (np.float32(t["y"]) - by) ** 2)
-                if (j in taken or t["cls"] != r["class"] or d > np.float32(gate[r["class"]])
-                        or (best_d is not None and d >= best_d)):
-                    continue
-                best, best_d = j, d
-            item = {"cls": r["class"], "x": r["x_m"], "y": r["y_m"], "age": 1,
-                    "ox": r["vx_mps"] * lag, "oy": r["vy_mps"] * lag}
-            if best is None:
-                new.append(item)
-            else:
-                taken.add(best)
-                matched.append(item | {"id": tracks[best]["id"]})
-                out[(r["sample_token"], r["detection_id"])] = tracks[best]["id"]
-        for item, r in zip(new, [r for r in dets if (r["sample_token"], r["detection_id"])
-                                 not in out]):
-            item["id"], next_id = next_id, next_id + 1
-            out[(r["sample_token"], r["detection_id"])] = item["id"]
-        coast = [t | {"x": t["x"] + t["ox"], "y": t["y"] + t["oy"], "age": t["age"] + 1}
-                 for j, t in enumerate(tracks) if j not in taken and t["age"] < max_age]
-        tracks = matched + new + coast
-    return out
-
-
 GATES = {"car": 4.0, "pedestrian": 1.0}
 
 
@@ -177,7 +134,7 @@ def test_coast_by_stored_displacement_uneven_dt(rule, joined):
     assert _same(got, ("s-0", 0), ("s-1", 0))
     assert _same(got, ("s-1", 0), ("s-3", 0)) is joined
     if rule == "centerpoint":
-        assert got == _pub_tracker(det_table(rows), samples, GATES)
+        assert got == pub_tracker(det_table(rows), samples, GATES)
 
 
 @pytest.mark.parametrize("rule,joined", [("centerpoint", False), ("fd", True)])
@@ -274,7 +231,7 @@ def test_centerpoint_rule_equals_pub_tracker_on_random_scenes():
         det = det_table(rows)
         covered = set(samples.column("sample_token").to_pylist())
         got = ids(track(det, samples, TrackerConfig(), covered=covered)[0])
-        assert got == _pub_tracker(det, samples, GATES)
+        assert got == pub_tracker(det, samples, GATES)
 
 
 def test_config_by_class_and_rule():
