@@ -12,11 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tiny
 from rich.console import Console
 from toyworld import make_toy_workspace
 
 from baselines.constant import Baseline, write_baselines
-from fd.cli import app, main
+from fd.cli import app
 from fd.commands.scoring import print_summary
 from pipeline.classes import KS
 from pipeline.errors import FdInputError
@@ -24,14 +25,6 @@ from pipeline.evaluate import evaluate_workspace
 from pipeline.simdet import write_simdet
 
 TOY = {"frames": 4, "cars": 3, "pedestrians": 1, "extent_m": 8}
-
-
-def _run(argv: list[str]) -> int:
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +60,7 @@ def test_no_flag_help_shows_a_bool_type(capsys):
     cmds = list(_commands())
     assert ("experiment", "status") in cmds and ("synth",) in cmds and len(cmds) >= 15
     for cmd in [(), *cmds]:
-        assert _run([*cmd, "--help"]) == 0
+        assert tiny.exit_code([*cmd, "--help"]) == 0
         out = capsys.readouterr().out
         assert "--help" in out and "<bool>" not in out, cmd
 
@@ -160,19 +153,19 @@ def test_synth_estimate_hand_case():
 
 def test_synth_dry_run_prints_size_and_time_writes_nothing(tmp_path, capsys):
     out = tmp_path / "data" / "synth"
-    assert _run(["synth", "--out", str(out), "--dry-run"]) == 0
+    assert tiny.exit_code(["synth", "--out", str(out), "--dry-run"]) == 0
     line = capsys.readouterr().out.strip()
     assert line.startswith("fd synth: 20 scenes × 20 s = 8020 sweeps, about 3.9 GiB to ")
     assert "free there" in line and "idle core" in line
     assert not (tmp_path / "data").exists()
-    assert _run(["synth", "--dry-run", "--scenes", "3", "--duration-s", "4"]) == 0
+    assert tiny.exit_code(["synth", "--dry-run", "--scenes", "3", "--duration-s", "4"]) == 0
     assert "3 scenes × 4 s = 243 sweeps, about 122 MiB" in capsys.readouterr().out
 
 
 # --- error hints -----------------------------------------------------------------------------
 
 def test_evaluate_before_baselines_names_the_commands(toy, tmp_path, capsys):
-    assert _run(["evaluate", "--data", str(toy), "--predictions", str(tmp_path / "nope"),
+    assert tiny.exit_code(["evaluate", "--data", str(toy), "--predictions", str(tmp_path / "nope"),
                  "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "predictions not found" in err
@@ -186,13 +179,13 @@ def test_unknown_detections_list_what_exists(toy, tmp_path, capsys):
         resolve_table(toy, "detections", "simdett")
     with pytest.raises(FdInputError, match=r"no tracks in .* yet: `fd track` writes them"):
         resolve_table(toy, "tracks", "simdet-track")
-    assert _run(["run-baselines", "--data", str(toy), "--detections", "simdett",
+    assert tiny.exit_code(["run-baselines", "--data", str(toy), "--detections", "simdett",
                  "--out", str(tmp_path / "p.parquet")]) == 2
     assert "detections in" in capsys.readouterr().err
 
 
 def test_query_names_the_statement_it_refuses(toy, capsys):
-    assert _run(["query", "-w", str(toy), "INSTALL httpfs"]) == 2
+    assert tiny.exit_code(["query", "-w", str(toy), "INSTALL httpfs"]) == 2
     err = capsys.readouterr().err
     assert "got INSTALL" in err and "LOAD" not in err  # DuckDB types it LOAD
 
@@ -217,7 +210,7 @@ def test_prepare_warns_about_scenes_in_no_split():
 
 def test_import_prints_a_sentence_not_a_dict(toy, tmp_path, capsys):
     sub = tmp_path / "sub.json"
-    assert _run(["export", "--data", str(toy), "--predictions",
+    assert tiny.exit_code(["export", "--data", str(toy), "--predictions",
                  str(toy / "detections" / "simdet.parquet"), "--split", "train",
                  "--out", str(sub)]) == 0
     doc = json.loads(sub.read_text())
@@ -226,7 +219,7 @@ def test_import_prints_a_sentence_not_a_dict(toy, tmp_path, capsys):
     sub.write_text(json.dumps(doc))
     w = shutil.copytree(toy, tmp_path / "w")
     capsys.readouterr()
-    assert _run(["import", str(sub), "--format", "nuscenes-json", "--method", "mine",
+    assert tiny.exit_code(["import", str(sub), "--format", "nuscenes-json", "--method", "mine",
                  "--data", str(w)]) == 0
     out = " ".join(capsys.readouterr().out.split())
     assert "{" not in out and out.startswith("imported 4 samples, ")
@@ -260,9 +253,9 @@ def test_own_detector_round_trip_gives_identical_metrics(toy, tmp_path):
 
     w = shutil.copytree(toy, tmp_path / "w")
     sub = tmp_path / "mine.json"
-    assert _run(["export", "--data", str(w), "--predictions", str(w / "detections" / "simdet.parquet"),
+    assert tiny.exit_code(["export", "--data", str(w), "--predictions", str(w / "detections" / "simdet.parquet"),
                  "--split", "train", "--out", str(sub)]) == 0
-    assert _run(["import", str(sub), "--format", "nuscenes-json", "--method", "mine",
+    assert tiny.exit_code(["import", str(sub), "--format", "nuscenes-json", "--method", "mine",
                  "--data", str(w)]) == 0
     write_baselines(w, "mine", [Baseline.CV])
     res = evaluate_workspace(w, w / "predictions", split=None, ks=(1,), out=None)
@@ -283,7 +276,7 @@ def test_train_on_a_val_only_workspace_says_how_to_prepare_train(tmp_path, capsy
                          version="v1.0-trainval")
     (w / "prepare.json").write_text(json.dumps(rec))
     for cfg in ("detector", "trajectron"):
-        assert _run(["train", "--data", str(w), "--out", str(tmp_path / f"run-{cfg}"),
+        assert tiny.exit_code(["train", "--data", str(w), "--out", str(tmp_path / f"run-{cfg}"),
                      "--config", cfg, "--max-steps", "1"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1, err
@@ -294,7 +287,7 @@ def test_train_on_a_val_only_workspace_says_how_to_prepare_train(tmp_path, capsy
 
 
 def test_infer_with_a_workspace_as_run_says_which_is_which(toy, tmp_path, capsys):
-    assert _run(["infer", "--run", str(toy), "--data", str(toy), "--split", "train",
+    assert tiny.exit_code(["infer", "--run", str(toy), "--data", str(toy), "--split", "train",
                  "--out", str(tmp_path / "d.parquet")]) == 2
     err = capsys.readouterr().err
     assert "is a workspace (it holds prepare.json), not a training run folder" in err
@@ -302,7 +295,7 @@ def test_infer_with_a_workspace_as_run_says_which_is_which(toy, tmp_path, capsys
 
 
 def test_experiment_status_of_a_missing_folder_is_an_error(tmp_path, capsys):
-    assert _run(["experiment", "status", str(Path(__file__).parents[1] / "experiments" /
+    assert tiny.exit_code(["experiment", "status", str(Path(__file__).parents[1] / "experiments" /
                                              "table2.toml"), "--out", str(tmp_path / "TYPO")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "experiment folder not found" in err
@@ -312,7 +305,7 @@ def test_experiment_status_of_a_missing_folder_is_an_error(tmp_path, capsys):
 def test_experiment_status_to_a_pipe_keeps_whole_names(tmp_path, capsys):
     (tmp_path / "E").mkdir()
     toml = Path(__file__).parents[1] / "experiments" / "table2.toml"
-    assert _run(["experiment", "status", str(toml), "--out", str(tmp_path / "E")]) == 0
+    assert tiny.exit_code(["experiment", "status", str(toml), "--out", str(tmp_path / "E")]) == 0
     out = capsys.readouterr().out
     assert "| futuredet-paper | variant |" in out and "| voxel-map | variant |" in out
     assert "…" not in out  # was `futuredet-pa…` in a pipe

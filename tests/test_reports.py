@@ -13,7 +13,6 @@ import pytest
 import tiny
 
 from baselines.constant import Baseline, write_baselines
-from fd.cli import main
 from pipeline.errors import FdInputError
 from pipeline.schemas import MATCHES, METRICS, PREDICTIONS
 from pipeline.simdet import write_simdet
@@ -222,27 +221,19 @@ def test_query_cannot_read_other_files(tmp_path):
         query_workspace(w, f"SELECT * FROM read_parquet('{other}')")
 
 
-def _run(argv: list[str]) -> int:
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
-
-
 def test_cli_query_and_report(tmp_path, ws, capsys):
     w = _query_ws(tmp_path)
-    assert _run(["query", "--workspace", str(w), "SELECT count(*) AS n FROM samples",
+    assert tiny.exit_code(["query", "--workspace", str(w), "SELECT count(*) AS n FROM samples",
                  "--format", "csv"]) == 0
     assert capsys.readouterr().out == "n\n3\n"
-    assert _run(["query", "--workspace", str(w), "DELETE FROM samples"]) == 2
+    assert tiny.exit_code(["query", "--workspace", str(w), "DELETE FROM samples"]) == 2
     assert "only SELECT" in capsys.readouterr().err
     out = tmp_path / "t.md"
-    assert _run(["report", "--table", "breakdown", "--workspace", str(ws), "--out",
+    assert tiny.exit_code(["report", "--table", "breakdown", "--workspace", str(ws), "--out",
                  str(out)]) == 0
     assert out.read_text() == BREAKDOWN_MD
-    assert _run(["report", "--table", "nope", "--workspace", str(ws)]) == 2
-    assert _run(["report", "--workspace", str(ws)]) == 2
+    assert tiny.exit_code(["report", "--table", "nope", "--workspace", str(ws)]) == 2
+    assert tiny.exit_code(["report", "--workspace", str(ws)]) == 2
 
 
 def test_report_noise_option_is_gone(tmp_path, ws, capfd):
@@ -384,7 +375,7 @@ def test_cli_plot_bev_learned_method_and_min_score(bev_toy, tmp_path, capsys):
     """`fd report --plot bev` of a learned method: a PNG, exit 0 (was a 40-line traceback)."""
     for extra in ([], ["--min-score", "0"]):
         out = tmp_path / f"bev{len(extra)}.png"
-        assert _run(["report", "--plot", "bev", "--workspace", str(bev_toy), "--sample", "s0f1",
+        assert tiny.exit_code(["report", "--plot", "bev", "--workspace", str(bev_toy), "--sample", "s0f1",
                      "--method", "futuredet", "--out", str(out), *extra]) == 0
         assert out.stat().st_size > 10_000
     assert "Traceback" not in capsys.readouterr().err

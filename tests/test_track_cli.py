@@ -8,23 +8,18 @@ import shutil
 
 import pyarrow.compute as pc
 import pytest
+import tiny
 
-from fd.cli import main
 from pipeline.io import read_table, write_parquet_atomic
 from pipeline.schemas import listed_sample_tokens
 from pipeline.simdet import write_simdet
 
 
 def run(argv, capsys) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in argv])
-    return exc.value.code, capsys.readouterr().err
+    return tiny.code_and_err(capsys, *argv)
 
 
-def files(root) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
-
+files = tiny.files
 @pytest.fixture()
 def ws(real_workspace, tmp_path):
     w = shutil.copytree(real_workspace, tmp_path / "real")

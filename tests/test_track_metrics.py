@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
+import tiny
 
 from baselines.track_metrics import (
     METRIC_NAMES,
@@ -20,22 +21,16 @@ from baselines.track_metrics import (
     tracking_submission,
 )
 from baselines.tracking import TRACKS, write_tracks
-from fd.cli import main
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_parquet_atomic
 from pipeline.simdet import write_simdet
 
 
 def run(argv, capsys) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in argv])
-    return exc.value.code, capsys.readouterr().err
+    return tiny.code_and_err(capsys, *argv)
 
 
-def files(root) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
-
+files = tiny.files
 @pytest.fixture(scope="module")
 def ws(real_workspace, tmp_path_factory):
     w = shutil.copytree(real_workspace, tmp_path_factory.mktemp("trk") / "real")

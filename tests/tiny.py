@@ -114,6 +114,35 @@ def start_when_ready(marker: Path, *args, timeout: float = 120) -> subprocess.Po
     return proc
 
 
+def exit_code(argv) -> int:
+    """`fd ARGV` in-process (output left to pytest's capture): its exit code (0 when `main`
+    returns)."""
+    from fd.cli import main
+
+    try:
+        main([str(a) for a in argv])
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+def code_and_err(capsys, *args) -> tuple[int, str]:
+    """`fd ARGS` in-process, which must exit (SystemExit): (exit code, captured stderr)."""
+    import pytest
+
+    from fd.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    return exc.value.code, capsys.readouterr().err
+
+
+def files(root: Path) -> dict[str, bytes]:
+    """Every file under `root`: relative path → bytes (to assert nothing was written)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(Path(root).rglob("*"))
+            if p.is_file()}
+
+
 def main_ok(*args) -> None:
     """`fd ARGS` in-process for a fixture (output left to pytest's capture); fails unless the
     command exits 0."""
