@@ -365,16 +365,20 @@ def test_mixture_nll_is_the_log_sum_of_the_components_under_q():
     torch.manual_seed(0)
     cfg = make_config(["latent_values=3", "kl_weight=0", "mutual_info_weight=0",
                        "free_bits=0"])
-    model = Trajectron(cfg)
+    model = Trajectron(cfg).eval()  # no dropout: the recomputation below has none
+    torch.nn.init.normal_(model.heading_init.weight)  # a heading offset that is not 0
     batch = _random_batch(4, seed=2)
     loss, parts = model.loss(batch)
     x = model.encode(batch["hist"], batch["hist_mask"], batch["neigh"], batch["cls"])
     logq = torch.log_softmax(model.q_logits(x, batch["fut"]), -1)
+    theta0 = model.initial_heading(x, batch["cls"])
+    assert float(theta0[batch["cls"] == 0].detach().abs().min()) > 0.01
     per_z = []
     for j in range(3):
         z = torch.nn.functional.one_hot(torch.full((4,), j), 3).float()
         mean, log_std = model.decode(x, z, 6, base=base_control(batch["hist"], batch["cls"]))
-        out = integrate(mean, log_std, batch["cls"], batch["hist"][:, -1, 2], 0.5, 1e-3)
+        out = integrate(mean, log_std, batch["cls"], batch["hist"][:, -1, 2], 0.5, 1e-3,
+                        theta0=theta0)
         per_z.append(gaussian_nll(batch["fut"][..., :2], out["pos"], out["cov"]))  # (B, T)
     nll_z = torch.stack(per_z, 1)  # (B, Z, T)
     want = -torch.logsumexp(logq[:, :, None] - nll_z, 1).sum(1).mean()
@@ -396,8 +400,18 @@ def test_mutual_information_hand_cases():
 
 def test_version_1_record_loads_with_the_objective_it_was_trained_with():
     rec = config_to_json(make_config())
-    assert rec["config_version"] == 3 and rec["train"]["objective"] == "mixture"
+    assert rec["config_version"] == 4 and rec["train"]["objective"] == "mixture"
     assert rec["data"]["history_velocity"] == "past"
+    assert config_from_json(rec) == make_config()  # the round trip at version 4
+    assert (rec["train"]["rnn_keep_prob"], rec["train"]["mlp_keep_prob"],
+            rec["model"]["heading_offset"]) == (0.75, 0.9, True)  # the original's
+    del rec["train"]["rnn_keep_prob"], rec["train"]["mlp_keep_prob"]
+    del rec["model"]["heading_offset"]
+    rec["config_version"] = 3  # version 3 runs: no dropout, no heading offset
+    v3 = config_from_json(rec)
+    assert (v3.train.rnn_keep_prob, v3.train.mlp_keep_prob, v3.model.heading_offset) \
+        == (1.0, 1.0, False)
+    assert v3.data.history_velocity.value == "past"
     del rec["data"]["history_velocity"]
     rec["config_version"] = 2  # version 2 runs were trained on central-difference velocities
     assert config_from_json(rec).data.history_velocity.value == "central"
@@ -406,8 +420,9 @@ def test_version_1_record_loads_with_the_objective_it_was_trained_with():
     cfg = config_from_json(rec)
     assert cfg.train.objective.value == "sample" and cfg.train.mutual_info_weight == 0.0
     assert cfg.data.history_velocity.value == "central"
-    rec["config_version"] = 4
-    with pytest.raises(FdInputError, match="config_version 4"):
+    assert (cfg.train.rnn_keep_prob, cfg.model.heading_offset) == (1.0, False)
+    rec["config_version"] = 5
+    with pytest.raises(FdInputError, match="config_version 5"):
         config_from_json(rec)
     with pytest.raises(FdInputError, match="choices: mixture, sample"):
         make_config(["objective=gumbel"])
@@ -417,7 +432,11 @@ def test_version_1_record_loads_with_the_objective_it_was_trained_with():
 
 # a loss that is a mean over agents (no batch-level I(x; z), no free-bits floor): two ranks
 # each on half of every batch, gradients averaged, are the one-process step
-_LINEAR = _FAST + ["epochs=1", "mutual_info_weight=0", "free_bits=0"]
+# (no dropout: a rank draws the masks of its half, not the rows' masks of the whole batch;
+# 5 values of z: with 25 some get ~0 weight under q, and AdamW turns their ~0 gradients' sum
+# order into whole steps — a 1.1 % gap seen with the heading offset, 1e-6 with 5 values)
+_LINEAR = _FAST + ["epochs=1", "mutual_info_weight=0", "free_bits=0", "rnn_keep_prob=1",
+                   "mlp_keep_prob=1", "latent_values=5"]
 
 
 def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
@@ -479,12 +498,12 @@ def test_kl_anneal_and_logit_clip_schedules():
     batch = _random_batch(6, seed=4)
     torch.manual_seed(0)
     model = Trajectron(make_config(["kl_weight=100", "kl_anneal=true", "free_bits=0",
-                                    "mutual_info_weight=0"]))
+                                    "mutual_info_weight=0"])).eval()  # no dropout
     l_late, p_late = model.loss(batch, step=400)
     l_none, p_none = model.loss(batch)
     assert p_late["kl"] == pytest.approx(p_none["kl"])  # no clamp: the same KL
     assert float(l_none - l_late) == pytest.approx(50.0 * p_none["kl"], rel=1e-4)
-    clipped = Trajectron(make_config(["z_logit_clip=true"]))
+    clipped = Trajectron(make_config(["z_logit_clip=true"])).eval()
     clipped.load_state_dict(model.state_dict())
     _, p_clip = clipped.loss(batch, step=0)  # c ≈ 0.05: p and q nearly uniform
     assert p_clip["kl"] < p_none["kl"] / 5

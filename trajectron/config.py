@@ -22,7 +22,7 @@ from pipeline.io import to_jsonable
 from trajectron.history import HISTORY_STEPS, Radii
 
 METHOD = "trajectron"
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 _FIXED = ("method",)
 
 
@@ -71,6 +71,9 @@ class ModelConfig:
     min_log_std: float = -5.0  # clamp of the controls' log-std
     max_log_std: float = 3.0
     position_var_floor_m2: float = 1e-3  # added to the integrated position covariance
+    # cars: the unicycle's initial heading is the box's + tanh(w·x + b) rad, w, b learned (the
+    # original's unicycle_initializer; zero-initialised here, so untrained it is the box's)
+    heading_offset: bool = True
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,11 @@ class TrainConfig:
     z_logit_clip_final: float = 5.0
     z_logit_clip_crossover: int = 300
     z_logit_clip_divisor: float = 5.0
+    # Trajectron++'s dropout (training only; 1 = off): the probability of keeping an element of
+    # the RNN encoders' outputs (history, edges, combined edges, future) and of the p(z | x),
+    # q(z | x, y) MLPs' hidden layers (its rnn_kwargs.dropout_keep_prob, MLP_dropout_keep_prob)
+    rnn_keep_prob: float = 0.75
+    mlp_keep_prob: float = 0.9
     mutual_info_weight: float = 1.0  # weight of I(x; z) of p(z | x) in the ELBO (Trajectron++: 1)
     free_bits: float = 0.07  # KL(q ‖ p) floor (nats per agent, batch mean), Trajectron++'s kl_min
     gumbel_tau: float = 0.5  # Gumbel-softmax temperature (objective = sample)
@@ -127,6 +135,8 @@ class Config:
                   (t.epochs >= 1 and t.batch_size >= 1, "train.epochs, batch_size must be ≥ 1"),
                   (t.lr > 0 and 0 < t.lr_min_ratio <= 1, "train.lr > 0, 0 < lr_min_ratio ≤ 1"),
                   (t.gumbel_tau > 0, "train.gumbel_tau must be > 0"),
+                  (0 < t.rnn_keep_prob <= 1 and 0 < t.mlp_keep_prob <= 1,
+                   "train.rnn_keep_prob and mlp_keep_prob must be in (0, 1]"),
                   (t.kl_sigmoid_divisor > 0 and t.z_logit_clip_divisor > 0
                    and 0 < t.z_logit_clip_start and 0 < t.z_logit_clip_final,
                    "the sigmoid divisors and logit clips must be > 0"),
@@ -176,7 +186,9 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 
 
 # Keys added since a version, with the values runs of that version were trained with
-_V2_ADDED = {("data", "history_velocity"): HistoryVelocity.CENTRAL.value,
+_V3_ADDED = {("model", "heading_offset"): False, ("train", "rnn_keep_prob"): 1.0,
+             ("train", "mlp_keep_prob"): 1.0}
+_V2_ADDED = {("data", "history_velocity"): HistoryVelocity.CENTRAL.value, **_V3_ADDED,
              **{("train", k): v for k, v in (
                  ("kl_anneal", False), ("kl_weight_start", 0.0), ("kl_crossover", 400),
                  ("kl_sigmoid_divisor", 4.0), ("z_logit_clip", False),
@@ -187,19 +199,20 @@ _V1_ADDED = {("train", "objective"): LatentObjective.SAMPLE.value,
 
 
 def config_from_json(record: Any, where: str = "config") -> Config:
-    """Inverse of `config_to_json` (a version-1 / 2 record gets the `_V1_ADDED` / `_V2_ADDED`
-    values); a record
-    of another model or an unknown version is one FdInputError."""
+    """Inverse of `config_to_json` (a version-1 / 2 / 3 record gets the `_V1_ADDED` /
+    `_V2_ADDED` / `_V3_ADDED` values); a record of another model or an unknown version is one
+    FdInputError."""
     if not isinstance(record, dict):
         raise FdInputError(f"{where}: not a config record")
     if record.get("method") != METHOD:
         raise FdInputError(f"{where} is a run of {record.get('method')!r}, not {METHOD!r}; "
                            "give a run trained with `fd train --config trajectron`")
     version = record.get("config_version")
-    if version not in (1, 2, CONFIG_VERSION) or isinstance(version, bool):
+    if version not in (1, 2, 3, CONFIG_VERSION) or isinstance(version, bool):
         raise FdInputError(f"{where}: trajectron config_version {version!r}; this fd reads "
                            f"versions 1 … {CONFIG_VERSION}")
     body = {k: v for k, v in record.items() if k != "config_version"}
-    if version in (1, 2):
-        body = settings.with_missing(body, _V1_ADDED if version == 1 else _V2_ADDED)
+    added = {1: _V1_ADDED, 2: _V2_ADDED, 3: _V3_ADDED}.get(version)
+    if added:
+        body = settings.with_missing(body, added)
     return settings.from_jsonable(Config, body, where).validate()

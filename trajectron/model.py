@@ -108,13 +108,15 @@ def single_integrator(u: torch.Tensor, dt: float) -> torch.Tensor:
 
 
 def integrate(mean: torch.Tensor, log_std: torch.Tensor, cls: torch.Tensor, v0: torch.Tensor,
-              dt: float, var_floor: float, with_cov: bool = True) -> dict[str, torch.Tensor]:
+              dt: float, var_floor: float, with_cov: bool = True,
+              theta0: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Gaussian controls (B, T, 2) → position means (B, T, 2), covariances (B, T, 2, 2; only
     with_cov), headings (B, T) and velocities (B, T, 2) (agent frame), per class (module
-    doc)."""
+    doc). theta0 (B,) rad: the unicycle's initial heading (None: 0, the box's)."""
     b, steps = mean.shape[:2]
     car = (cls == CAR)
-    pos_u, head_u, speed_u = unicycle(mean[..., 0], mean[..., 1], v0, torch.zeros_like(v0), dt)
+    theta0 = torch.zeros_like(v0) if theta0 is None else theta0
+    pos_u, head_u, speed_u = unicycle(mean[..., 0], mean[..., 1], v0, theta0, dt)
     pos_s = single_integrator(mean, dt)
     pos = torch.where(car[:, None, None], pos_u, pos_s)
     heading = torch.where(car[:, None], head_u, torch.zeros_like(head_u))
@@ -127,7 +129,7 @@ def integrate(mean: torch.Tensor, log_std: torch.Tensor, cls: torch.Tensor, v0: 
     P = mean.new_zeros(b, 4, 4)
     eye = torch.eye(4, dtype=mean.dtype, device=mean.device).expand(b, 4, 4)
     covs = []
-    th_prev = torch.zeros_like(v0)
+    th_prev = theta0
     v_prev = v0
     carf = car.to(mean.dtype)
     for t in range(steps):
@@ -183,6 +185,21 @@ def _mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_out))
 
 
+def dropout(t: torch.Tensor, keep: float, training: bool,
+            generator: torch.Generator | None = None) -> torch.Tensor:
+    """Inverted dropout: in training each element is kept with probability `keep` and scaled
+    by 1 / keep, else zeroed (as F.dropout with p = 1 − keep); the uniforms come from
+    `generator` (CPU; None: torch's global one) so a resumed run draws the same masks. Not
+    training or keep = 1: t itself."""
+    if not training or keep >= 1.0:
+        return t
+    if generator is None:
+        u = torch.rand(t.shape, dtype=t.dtype, device=t.device)
+    else:
+        u = torch.rand(t.shape, generator=generator, dtype=t.dtype).to(t.device)
+    return t * (u < keep).to(t.dtype) / keep
+
+
 class Trajectron(nn.Module):
     """See the module doc. Inputs are the `trajectron.history.Agents` arrays as tensors."""
 
@@ -208,14 +225,42 @@ class Trajectron(nn.Module):
         self.decoder_init = nn.Linear(x_dim + m.latent_values, m.decoder_hidden)
         self.decoder = nn.GRUCell(x_dim + m.latent_values + 2, m.decoder_hidden)
         self.decoder_out = nn.Linear(m.decoder_hidden, 4)
+        self.heading_init = None
+        if m.heading_offset:  # the original's unicycle_initializer, zero-initialised
+            self.heading_init = nn.Linear(x_dim, 1)
+            nn.init.zeros_(self.heading_init.weight)
+            nn.init.zeros_(self.heading_init.bias)
+
+    def _rnn_drop(self, t: torch.Tensor, g: torch.Generator | None) -> torch.Tensor:
+        return dropout(t, self.cfg.train.rnn_keep_prob, self.training, g)
+
+    def _mlp_forward(self, mlp: nn.Sequential, inp: torch.Tensor,
+                     g: torch.Generator | None) -> torch.Tensor:
+        """mlp (Linear, ReLU, Linear) with `train.mlp_keep_prob` dropout on its hidden layer."""
+        h = dropout(mlp[1](mlp[0](inp)), self.cfg.train.mlp_keep_prob, self.training, g)
+        return mlp[2](h)
+
+    def initial_heading(self, x: torch.Tensor, cls: torch.Tensor) -> torch.Tensor | None:
+        """(B,) rad in the agent frame: tanh(w·x + b) for cars, 0 for pedestrians; None without
+        `model.heading_offset` (the box's heading)."""
+        if self.heading_init is None:
+            return None
+        off = torch.tanh(self.heading_init(x).squeeze(-1))
+        return torch.where(cls == CAR, off, torch.zeros_like(off))
+
+    def p_logits(self, x: torch.Tensor, g: torch.Generator | None = None) -> torch.Tensor:
+        return self._mlp_forward(self.p_z, x, g)
 
     def encode(self, hist: torch.Tensor, hist_mask: torch.Tensor, neigh: torch.Tensor,
-               cls: torch.Tensor) -> torch.Tensor:
-        """hist (B, H, 5), hist_mask (B, H) bool, neigh (B, H, 2, 6), cls (B,) → x (B, x_dim)."""
+               cls: torch.Tensor, g: torch.Generator | None = None) -> torch.Tensor:
+        """hist (B, H, 5), hist_mask (B, H) bool, neigh (B, H, 2, 6), cls (B,) → x (B, x_dim).
+        In training, `train.rnn_keep_prob` dropout (masks from g) on the history encoder's
+        and each edge encoder's last output and on the attention-combined edges, as the
+        original."""
         flag = hist_mask.to(hist.dtype)[..., None]
         h_in = torch.cat([hist / self.state_scale, flag], -1)
         _, (h_hist, _) = self.history_encoder(h_in)
-        h_hist = h_hist[-1]
+        h_hist = self._rnn_drop(h_hist[-1], g)
         n_in = neigh / self.neigh_scale
         n_in = torch.sign(n_in) * torch.log1p(n_in.abs())  # sums of many neighbours: compress
         b = hist.shape[0]
@@ -227,15 +272,18 @@ class Trajectron(nn.Module):
             for n in (CAR, PEDESTRIAN):
                 inp = torch.cat([h_in[idx], n_in[idx, :, n]], -1)
                 _, (h, _) = self.edge_encoders[2 * c + n](inp)
-                edges = edges.index_put((idx, torch.full_like(idx, n)), h[-1])
+                edges = edges.index_put((idx, torch.full_like(idx, n)),
+                                        self._rnn_drop(h[-1], g))
         score = self.att_v(torch.tanh(self.att_query(h_hist)[:, None] + self.att_key(edges)))
         alpha = torch.softmax(score, 1)  # (B, 2, 1) over edge types
-        h_edge = (alpha * edges).sum(1)
+        h_edge = self._rnn_drop((alpha * edges).sum(1), g)
         return torch.cat([h_hist, h_edge, self.class_embedding(cls)], -1)
 
-    def q_logits(self, x: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+    def q_logits(self, x: torch.Tensor, fut: torch.Tensor,
+                 g: torch.Generator | None = None) -> torch.Tensor:
         _, h = self.future_encoder(fut / self.state_scale)  # h: (2, B, Hf)
-        return self.q_z(torch.cat([x, h[0], h[1]], -1))
+        h = self._rnn_drop(torch.cat([h[0], h[1]], -1), g)
+        return self._mlp_forward(self.q_z, torch.cat([x, h], -1), g)
 
     def decode(self, x: torch.Tensor, z: torch.Tensor, steps: int, k: int = 1,
                base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -283,10 +331,11 @@ class Trajectron(nn.Module):
         """Training loss (module doc) on a batch of Agents tensors (hist, hist_mask, neigh,
         fut, fut_mask, cls); Gumbel noise (objective = sample) drawn from `generator`.
         step: the optimizer step, for `train.kl_anneal` / `train.z_logit_clip` (None: the
-        final β and no clamp, as in validation)."""
+        final β and no clamp, as in validation). Dropout (train mode only) draws its masks
+        from `generator` too."""
         tc = self.cfg.train
         hist, cls, fut = batch["hist"], batch["cls"], batch["fut"]
-        x = self.encode(hist, batch["hist_mask"], batch["neigh"], cls)
+        x = self.encode(hist, batch["hist_mask"], batch["neigh"], cls, generator)
         clip = logit_clip_at(tc, step)
 
         def clipped(logits: torch.Tensor) -> torch.Tensor:
@@ -294,16 +343,18 @@ class Trajectron(nn.Module):
                 return logits
             return (logits - logits.mean(-1, keepdim=True)).clamp(-clip, clip)
 
-        logp = torch.log_softmax(clipped(self.p_z(x)), -1)
-        logq = torch.log_softmax(clipped(self.q_logits(x, fut)), -1)
+        logp = torch.log_softmax(clipped(self.p_logits(x, generator)), -1)
+        logq = torch.log_softmax(clipped(self.q_logits(x, fut, generator)), -1)
         b, nz, steps = x.shape[0], logq.shape[-1], fut.shape[1]
         base = base_control(hist, cls)
         dt, floor = self.cfg.data.step_dt_s, self.cfg.model.position_var_floor_m2
+        theta0 = self.initial_heading(x, cls)
         if tc.objective is LatentObjective.MIXTURE:
             z = torch.eye(nz, dtype=x.dtype, device=x.device).repeat(b, 1)  # (B·Z, Z)
             mean, log_std = self.decode(x, z, steps, nz, base)
             out = integrate(mean, log_std, cls.repeat_interleave(nz),
-                            hist[:, -1, 2].repeat_interleave(nz), dt, floor)
+                            hist[:, -1, 2].repeat_interleave(nz), dt, floor,
+                            theta0=None if theta0 is None else theta0.repeat_interleave(nz))
             nll_z = gaussian_nll(fut[..., :2].repeat_interleave(nz, 0), out["pos"],
                                  out["cov"]).reshape(b, nz, steps)
             nll_t = -torch.logsumexp(logq[:, :, None] - nll_z, 1)  # (B, T)
@@ -315,7 +366,7 @@ class Trajectron(nn.Module):
             hard = F.one_hot(soft.argmax(-1), nz).to(soft.dtype)
             z = hard - soft.detach() + soft  # straight-through
             mean, log_std = self.decode(x, z, steps, base=base)
-            out = integrate(mean, log_std, cls, hist[:, -1, 2], dt, floor)
+            out = integrate(mean, log_std, cls, hist[:, -1, 2], dt, floor, theta0=theta0)
             nll_t = gaussian_nll(fut[..., :2], out["pos"], out["cov"])
             pos_q = out["pos"]
         nll = (nll_t * batch["fut_mask"].to(nll_t.dtype)).sum(1).mean()
@@ -336,15 +387,17 @@ class Trajectron(nn.Module):
         Returns pos (B, k, T, 2), heading (B, k, T), vel (B, k, T, 2) in the agent frame and
         prob (B, k) = p(z_j | x), descending."""
         x = self.encode(hist, hist_mask, neigh, cls)
-        probs = torch.softmax(self.p_z(x), -1)
+        probs = torch.softmax(self.p_logits(x), -1)
         k = min(k, probs.shape[-1])
         top, idx = probs.topk(k, -1)
         b = x.shape[0]
         z = F.one_hot(idx.reshape(-1), probs.shape[-1]).to(x.dtype)
         mean, log_std = self.decode(x, z, steps, k, base_control(hist, cls))
+        theta0 = self.initial_heading(x, cls)
         out = integrate(mean, log_std, cls.repeat_interleave(k),
                         hist[:, -1, 2].repeat_interleave(k), self.cfg.data.step_dt_s,
-                        self.cfg.model.position_var_floor_m2, with_cov=False)
+                        self.cfg.model.position_var_floor_m2, with_cov=False,
+                        theta0=None if theta0 is None else theta0.repeat_interleave(k))
         return {"pos": out["pos"].reshape(b, k, steps, 2),
                 "heading": out["heading"].reshape(b, k, steps),
                 "vel": out["vel"].reshape(b, k, steps, 2), "prob": top}
