@@ -9,6 +9,11 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
   h_hist) → h_edge;
 - x = [h_hist, h_edge, class embedding] (ONE model for both classes, with a class embedding;
   per-class edge encoders and per-class dynamics);
+- dropout, training only, as the original's: each element of the history encoder's and every
+  edge encoder's last output, of h_edge and of the future encoder's final states kept with
+  probability `train.rnn_keep_prob` (its rnn_kwargs.dropout_keep_prob, 0.75), of the p / q
+  MLPs' hidden layers with `train.mlp_keep_prob` (its MLP_dropout_keep_prob, 0.9), kept
+  elements scaled by 1 / keep; the masks come from the step's generator (exact resume);
 - p(z | x): an MLP to 25 logits; q(z | x, y): a bidirectional GRU future encoder over the true
   future states, then an MLP on [x, its final states]; z is discrete (25 values);
 - decoder: a GRU cell (initial state from [x, z], input [x, z, previous mean control]) that
@@ -19,7 +24,10 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
   * cars, unicycle: u = (acceleration a, yaw rate ω); speed v_t = v_{t−1} + a Δt, heading
     θ_t = θ_{t−1} + ω Δt, position by the exact integral of (v + a τ)(cos, sin)(θ + ω τ) over
     the step (so a = ω = 0 is constant velocity on a line, constant ω a circle of radius v/ω);
-    initial (v, θ) = (forward speed of the current velocity, 0) in the agent frame;
+    initial (v, θ) = (forward speed of the current velocity, θ0) in the agent frame, θ0 =
+    tanh(w·x + b) learned (`model.heading_offset`, the original's unicycle_initializer:
+    its input also holds its initial heading, which in fd's agent frame is always 0; w, b
+    zero-initialised here, torch's default there), θ0 = 0 (the box's heading) without it;
   * pedestrians, single integrator: u = velocity (vx, vy), p_t = p_{t−1} + u_t Δt.
   So every forecast is kinematically plausible (a car cannot move sideways).
 - Loss (per agent, summed over steps t = 1 … T, mean over the batch), `train.objective`:
@@ -40,128 +48,53 @@ Parts, with the paper's names (shapes: B agents, H history keyframes, T = 6 futu
 What it is: map-free, closest to the original's nuScenes `int_ee` model (StanfordASL's
 experiments/nuScenes/models/int_ee: edge encoding, unicycle / single-integrator dynamics, no
 map encoding) without the ego node (the ego vehicle is not an agent). One Gaussian per z, as
-`int_ee` (GMM_components 1). Differences from the original's method, kept as fd's choices:
+`int_ee` (GMM_components 1), and, since config version 4, its dropout and learned initial
+heading offset (defaults: the original's values; measured in docs/results/tracking.md).
+Differences from the original's method, kept as fd's choices:
 - the KL weight is a constant `train.kl_weight` (1) with the free-bits floor `kl_min`; the
   original anneals it by a sigmoid from 0 to 100 (crossover 400 steps) and clamps the
-  mean-zero latent logits during training (0.05 → 5, crossover 300 steps);
-- no dropout (the original: RNN keep 0.75, MLP keep 0.9), no edge ramp-in / ramp-out, no
-  curvature oversampling (node_freq_mult_train), no rotation augmentation and no smoothing
-  of the training trajectories;
-- the unicycle starts from the box's heading (0 in the agent frame) without the original's
-  learned initial heading offset, and the controls are not correlated (diagonal Gaussians);
+  mean-zero latent logits during training (0.05 → 5, crossover 300 steps): both are options
+  (`train.kl_anneal`, `train.z_logit_clip`), measured to lose most of the K = 5 gain on fd's
+  840-step schedule, so off by default;
+- no curvature oversampling (the original's node_freq_mult_train repeats a car whose scene
+  path is > 1 m long and curved, length / chord − 1 > 0.1, 3 · ⌊seen / curved so far⌋
+  times: on the default world's train split 35 of 1,168 cars, up to 243 times, 9× the car
+  keyframes: the epoch, not the 840-step schedule, it was tuned with);
+- no smoothing of the training trajectories (the original runs a kinematic-bicycle Kalman
+  filter over nuScenes' annotated car boxes; a synthesized world's boxes are the agents'
+  exact integrated positions, with nothing to filter);
+- no rotation augmentation: its random rotation of a scene is the identity on fd's inputs and
+  targets, which are in each agent's own frame (position and heading of its current box);
+- no edge ramp-in / ramp-out (the original scales an edge's input by 0.25 … 1 over its first
+  four steps and 1, 0 over its last two): a neighbour counts fully from the keyframe it is
+  within the radius;
+- the controls are not correlated (diagonal Gaussians);
 - history: `data.history_steps` = 8 keyframes with the current one, 3.5 s (the original's
   maximum_history_length 8 is 8 steps before the current one, 4 s);
 - the history's velocities are past-only (`data.history_velocity` = past, config version 3):
   backward differences of positions, as the original computes them after its fix of the
   central-difference leak (issues #26 / #40).
-The KL schedule and clamp against fd's constant β were measured (docs/results/tracking.md: the
-original's settings keep K = 1 and lose most of the K = 5 gain on fd's 840-step schedule).
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from trajectron.config import Config, LatentObjective, kl_weight_at, logit_clip_at
+from trajectron.dynamics import (  # noqa: F401  (re-exported: the model's public names)
+    CAR,
+    PEDESTRIAN,
+    gaussian_nll,
+    integrate,
+    single_integrator,
+    unicycle,
+)
 from trajectron.history import NEIGH_DIM, STATE_DIM
 
-CAR, PEDESTRIAN = 0, 1
 _STATE_SCALE = (10.0, 10.0, 5.0, 5.0, 1.0)  # m, m, m/s, m/s, rad
 _NEIGH_SCALE = (30.0, 30.0, 10.0, 10.0, 3.0, 3.0)
-
-
-def unicycle(a: torch.Tensor, omega: torch.Tensor, v0: torch.Tensor, theta0: torch.Tensor,
-             dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Integrate unicycle controls from the origin. a, omega: (B, T) m/s², rad/s; v0, theta0:
-    (B,). Returns positions (B, T, 2) m, headings (B, T) rad, speeds (B, T) m/s at the step
-    ends; exact for controls constant over each step."""
-    xs, hs, vs = [], [], []
-    x = torch.zeros_like(v0)
-    y = torch.zeros_like(v0)
-    v, th = v0, theta0
-    for t in range(a.shape[1]):
-        at, wt = a[:, t], omega[:, t]
-        th1 = th + wt * dt
-        small = wt.abs() < 1e-3
-        w = torch.where(small, torch.ones_like(wt), wt)
-        s0, c0, s1, c1 = torch.sin(th), torch.cos(th), torch.sin(th1), torch.cos(th1)
-        dx_arc = v * (s1 - s0) / w + at * (dt * s1 / w + (c1 - c0) / w ** 2)
-        dy_arc = v * (c0 - c1) / w + at * (-dt * c1 / w + (s1 - s0) / w ** 2)
-        dist = v * dt + 0.5 * at * dt * dt
-        thm = th + 0.5 * wt * dt
-        x = x + torch.where(small, dist * torch.cos(thm), dx_arc)
-        y = y + torch.where(small, dist * torch.sin(thm), dy_arc)
-        v, th = v + at * dt, th1
-        xs.append(torch.stack([x, y], -1))
-        hs.append(th)
-        vs.append(v)
-    return torch.stack(xs, 1), torch.stack(hs, 1), torch.stack(vs, 1)
-
-
-def single_integrator(u: torch.Tensor, dt: float) -> torch.Tensor:
-    """Velocities u (B, T, 2) m/s → positions (B, T, 2) m from the origin."""
-    return torch.cumsum(u * dt, 1)
-
-
-def integrate(mean: torch.Tensor, log_std: torch.Tensor, cls: torch.Tensor, v0: torch.Tensor,
-              dt: float, var_floor: float, with_cov: bool = True,
-              theta0: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """Gaussian controls (B, T, 2) → position means (B, T, 2), covariances (B, T, 2, 2; only
-    with_cov), headings (B, T) and velocities (B, T, 2) (agent frame), per class (module
-    doc). theta0 (B,) rad: the unicycle's initial heading (None: 0, the box's)."""
-    b, steps = mean.shape[:2]
-    car = (cls == CAR)
-    theta0 = torch.zeros_like(v0) if theta0 is None else theta0
-    pos_u, head_u, speed_u = unicycle(mean[..., 0], mean[..., 1], v0, theta0, dt)
-    pos_s = single_integrator(mean, dt)
-    pos = torch.where(car[:, None, None], pos_u, pos_s)
-    heading = torch.where(car[:, None], head_u, torch.zeros_like(head_u))
-    vel_u = speed_u[..., None] * torch.stack([torch.cos(head_u), torch.sin(head_u)], -1)
-    vel = torch.where(car[:, None, None], vel_u, mean)
-    if not with_cov:
-        return {"pos": pos, "heading": heading, "vel": vel}
-    var = torch.exp(2 * log_std)
-    # covariance propagation over s = (x, y, θ, v)
-    P = mean.new_zeros(b, 4, 4)
-    eye = torch.eye(4, dtype=mean.dtype, device=mean.device).expand(b, 4, 4)
-    covs = []
-    th_prev = theta0
-    v_prev = v0
-    carf = car.to(mean.dtype)
-    for t in range(steps):
-        c, s = torch.cos(th_prev) * carf, torch.sin(th_prev) * carf
-        Fm = eye.clone()
-        Fm[:, 0, 2] = -v_prev * dt * s
-        Fm[:, 0, 3] = dt * c
-        Fm[:, 1, 2] = v_prev * dt * c
-        Fm[:, 1, 3] = dt * s
-        G = mean.new_zeros(b, 4, 2)
-        h = 0.5 * dt * dt
-        G[:, 0, 0] = torch.where(car, h * c, torch.full_like(c, dt))
-        G[:, 0, 1] = -v_prev * h * s
-        G[:, 1, 0] = h * s
-        G[:, 1, 1] = torch.where(car, v_prev * h * c, torch.full_like(c, dt))
-        G[:, 2, 1] = dt * carf
-        G[:, 3, 0] = dt * carf
-        P = Fm @ P @ Fm.transpose(1, 2) + (G * var[:, t, None, :]) @ G.transpose(1, 2)
-        covs.append(P[:, :2, :2])
-        th_prev = head_u[:, t]
-        v_prev = speed_u[:, t]
-    cov = torch.stack(covs, 1) + var_floor * torch.eye(2, dtype=mean.dtype, device=mean.device)
-    return {"pos": pos, "cov": cov, "heading": heading, "vel": vel}
-
-
-def gaussian_nll(y: torch.Tensor, mean: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
-    """−log N(y; mean, cov) for 2-D points: y, mean (..., 2), cov (..., 2, 2) → (...)."""
-    a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
-    det = (a * c - b * b).clamp_min(1e-12)
-    dx, dy = (y - mean).unbind(-1)
-    maha = (c * dx * dx - 2 * b * dx * dy + a * dy * dy) / det
-    return 0.5 * maha + 0.5 * torch.log(det) + math.log(2 * math.pi)
 
 
 def base_control(hist: torch.Tensor, cls: torch.Tensor) -> torch.Tensor:
