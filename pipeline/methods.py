@@ -143,6 +143,11 @@ class Provenance:
     experiment: str | None = None
     variant: str | None = None
     role: str | None = None
+    # fd experiment's seeds: the training seed of a run of a seeded group, and each method's
+    # group (`futuredet@s1+cv` → `futuredet+cv`), recorded as the settings experiment.seed /
+    # experiment.group (none for a group of one seed: its rows stay as they were)
+    seed: int | None = None
+    groups: tuple[tuple[str, str], ...] = ()
 
     def recorder(self, workspace: Path) -> Callable[..., list[Path]]:
         """`record_methods` bound to the root and labels, its folders checked writable now
@@ -151,9 +156,14 @@ class Provenance:
         methods_recorder(root)
 
         def record(methods: Sequence[str], *, producer: str, **kw: Any) -> list[Path]:
-            return record_methods(root, methods, producer=self.prefix + producer,
-                                  experiment=self.experiment, variant=self.variant,
-                                  role=self.role, **kw)
+            labels = {"producer": self.prefix + producer, "experiment": self.experiment,
+                      "variant": self.variant, "role": self.role}
+            if self.seed is None:
+                return record_methods(root, methods, **labels, **kw)
+            group = dict(self.groups)
+            return [p for m in methods for p in record_methods(
+                root, [m], **labels, **kw, extra_settings=(
+                    ("experiment.group", group.get(m, m)), ("experiment.seed", str(self.seed))))]
         return record
 
 
@@ -187,14 +197,16 @@ def record_methods(workspace: Path, methods: Sequence[str], *, producer: str, ki
                    output: Path, config: Any, source: Path | str | None = None,
                    source_method: str | None = None, run: Path | None = None,
                    experiment: str | None = None, variant: str | None = None,
-                   role: str | None = None, simulated: bool = False) -> list[Path]:
+                   role: str | None = None, simulated: bool = False,
+                   extra_settings: Sequence[tuple[str, str]] = ()) -> list[Path]:
     """Write the methods row and settings rows of each of `methods` (all written by one
     command, with one resolved `config`: a dataclass or JSON object) into `workspace`.
 
     Everything is checked before the first file is written (names, kind, role, a config that
     is a JSON object, writable folders). `run`: the training run folder, whose steps and wall
     time are recorded (`training_record`). `simulated`: the method is the simulated detector;
-    otherwise it is derived from the source (`source_simulated`). Returns the methods files
+    otherwise it is derived from the source (`source_simulated`). `extra_settings`: (key,
+    value) rows added to the config's (fd experiment's seed labels). Returns the methods files
     written."""
     names = [check_method_name(m) for m in dict.fromkeys(methods)]
     if kind not in KINDS:
@@ -205,7 +217,7 @@ def record_methods(workspace: Path, methods: Sequence[str], *, producer: str, ki
     if not isinstance(record, dict):
         raise FdInputError("methods: the config must be a JSON object")
     config_json = json.dumps(record, sort_keys=True)
-    pairs = settings_rows(record)
+    pairs = sorted(settings_rows(record) + list(extra_settings))
     root = Path(workspace)
     for sub in (METHODS_DIR, SETTINGS_DIR):
         check_writable_dir(root / sub)

@@ -144,6 +144,13 @@ METRIC_DIFFERENCES = pa.schema([
     ("method", _str), ("versus", _str), ("class", _str), ("subclass", _str), ("metric", _str),
     ("k", pa.int16()), ("value", _f64), ("ci_low", _f64), ("ci_high", _f64), ("se", _f64),
 ])
+# fd experiment's seeds (docs/metric.md "Seeds"): per group of training seeds (`method`) and
+# metrics row, the mean (`value`) and sd over `seeds` seeds, the two-level bootstrap interval;
+# SEED_DIFFERENCES: group − group, as METRIC_DIFFERENCES
+SEED_METRICS = pa.schema([f for f in METRICS if f.name != "final_threshold_m"][:6] + [
+    ("seeds", pa.int16()), ("value", _f64), ("sd", _f64), ("ci_low", _f64),
+    ("ci_high", _f64), ("se", _f64)])
+SEED_DIFFERENCES = METRIC_DIFFERENCES
 
 MATCHES = pa.schema([
     ("method", _str), ("sample_token", _str), ("detection_id", pa.int64()), ("class", _str),
@@ -174,14 +181,15 @@ TABLES: dict[str, pa.Schema] = {
 
 
 METHOD_NAME_MAX = 100
-_METHOD_NAME = re.compile(r"[A-Za-z0-9_+\-][A-Za-z0-9._+\-]*")
+_METHOD_NAME = re.compile(r"[A-Za-z0-9_+\-][A-Za-z0-9._+@\-]*")
 
 
 def check_method_name(name: str) -> str:
     """Return `name` if it is a valid method name, else raise FdInputError.
 
     A method name becomes a file name (W/detections/<method>.parquet) and a `method` value:
-    letters, digits and `._+-`, not starting with a dot, 1 … METHOD_NAME_MAX characters
+    letters, digits and `._+-@` (`@`: fd experiment's seeds, `futuredet@s1`), not starting
+    with a dot or `@`, 1 … METHOD_NAME_MAX characters
     (no `/`, no spaces: it can never name a path outside its folder).
     """
     if not isinstance(name, str) or not name:
@@ -190,7 +198,7 @@ def check_method_name(name: str) -> str:
         raise FdInputError(f"method name has {len(name)} characters, at most "
                            f"{METHOD_NAME_MAX} allowed: {name[:40]!r}…")
     if not _METHOD_NAME.fullmatch(name):
-        raise FdInputError(f"bad method name {name!r}: use letters, digits and ._+- "
+        raise FdInputError(f"bad method name {name!r}: use letters, digits and ._+-@ "
                            "(not starting with a dot)")
     return name
 

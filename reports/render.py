@@ -24,7 +24,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from pipeline.errors import FdInputError
-from pipeline.schemas import METRIC_DIFFERENCES
+from pipeline.schemas import METRIC_DIFFERENCES, SEED_DIFFERENCES, SEED_METRICS
 from reports.query import connect, execute, workspace_tables
 from reports.tabular import csv_text, markdown_text
 
@@ -80,40 +80,53 @@ def parse_report(name: str, sql: str) -> SqlReport:
     return SqlReport(name, sql, title, lower, higher, tuple(decimals))
 
 
-CELL = "{cell}"  # a pivot SQL's placeholder for its cell expression (one metrics row)
+_PLACEHOLDER = re.compile(r"\{(\w+)\}")
 
 
-def _directive(sql: str, key: str) -> str | None:
+def _directives(sql: str) -> dict[str, str]:
+    out = {}
     for line in sql.splitlines():
         m = _DIRECTIVE.match(line.strip())
-        if m and m.group(1) == key:
-            return m.group(3).strip()
-    return None
+        if m and m.group(2) is None:
+            out.setdefault(m.group(1), m.group(3).strip())
+    return out
 
 
-def load_report(table: ReportTable, ci: bool = False) -> SqlReport:
-    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results, breakdown).
+def load_report(table: ReportTable, ci: bool = False, seeds: bool = False) -> SqlReport:
+    """The report SQL of `table`; `ci`: its variant with 95 % intervals (results, breakdown);
+    `seeds`: over the groups of training seeds (results, ablation: fd experiment's seeds).
 
-    A pivot SQL writes `{cell}` where each cell's expression goes and gives its own in
-    `-- @cell: EXPR`; a file with `-- @pivot: NAME` is NAME's pivot with its own body (the
-    lines that are not comments) as the cell expression, and its own directives."""
-    name = ReportTable(table).value + ("_ci" if ci else "")
+    A pivot SQL writes `{NAME}` where a part goes (`{cell}`: each cell's expression over one
+    metrics row; a table's name) and gives its own in `-- @NAME: text`. A file with
+    `-- @pivot: P` is P's query with the parts its own directives name, its body (the lines
+    that are not comments) as `{cell}`, and its own presentation directives."""
+    table = ReportTable(table)
+    if seeds and (ci or table is ReportTable.BREAKDOWN):
+        raise FdInputError("--seeds is for --table results or ablation (both show the "
+                           "intervals over seeds)")
+    name = table.value + ("_ci" if ci else "_seeds" if seeds else "")
     text = (SQL_DIR / f"{name}.sql").read_text()
     report = parse_report(name, text)
-    pivot = _directive(text, "pivot")
-    if pivot is None:
-        cell, body = _directive(text, "cell"), text
+    own = _directives(text)
+    if "pivot" not in own:
+        body, parts = text, own
     else:
+        body = (SQL_DIR / f"{own['pivot']}.sql").read_text()
+        parts = _directives(body) | own
         cell = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("--"))
-        body = (SQL_DIR / f"{pivot}.sql").read_text()
-    if cell is not None:
-        body = "\n".join(ln if ln.lstrip().startswith("--") else
-                         ln.replace(CELL, f"({cell.strip()})") for ln in body.splitlines())
+        if cell.strip():
+            parts["cell"] = cell
+    if "cell" in parts:
+        parts["cell"] = f"({parts['cell'].strip()})"
+    body = "\n".join(ln if ln.lstrip().startswith("--") else
+                     _PLACEHOLDER.sub(lambda m: parts[m.group(1)], ln)
+                     for ln in body.splitlines())
     return dataclasses.replace(report, sql=body)
 
 
-# tables a report may read that an evaluation without --bootstrap does not write
-OPTIONAL_TABLES = {"metric_differences": METRIC_DIFFERENCES}
+# tables a report may read that an evaluation without --bootstrap (or seeds) does not write
+OPTIONAL_TABLES = {"metric_differences": METRIC_DIFFERENCES, "seed_metrics": SEED_METRICS,
+                   "seed_differences": SEED_DIFFERENCES}
 
 
 def eval_tables(eval_dir: Path | None = None, workspace: Path | None = None
@@ -307,17 +320,22 @@ def render(table: pa.Table, report: SqlReport, fmt: ReportFormat,
 def report_table(table: ReportTable, *, eval_dir: Path | None = None,
                  workspace: Path | None = None, fmt: ReportFormat = ReportFormat.MARKDOWN,
                  k: int = 1, cls: str = "car", base: str | None = None,
-                 ci: bool = False) -> str:
+                 ci: bool = False, seeds: bool = False) -> str:
     """The rendered report `table` for one class and K, from W/eval or an eval folder.
     `k` must be one of the evaluated K (also for the tables that show K=1 and K=5).
     Ablation: the `base` method (default: the one `methods` records with role base), Δ with
     the paired intervals of `metric_differences`; it reads `method_settings`, so it needs the
-    workspace. `ci`: results or breakdown with intervals."""
+    workspace. `ci`: results or breakdown with intervals. `seeds`: results or ablation over
+    the groups of training seeds (`seed_metrics`, `seed_differences`: fd experiment's
+    seeds)."""
     if ci and table is ReportTable.ABLATION:
         raise FdInputError("--ci is for --table results or breakdown (ablation always shows "
                            "its paired intervals)")
-    report = load_report(table, ci)
+    report = load_report(table, ci, seeds)
     tables = eval_tables(eval_dir, workspace)
+    if seeds and "seed_metrics" not in tables:
+        raise FdInputError("no seed_metrics table: --seeds reads fd experiment's evaluation "
+                           "of a grid with seeds (`seeds = [0, 1, 2]`)")
     for name in re.findall(r"\bFROM\s+(methods|method_settings)\b", report.sql):
         if name not in tables:
             raise FdInputError(f"report {report.name} reads the {name} table: give --workspace "

@@ -248,18 +248,17 @@ def test_bad_toml_one_line_nothing_written(case, grid, tmp_path, capsys):
     assert not e.exists() and mtimes(ws) == before
 
 
-def test_parse_resolves_decode_only_and_noise():
+def test_parse_resolves_decode_only_and_retrain():
     text = GRID + ('\n[variants.seed1]\nset = { "train.seed" = 1 }\n'
                    '\n[variants.sweeps1]\nretrain = true\nset = { "data.nsweeps" = 1 }\n')
-    text = text.replace('tables = ["results", "ablation"]',
-                        'tables = ["ablation"]\nnoise = "seed1"')
     v = {x.name: x for x in resolve_experiment(parse_experiment(text, "t.toml"))}
     assert (v["fdet"].run, v["rank_first"].run, v["seed1"].run, v["sweeps1"].run) == \
         ("fdet", "fdet", "seed1", "sweeps1")
-    assert v["seed1"].role == "noise" and "decode.rank=first" in v["rank_first"].inference
-    bad = text.replace('"train.seed" = 1', '"train.seed" = 1, "decode.rank" = "mean"')
-    with pytest.raises(FdInputError, match="train.seed only"):
-        resolve_experiment(parse_experiment(bad, "t.toml"))
+    assert v["seed1"].role == "variant" and "decode.rank=first" in v["rank_first"].inference
+    # the removed noise role: one line saying what to write instead (tests/test_experiment_seeds.py)
+    with pytest.raises(FdInputError, match=r"noise is gone.*`seeds = \[0, 1\]` in \[base\]"):
+        parse_experiment(text.replace('tables = ["results", "ablation"]',
+                                      'tables = ["ablation"]\nnoise = "seed1"'), "t.toml")
 
 
 def test_ablation_sql_deltas_changes_and_noise(tmp_path):

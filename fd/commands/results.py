@@ -41,6 +41,10 @@ def report_command(
     ci: bool = typer.Option(False, "--ci",
                             help="results, breakdown: each value with its 95 % interval [low, high] "
                                  "(`fd evaluate --bootstrap B`)."),
+    seeds: bool = typer.Option(False, "--seeds",
+                               help="results, ablation: one row per group of training seeds "
+                                    "(fd experiment's seeds): mean ± sd and the two-level "
+                                    "95 % interval."),
 ) -> None:
     """Paper-style tables (DuckDB SQL over `metrics`) and plots (PR curves, bird's-eye view)."""
     if (table is None) == (plot is None):
@@ -49,7 +53,7 @@ def report_command(
     output(out, OutputKind.FILE)
     if table is not None:
         text = report_table(table, eval_dir=eval_dir, workspace=workspace, fmt=fmt, k=k, cls=cls,
-                            base=base, ci=ci)
+                            base=base, ci=ci, seeds=seeds)
         if out is None:
             sys.stdout.write(text)
         else:

@@ -3,23 +3,25 @@ inferred, evaluated together and reported, resumable at every stage.
 
 The TOML (README "fd experiment" lists every key):
 
-    [experiment]   name, split, classes, tables (results | breakdown | ablation), noise,
-                   max_range_m
-    [base]         name, model, preset, set = {key = value, …}, baselines, tracks, k
-    [variants.N]   model, preset, set, retrain, baselines, tracks, k
+    [experiment]   name, split, classes, tables (results | breakdown | ablation), max_range_m,
+                   bootstrap, seeds
+    [base]         name, model, preset, set = {key = value, …}, baselines, tracks, k, seeds
+    [variants.N]   model, preset, set, retrain, baselines, tracks, k, seeds
 
 A variant of the base's config schema (`fd.families`: detector / futuredet / faf) applies its
 `set` on top of the base's; a trajectron variant has its own config. A variant whose settings
 differ from the base's in `futuredet.config.INFERENCE_KEYS` only (and `retrain` is false) is
-decode-only: it infers with the base's trained run.
+decode-only: it infers with the base's trained run. `seeds = [0, 1]` trains a group one run
+per seed, its members named `<variant>@s<seed>` (`resolve.expand_seeds`); the evaluation then
+writes the groups' mean ± sd and two-level intervals (`pipeline.evaluate.seeds`).
 
-Modules: `spec` (parsing, pure), `resolve` (variants, pure), `plan` (the stages, their
-outputs and keys: `plan`), `run` (`run_experiment`, each stage's function), `report`
-(E/report.md), `status` (`experiment_status`). The stages use `pipeline.stages`.
+Modules: `spec` (parsing, pure), `resolve` (variants and their seeds, pure), `plan` (the
+stages, their outputs and keys: `plan`), `run` (`run_experiment`), `stage_functions` (each
+stage's function), `report` (E/report.md), `status` (`experiment_status`). The stages use `pipeline.stages`.
 
 Out folder E (a workspace of its own for `fd query -w E` and `fd report --workspace E`):
     experiment.json                 the resolved experiment (TOML text, configs, --max-steps)
-    runs/<variant>/                 training runs (fd train's run folders)
+    runs/<variant>/                 training runs (fd train's run folders; <variant>@s<seed>)
     detections/, predictions/, tracks/   the grid's tables, one file per variant
     methods/, method_settings/      what produced each method (`pipeline.methods`)
     eval/                           ONE evaluation of every current prediction (K = 1 and 5)

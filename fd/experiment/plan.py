@@ -126,16 +126,32 @@ class Grid:
         if self.spec.max_range_m is not None:  # absent: the keys of grids run before it
             cfg["max_range_m"] = self.spec.max_range_m
         cfg["bootstrap"] = self.spec.bootstrap  # new with the intervals: older grids re-evaluate
+        groups = self.seed_groups(current)
+        if groups:  # only a grid with seeds: the keys of grids without stay as they were
+            cfg["seed_groups"] = sorted((m, g, s) for m, (g, s) in groups.items())
         return Stage.of("evaluate", cfg, [self.out / EVAL_DIR / "metrics.parquet"],
                         bool(current))
+
+    def seeded(self) -> bool:
+        """Some group of the grid has ≥ 2 seeds."""
+        return any(v.seeded for v in self.variants)
+
+    def seed_groups(self, current: list[tuple[Variant, str]]) -> dict[str, tuple[str, int]]:
+        """method → (group method, seed) of every evaluated method of a grid with seeds (a
+        group without seeds: itself, its train.seed); {} for a grid without."""
+        if not self.seeded():
+            return {}
+        return {m: (v.group_of(m), v.seed if v.seed is not None else
+                    int(v.config.get("train", {}).get("seed", 0)))
+                for v, _ in current for m in v.evaluated}
 
     def report(self) -> Stage:
         ev = self.state.get("evaluate")
         base = self.variants[0]
-        noise = next((v for v in self.variants if v.role == "noise"), None)
+        # "noise": the removed noise role's slot, None, so older grids keep their report key
         cfg = {"evaluate": ev and ev["key"], "tables": list(self.spec.tables),
                "classes": list(self.spec.classes), "max_steps": self.max_steps,
-               "base": base.evaluated[0], "noise": noise.evaluated[0] if noise else None,
+               "base": base.group_of(base.evaluated[0]), "noise": None,
                "name": self.spec.name}
         return Stage.of("report", cfg, [self.out / REPORT],
                         ev is not None and (self.out / EVAL_DIR / "metrics.parquet").is_file())

@@ -19,7 +19,7 @@ def report_text(grid: Grid, evaluated: Sequence[str]) -> str:
 
     spec = grid.spec
     base = grid.variants[0]
-    noise = next((v for v in grid.variants if v.role == "noise"), None)
+    seeds = grid.seeded()
     lines = [f"# Experiment {spec.name}", "",
              (f"`{Path(spec.path).name}`: {len(grid.variants)} variant(s), {len(evaluated)} "
              f"method(s) evaluated on split `{spec.split}`, K = 1 and 5 "
@@ -30,17 +30,25 @@ def report_text(grid: Grid, evaluated: Sequence[str]) -> str:
     missing = [m for v in grid.variants for m in v.evaluated if m not in evaluated]
     if missing:
         lines += [f"Not evaluated yet: {', '.join(missing)}.", ""]
-    if noise is not None:
-        lines += [(f"Noise: `{noise.name}` is the base trained with another seed: its Δ to the "
-                  "base is training noise; the ablation's 95 % intervals (paired, cluster "
-                  "bootstrap) cover only the evaluation's."), ""]
+    if seeds:
+        groups = {}
+        for v in grid.variants:
+            groups.setdefault(v.group_name, []).append(v)
+        lines += [("Seeds: " + "; ".join(
+            f"`{g}` {', '.join(str(v.seed) for v in vs)}" for g, vs in groups.items()
+            if len(vs) > 1) + ". The results and ablation tables show one row per group: the "
+            "mean over its seeds (± their sd in results) and the two-level 95 % bootstrap "
+            "interval (seeds, then clusters; `seed_metrics`, `seed_differences` in "
+            "`fd query -w E`); the breakdown lists each seed's method."), ""]
     for table in spec.tables:
         for cls in spec.classes:
             for k in (KS if table == "breakdown" else (1,)):
                 head = f"## {table} — {cls}" + (f", K={k}" if table == "breakdown" else "")
                 try:
                     body = report_table(ReportTable(table), workspace=grid.out, k=k, cls=cls,
-                                        base=base.evaluated[0] if table == "ablation" else None)
+                                        base=base.group_of(base.evaluated[0])
+                                        if table == "ablation" else None,
+                                        seeds=seeds and table != "breakdown")
                 except FdInputError as exc:
                     body = f"_not available: {exc}_\n"
                 lines += [head, "", body]

@@ -20,14 +20,12 @@ from fd.experiment.plan import (
     planned,
     variant_stages,
 )
-from fd.experiment.report import report_text
 from fd.experiment.resolve import Variant, dependency_order, resolve_experiment, select
 from fd.experiment.spec import ExperimentSpec
+from fd.experiment.stage_functions import STAGES
 from pipeline.classes import KS
 from pipeline.errors import FdInputError
-from pipeline.io import read_json, write_bytes_atomic, write_json_atomic
-from pipeline.methods import Provenance
-from pipeline.stages import records_here
+from pipeline.io import read_json, write_json_atomic
 from pipeline.workspace import PREPARE_CONFIG, Workspace
 
 Echo = Callable[[str], None]
@@ -47,9 +45,10 @@ def experiment_record(spec: ExperimentSpec, variants: Sequence[Variant], data: P
             "data": str(Path(data).resolve()), "workspace_sha256": _workspace_sha(data),
             "max_steps": max_steps, "smoke": max_steps is not None,
             "split": spec.split, "classes": list(spec.classes), "ks": list(KS),
-            "tables": list(spec.tables), "noise": spec.noise, "max_range_m": spec.max_range_m,
-            "bootstrap": spec.bootstrap,
-            "variants": [{"name": v.name, "role": v.role, "model": v.model, "run": v.run,
+            "tables": list(spec.tables), "max_range_m": spec.max_range_m,
+            "bootstrap": spec.bootstrap, "seeds": None if spec.seeds is None else list(spec.seeds),
+            "variants": [{"name": v.name, "group": v.group_name, "seed": v.seed,
+                          "role": v.role, "model": v.model, "run": v.run,
                           "decode_only": not v.trains, "evaluated": list(v.evaluated),
                           "baselines": list(v.spec.baselines) if v.detects else None,
                           "tracks": v.spec.tracks,
@@ -205,109 +204,11 @@ def run_stage(grid: Grid, name: str, data: Path, progress: bool, echo: Echo) -> 
         if kind == "report":
             return False
         raise FdInputError(f"stage {name}: a stage it reads is not done")
-    fn = _STAGES[kind]
+    fn = STAGES[kind]
     return grid.state.run(s, lambda: fn(grid, grid.by_name.get(vname), data, progress, echo))
 
 
 _DONE = {"infer": "inferred", "baselines": "forecast", "track": "tracked"}
-
-
-def _provenance(grid: Grid, v: Variant) -> Provenance:
-    """The stage functions record E's methods rows with the grid's labels."""
-    return Provenance(root=grid.out, prefix="experiment ", experiment=grid.spec.name,
-                      variant=v.name, role=v.role)
-
-
-def _train(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> dict:
-    from pipeline.methods import training_record
-
-    run = grid.run_dir(v)
-    resume = (run / CHECKPOINT).is_file()
-    echo(f"  train → {run}" + (" (resuming)" if resume else "")
-         + (f", --max-steps {grid.max_steps}" if grid.max_steps is not None else ""))
-    fam = v.family
-    r = fam.train(None if resume else fam.config_from_json(v.config), data, run, resume=resume,
-                  max_steps=grid.max_steps, progress=progress)
-    if r.interrupted:
-        raise KeyboardInterrupt
-    if not records_here():
-        return {}  # rank 0 reads and records the run
-    steps, wall = training_record(run)
-    echo(f"  trained: {steps} steps")
-    return {"steps": steps, "wall_s": wall, "max_steps": grid.max_steps}
-
-
-def _infer(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> None:
-    run, out = grid.run_dir(v), grid.output(v)
-    fam = v.family
-    if fam.reads_tracks:
-        det = grid.by_name[v.spec.tracks]
-        fam.infer(run, data, out, split=grid.spec.split, method=v.name,
-                  tracks=grid.tracks_path(det), k=v.spec.k, provenance=_provenance(grid, v))
-    else:
-        r = fam.infer(run, data, out, split=grid.spec.split, method=v.name,
-                      overrides=v.inference, progress=False, provenance=_provenance(grid, v))
-        # the run's config with the variant's inference keys
-        if fam.read_settings(r.config) != fam.read_settings(v.config):
-            raise FdInputError(f"variant {v.name}: {run} does not hold its settings")
-    echo(f"  inferred → {out}")
-
-
-def _baselines(grid: Grid, v: Variant, data: Path, progress: bool, echo: Echo) -> None:
-    from baselines.constant import BaselineConfig, parse_baselines, write_baselines
-
-    out, det = grid.final_output(v), grid.output(v)
-    config = BaselineConfig()
-    write_baselines(data, str(det), parse_baselines(",".join(v.spec.baselines)), out=out,
-                    split=grid.spec.split, config=config, provenance=_provenance(grid, v))
-    echo(f"  forecast ({', '.join(v.spec.baselines)}) → {out}")
-
-
-def _track(grid: Grid, det: Variant, data: Path, progress: bool, echo: Echo) -> None:
-    from baselines.tracking import TrackerConfig, write_tracks
-
-    out = grid.tracks_path(det)
-    cfg = TrackerConfig()
-    write_tracks(data, str(grid.output(det)), out=out, split=grid.spec.split,
-                 method=grid.tracks_method(det), config=cfg, provenance=_provenance(grid, det))
-    echo(f"  tracked → {out}")
-
-
-def _evaluate(grid: Grid, _v: None, data: Path, progress: bool, echo: Echo) -> dict:
-    import pyarrow as pa
-
-    from pipeline.evaluate import evaluate_workspace
-    from pipeline.evaluate.bootstrap import TooFewClusters
-    from pipeline.evaluate.config import make_bootstrap
-    from pipeline.evaluate.predictions import read_predictions
-    from pipeline.schemas import listed_sample_tokens, with_covered_samples
-
-    current = grid.current()
-    out = grid.out / EVAL_DIR
-    tables = [read_predictions(grid.final_output(v)) for v, _ in current]
-    covered = {t for tab in tables for t in listed_sample_tokens(tab)}
-    table = with_covered_samples(pa.concat_tables(
-        [t.replace_schema_metadata(None) for t in tables], promote_options="default"), covered)
-    echo(f"evaluate {len(current)} variant(s), K = {', '.join(map(str, KS))} → {out}")
-    settings = {"split": grid.spec.split, "classes": grid.spec.classes, "ks": KS,
-                "max_range_m": grid.spec.max_range_m, "out": out}
-    boot = make_bootstrap(grid.spec.bootstrap)
-    try:
-        evaluate_workspace(data, table, bootstrap=boot, **settings)
-    except TooFewClusters as exc:  # a tiny world: the metrics without intervals
-        echo(f"  no intervals ({exc})")
-        evaluate_workspace(data, table, **settings)
-    return {"methods": sorted(m for v, _ in current for m in v.evaluated)}
-
-
-def _report(grid: Grid, _v: None, data: Path, progress: bool, echo: Echo) -> None:
-    path = grid.out / "report.md"
-    write_bytes_atomic(report_text(grid, grid.state.get("evaluate")["methods"]).encode(), path)
-    echo(f"report → {path}")
-
-
-_STAGES = {"train": _train, "infer": _infer, "baselines": _baselines, "track": _track,
-           "evaluate": _evaluate, "report": _report}
 
 
 def planned_steps(v: Variant, data: str | None, max_steps: int | None) -> int | None:

@@ -1,9 +1,9 @@
 """Parsing an experiment TOML (pure): `parse_experiment` / `load_experiment` → ExperimentSpec.
 
-    [experiment]   name, split, classes, tables (results | breakdown | ablation), noise,
-                   max_range_m, bootstrap
-    [base]         name, model, preset, set = {key = value, …}, baselines, tracks, k
-    [variants.N]   model, preset, set, retrain, baselines, tracks, k
+    [experiment]   name, split, classes, tables (results | breakdown | ablation), max_range_m,
+                   bootstrap, seeds (the default of every group that trains)
+    [base]         name, model, preset, set = {key = value, …}, baselines, tracks, k, seeds
+    [variants.N]   model, preset, set, retrain, baselines, tracks, k, seeds
 
 A variant of the base's config schema (`fd.families`: detector / futuredet / faf) applies its
 `set` on top of the base's; a variant of another schema (trajectron) has its own.
@@ -24,17 +24,21 @@ from fd.families import NAMES, same_config_family
 from futuredet.config import Method, Preset
 from pipeline.classes import CLASSES
 from pipeline.errors import FdInputError
-from pipeline.evaluate.config import check_max_range, make_bootstrap
+from pipeline.evaluate.config import MAX_SEED, check_max_range, make_bootstrap
 from pipeline.schemas import check_method_name
 
 TABLES = ("results", "breakdown", "ablation")
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,60}$")  # no `+`: `<name>+cv`, `<name>+track` stay unique
 
-_EXPERIMENT_KEYS = {"name", "split", "classes", "tables", "noise", "max_range_m", "bootstrap"}
+_EXPERIMENT_KEYS = {"name", "split", "classes", "tables", "noise", "max_range_m", "bootstrap",
+                    "seeds"}
+NOISE_GONE = ("experiment.noise is gone: train the base with several seeds instead, "
+              "`seeds = [0, 1]` in [base] (one run per seed; the reports show mean ± sd and "
+              "an interval over seeds and clusters), and remove the noise variant")
 # cluster-bootstrap resamples of the grid's evaluation: every method on the same resamples, so
 # the ablation table's Δ to the base has its paired 95 % interval (docs/metric.md)
 BOOTSTRAP = 1000
-_BASE_KEYS = {"name", "model", "preset", "set", "baselines", "tracks", "k"}
+_BASE_KEYS = {"name", "model", "preset", "set", "baselines", "tracks", "k", "seeds"}
 _VARIANT_KEYS = _BASE_KEYS - {"name"} | {"retrain"}
 
 
@@ -51,6 +55,7 @@ class VariantSpec:
     tracks: str | None = None  # trajectron: the detector variant whose detections are tracked
     k: int = 5  # trajectron: hypotheses per detection
     declared: frozenset[str] = frozenset()  # the keys the TOML gave (for "overrides nothing")
+    seeds: tuple[int, ...] | None = None  # train.seed of each run of the group (None: not given)
 
 
 @dataclass(frozen=True)
@@ -65,7 +70,7 @@ class ExperimentSpec:
     split: str = "val"
     classes: tuple[str, ...] = CLASSES
     tables: tuple[str, ...] = ("results",)
-    noise: str | None = None  # a variant: the base with another train.seed
+    seeds: tuple[int, ...] | None = None  # [experiment] seeds: default of every trained group
     max_range_m: float | None = None  # evaluation: every class's range capped at this (m)
     bootstrap: int = BOOTSTRAP  # evaluation: cluster-bootstrap resamples (0: no intervals)
 
@@ -123,6 +128,21 @@ def _strings(value: Any, key: str, where: str) -> tuple[str, ...]:
     return tuple(value)
 
 
+def parse_seeds(value: Any, key: str, where: str) -> tuple[int, ...]:
+    """`seeds = [0, 1, 2]`: a non-empty list of distinct integers in 0 … 2³² − 1."""
+    if not isinstance(value, list) or not value:
+        raise FdInputError(f"{where}: {key} must be a non-empty list of integers, e.g. "
+                           "[0, 1, 2]")
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= MAX_SEED:
+            raise FdInputError(f"{where}: {key}: {v!r} is not an integer seed in 0 … "
+                               f"{MAX_SEED}")
+    dup = sorted({v for v in value if value.count(v) > 1})
+    if dup:
+        raise FdInputError(f"{where}: {key}: seed {dup[0]} is given twice")
+    return tuple(value)
+
+
 def _variant(name: str, table: Any, where: str, base: VariantSpec | None) -> VariantSpec:
     label = "[base]" if base is None else f"[variants.{name}]"
     if not isinstance(table, dict):
@@ -155,7 +175,9 @@ def _variant(name: str, table: Any, where: str, base: VariantSpec | None) -> Var
     return VariantSpec(name=name, model=model, preset=preset,
                        overrides=tuple((base.overrides if inherit else ()) + tuple(own)),
                        retrain=retrain, baselines=baselines, tracks=tracks, k=k,
-                       declared=frozenset(table))
+                       declared=frozenset(table),
+                       seeds=parse_seeds(table["seeds"], f"{label} seeds", where)
+                       if "seeds" in table else None)
 
 
 def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec:
@@ -202,11 +224,9 @@ def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec
         if t not in TABLES:
             raise FdInputError(f"{where}: experiment.tables: {t!r} is not one of "
                                + ", ".join(TABLES))
-    noise = exp.get("noise")
-    if noise is not None:
-        noise = _string(noise, "experiment.noise", where)
-        if noise not in names[1:]:
-            raise FdInputError(f"{where}: experiment.noise {noise!r} is not a variant")
+    if "noise" in exp:
+        raise FdInputError(f"{where}: {NOISE_GONE}")
+    seeds = parse_seeds(exp["seeds"], "experiment.seeds", where) if "seeds" in exp else None
     bootstrap = exp.get("bootstrap", BOOTSTRAP)
     try:
         max_range_m = check_max_range(exp.get("max_range_m"), "experiment.max_range_m")
@@ -216,7 +236,7 @@ def parse_experiment(text: str, path: str = "experiment.toml") -> ExperimentSpec
                            ) from None
     return ExperimentSpec(name=name, path=str(path), text=text, base=base, variants=variants,
                           split=_string(exp.get("split", "val"), "experiment.split", where),
-                          classes=classes, tables=tables, noise=noise, max_range_m=max_range_m,
+                          classes=classes, tables=tables, seeds=seeds, max_range_m=max_range_m,
                           bootstrap=int(bootstrap))
 
 

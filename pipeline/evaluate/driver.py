@@ -4,7 +4,7 @@ matching per K, scoring per threshold pair, then metrics (docs/metric.md)."""
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +30,7 @@ from pipeline.evaluate.matching import greedy_match, padded, reference_topk
 from pipeline.evaluate.metrics import class_rows
 from pipeline.evaluate.predictions import Hypotheses, load_hypotheses, read_predictions
 from pipeline.evaluate.result import EvalResult, Timings, check_eval_out
+from pipeline.evaluate.seeds import seed_tables
 from pipeline.io import atomic_dir, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS, METRICS, SUBCLASSES, listed_sample_index
 
@@ -225,12 +226,15 @@ def _scope(s: Samples, split: str | None, sample_tokens: Sequence[str] | None
 
 def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalConfig, *,
              split: str | None = None, allow_subset: bool = False,
-             sample_tokens: Sequence[str] | None = None) -> EvalResult:
+             sample_tokens: Sequence[str] | None = None,
+             seed_groups: Mapping[str, tuple[str, int]] | None = None) -> EvalResult:
     """Evaluate every method of `predictions` against `gt`.
 
     The evaluated samples are `sample_tokens` if given, else the samples of `split` (every
     sample if None). The table (all methods together) must cover all of them unless
     `allow_subset`, in which case the ground truth is restricted to the covered samples.
+    `seed_groups`: method → (group, training seed); the result's `seeds` then holds the
+    groups' metrics over seeds and their paired differences (`pipeline.evaluate.seeds`).
     """
     s = gt.samples
     h = config.horizon_steps
@@ -296,11 +300,19 @@ def evaluate(gt: GroundTruth, predictions: pa.Table | Hypotheses, config: EvalCo
             metric_rows = boot.intervals(metric_rows)
             differences = boot.differences(metric_rows)
         summary["bootstrap"] = boot.summary()
+    seeds = None
+    if seed_groups:
+        unknown = sorted(set(seed_groups) - set(hyps.methods))
+        if unknown:
+            raise FdInputError(f"seed groups name method(s) not evaluated: {', '.join(unknown)}")
+        with timings("bootstrap"):
+            seeds = seed_tables(metric_rows, seed_groups, boot and boot.values, config.bootstrap)
+        summary["seed_groups"] = {m: list(g) for m, g in sorted(seed_groups.items())}
     with timings("metrics"):
         metrics = pa.Table.from_pylist(metric_rows, schema=METRICS)
     summary["timings_s"] = timings
     return EvalResult(metrics=metrics, config=config, summary=summary, differences=differences,
-                      match_parts=MatchParts(parts, hyps, s, gt, tuple(cls_names)))
+                      seeds=seeds, match_parts=MatchParts(parts, hyps, s, gt, tuple(cls_names)))
 
 
 def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str | None = "val",
@@ -310,6 +322,7 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
                        max_range_m: float | None = None,
                        sample_tokens: Sequence[str] | None = None,
                        bootstrap: BootstrapConfig | None = None,
+                       seed_groups: Mapping[str, tuple[str, int]] | None = None,
                        out: Path | None = None, gt: GroundTruth | None = None) -> EvalResult:
     """Evaluate a predictions (or detections) table/file/folder against a prepared workspace.
 
@@ -319,7 +332,8 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
     `out` holds the previous set or the new one, never a mix. `out` must be new, empty or an
     evaluation folder (only those files). `gt` may be passed to reuse loaded ground truth
     (e.g. per-epoch validation). With `bootstrap`, the metrics carry intervals and
-    out/metric_differences.parquet the paired method differences.
+    out/metric_differences.parquet the paired method differences; with `seed_groups`
+    (`evaluate`), out/seed_metrics.parquet and out/seed_differences.parquet.
     """
     config = make_config(profile, classes, ks, horizon_steps, max_range_m, bootstrap)
     if out is not None:
@@ -331,7 +345,7 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
         read_predictions(Path(predictions))
     t_read = time.perf_counter() - t0
     result = evaluate(gt, table, config, split=split, allow_subset=allow_subset,
-                      sample_tokens=sample_tokens)
+                      sample_tokens=sample_tokens, seed_groups=seed_groups)
     timings = result.summary["timings_s"]
     timings["load"] += t_read
     result.summary["data"] = str(data)
@@ -344,6 +358,9 @@ def evaluate_workspace(data: Path, predictions: Path | pa.Table, *, split: str |
                 write_parquet_atomic(result.metrics, tmp / "metrics.parquet")
                 if result.differences is not None:
                     write_parquet_atomic(result.differences, tmp / "metric_differences.parquet")
+                if result.seeds is not None:
+                    for name, t in zip(("seed_metrics", "seed_differences"), result.seeds):
+                        write_parquet_atomic(t, tmp / f"{name}.parquet")
                 result.write_matches(tmp / "matches.parquet")
             write_json_atomic({"config": config, "summary": dict(
                 result.summary, timings_s={k: round(v, 3) for k, v in timings.items()})},

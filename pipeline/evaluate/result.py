@@ -20,9 +20,10 @@ from pipeline.io import check_writable_dir
 from pipeline.schemas import MATCHES
 from pipeline.workspace import OutputKind, check_output_path
 
-# the files of an evaluation folder (metric_differences only with --bootstrap)
-OUTPUT_FILES = ("metrics.parquet", "metric_differences.parquet", "matches.parquet",
-                "evaluate.json")
+# the files of an evaluation folder (metric_differences only with --bootstrap; the seed_ tables
+# only for methods grouped by training seed: fd experiment's seeds)
+OUTPUT_FILES = ("metrics.parquet", "metric_differences.parquet", "seed_metrics.parquet",
+                "seed_differences.parquet", "matches.parquet", "evaluate.json")
 
 
 class Timings(dict):
@@ -51,6 +52,7 @@ class EvalResult:
     summary: dict = field(default_factory=dict)
     match_parts: MatchParts | None = field(default=None, repr=False)
     differences: pa.Table | None = None  # schemas.METRIC_DIFFERENCES, with --bootstrap
+    seeds: tuple[pa.Table, pa.Table] | None = None  # seeds.SEED_METRICS, SEED_DIFFERENCES
     _encoded: pa.Table | None = field(default=None, repr=False)
     _matches: pa.Table | None = field(default=None, repr=False)
 

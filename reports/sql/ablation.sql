@@ -12,14 +12,20 @@
 -- on the same cluster resamples; empty without), and "Δ ≠ 0 at 95 %" lists the K at which that
 -- interval excludes 0. A second training seed of the base is one more row: its Δ and interval
 -- are training noise plus evaluation noise (the interval covers only the latter).
--- Parameters: $class (e.g. 'car'), $base (a method name or NULL).
+-- Parameters: $class (e.g. 'car'), $base (a method name or NULL). The tables it reads are the
+-- placeholders {metrics}, {differences}, {settings}, {methods} (the directives below);
+-- ablation_seeds.sql reads the same query over the groups of training seeds.
+-- @metrics: metrics
+-- @differences: metric_differences
+-- @settings: method_settings
+-- @methods: methods
 -- @title: Ablation: AP_f against the base
 -- @higher: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f
 -- @decimals 1: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | Δ K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f | Δ K=5 mAP_f
 WITH roles AS (
-    SELECT coalesce($base, (SELECT min(method) FROM methods WHERE role = 'base')) AS base
+    SELECT coalesce($base, (SELECT min(method) FROM {methods} WHERE role = 'base')) AS base
 ),
-s AS (SELECT method, "key", value FROM method_settings),
+s AS (SELECT method, "key", value FROM {settings}),
 base_s AS (SELECT "key", value FROM s WHERE method = (SELECT base FROM roles)),
 keys AS (SELECT DISTINCT "key" FROM s),
 -- methods that share at least half of the base's keys are compared key by key
@@ -37,7 +43,7 @@ other_models AS (
                   'source=' || t.source_method) AS changes
     FROM (SELECT DISTINCT method FROM s WHERE method NOT IN (SELECT method FROM variants)) m
     LEFT JOIN s ms ON ms.method = m.method AND ms."key" = 'method'
-    LEFT JOIN methods t ON t.method = m.method
+    LEFT JOIN {methods} t ON t.method = m.method
 ),
 changed AS (
     SELECT
@@ -66,7 +72,7 @@ ap AS (
         max(value) FILTER (WHERE k = 5 AND subclass = 'linear') AS f5l,
         max(value) FILTER (WHERE k = 5 AND subclass = 'nonlinear') AS f5n,
         max(value) FILTER (WHERE k = 5 AND subclass = 'mean') AS f5m
-    FROM metrics
+    FROM {metrics}
     WHERE "class" = $class AND threshold_m IS NULL AND metric = 'AP_f'
     GROUP BY method
 ),
@@ -75,7 +81,7 @@ diff AS (
         method,
         max(ci_low) FILTER (WHERE k = 1) AS lo1, max(ci_high) FILTER (WHERE k = 1) AS hi1,
         max(ci_low) FILTER (WHERE k = 5) AS lo5, max(ci_high) FILTER (WHERE k = 5) AS hi5
-    FROM metric_differences
+    FROM {differences}
     WHERE versus = (SELECT base FROM roles) AND "class" = $class AND metric = 'AP_f'
           AND subclass = 'mean'
     GROUP BY method

@@ -3,14 +3,16 @@
 -- AP in percent, threshold-averaged (threshold_m IS NULL). AP_det rows are read at the same K;
 -- where the evaluator wrote AP_det only for K=1 (it does not depend on K there), that is used.
 -- Parameters: $class (e.g. 'car'). `{cell}` is each cell's expression over one metrics row, the
--- cell directive below; results_ci.sql pivots its own cells with this file (reports/render.py).
+-- cell directive below, and {metrics} the table it reads; results_ci.sql and results_seeds.sql
+-- pivot their own cells (and table) with this file (reports/render.py).
 -- @cell: round(100 * value, 1)
+-- @metrics: metrics
 -- @title: Detection and forecasting AP (paper Table 2)
 -- @higher: K=1 static AP_det | K=1 static AP_f | K=1 linear AP_det | K=1 linear AP_f | K=1 non-linear AP_det | K=1 non-linear AP_f | K=1 mAP_det | K=1 mAP_f | K=5 static AP_det | K=5 static AP_f | K=5 linear AP_det | K=5 linear AP_f | K=5 non-linear AP_det | K=5 non-linear AP_f | K=5 mAP_det | K=5 mAP_f
 -- @decimals 1: K=1 static AP_det | K=1 static AP_f | K=1 linear AP_det | K=1 linear AP_f | K=1 non-linear AP_det | K=1 non-linear AP_f | K=1 mAP_det | K=1 mAP_f | K=5 static AP_det | K=5 static AP_f | K=5 linear AP_det | K=5 linear AP_f | K=5 non-linear AP_det | K=5 non-linear AP_f | K=5 mAP_det | K=5 mAP_f
 WITH m AS (
     SELECT method, subclass, metric, k, {cell} AS cell
-    FROM metrics
+    FROM {metrics}
     WHERE "class" = $class AND threshold_m IS NULL AND metric IN ('AP_det', 'AP_f')
 ),
 v AS (
