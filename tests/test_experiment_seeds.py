@@ -47,6 +47,20 @@ def test_seeds_expand_into_runs_named_by_seed():
                                                                   ("rank_first", "", None)]
 
 
+def test_a_baselines_only_variant_of_a_seeded_detector_infers_with_each_seed():
+    text = ('[base]\nname = "det"\nmodel = "detector"\nseeds = [0, 1]\nbaselines = ["cv"]\n'
+            '[variants.multi]\nbaselines = ["cv-multi"]\n')
+    v = resolved(text)
+    assert [(x.name, x.run, x.needs, x.evaluated) for x in v.values()] == [
+        ("det@s0", "det@s0", (), ("det@s0+cv",)), ("det@s1", "det@s1", (), ("det@s1+cv",)),
+        ("multi@s0", "det@s0", ("det@s0",), ("multi@s0+cv-multi",)),
+        ("multi@s1", "det@s1", ("det@s1",), ("multi@s1+cv-multi",))]
+    assert v["multi@s1"].group_of("multi@s1+cv-multi") == "multi+cv-multi"
+    assert v["multi@s1"].config["train"]["seed"] == 1
+    with pytest.raises(FdInputError, match="multi trains nothing"):
+        resolved(text + "seeds = [0, 1]\n")
+
+
 def test_experiment_seeds_default_trained_groups_and_tracks_follow_the_detector(tmp_path):
     text = GRID.replace('name = "tiny"', 'name = "tiny"\nseeds = [3, 4]') + DETECTOR + \
         '\n[variants.sweeps1]\nretrain = true\nseeds = [5]\nset = { "data.nsweeps" = 1 }\n'
