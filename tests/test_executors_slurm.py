@@ -19,7 +19,9 @@ from slurm_cluster import ClusterUnavailable, SlurmCluster
 from test_executors import FAKE, TESTS, result, stage
 
 from fd.executors import parse_slurm_table, status, submit
+from fd.executors import slurm as executor
 from pipeline.errors import FdInputError
+from pipeline.io import write_json_atomic
 
 SPEC = parse_slurm_table({"cpus": 1, "mem": "200M"})
 
@@ -41,10 +43,10 @@ def slurm(tmp_path_factory):
 
 
 def wait_idle(jobs_fn, out: Path, timeout_s: float = 300.0) -> list:
-    """Poll `status(jobs_fn(), out)` until no job is pending or running."""
+    """Poll `status(jobs_fn, out)` until no job is pending or running."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        st = status(jobs_fn(), out)
+        st = status(jobs_fn, out)
         if not any(s.queued for s in st):
             return st
         time.sleep(0.5)
@@ -143,3 +145,26 @@ def test_unknown_partition_is_slurms_refusal_nothing_submitted(slurm, tmp_path):
     with pytest.raises(FdInputError, match="sbatch refused job a: "):
         submit([stage(d, "a", kind="train")], gpus, d / "E", title="p", launcher=FAKE)
     assert not (d / "E").exists()
+
+
+def test_job_ending_between_the_records_and_squeue_is_done_not_failed(tmp_path, monkeypatch):
+    """The cancel-and-resume flake (1 run in 5): status read the stage records, the last job
+    wrote its record and ended, then squeue said COMPLETED: "failed" (COMPLETED, not done)
+    while nothing was queued any more. Planned again after squeue answered, it is done."""
+    d = tmp_path
+    write_json_atomic({"jobs": {"a": {"job_id": "7"}}}, d / "E" / "slurm" / "jobs.json")
+
+    def squeue_as_a_ends() -> dict[str, tuple[str, str]]:  # the job ends while squeue runs
+        (d / "a.json").write_text(json.dumps({"text": "a"}))
+        return {"7": ("COMPLETED", "None")}
+
+    monkeypatch.setattr(executor, "queue_states", squeue_as_a_ends)
+    monkeypatch.setattr(executor, "check_tools", lambda: None)  # runs without Slurm too
+    assert states(status(lambda: [stage(d, "a")], d / "E")) == {"a": "done"}
+    (d / "a.json").unlink()
+    assert states(status([stage(d, "a")], d / "E")) == {"a": "failed"}  # planned before
+    (d / "a.json").unlink()
+    lines: list[str] = []
+    sub = submit(lambda: [stage(d, "a")], SPEC, d / "E", title="race", launcher=FAKE,
+                 echo=lines.append)  # no sbatch is run: nothing is left to submit
+    assert not sub.submitted and not sub.queued and not lines

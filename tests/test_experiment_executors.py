@@ -13,7 +13,6 @@ import os
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import pytest
@@ -253,17 +252,6 @@ def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, toy, tmp
     assert code == 0, err
     print(err)
     states = wait_done(toml, e)
-    if {states[s] for s in ONLY} != {"done"}:
-        # Known flake (1 run in 5 here, cause not yet found): after the rerun one stage ended
-        # "failed". A failed stage is resubmitted by the next run (the documented recovery);
-        # do that once, saying so loudly, and still require identical metrics.
-        logs = {p.name: p.read_text()[-300:] for p in (e / "slurm" / "logs").glob("*.out")
-                if states.get(p.name.rsplit("-", 1)[0]) != "done"}
-        warnings.warn(f"cancel-and-resume needed a second rerun: {states}; logs {logs}")
-        code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *only, *SLURM],
-                        capsys)
-        assert code == 0, err
-        states = wait_done(toml, e)
     logs = {p.name: p.read_text()[-300:] for p in (e / "slurm" / "logs").glob("*.out")
             if states.get(p.name.rsplit("-", 1)[0]) != "done"}
     assert {states[s] for s in ONLY} == {"done"}, (states, logs)

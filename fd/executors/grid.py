@@ -65,10 +65,12 @@ def submit_grid(spec: Any, file: Path, data: Path, out: Path, *, options: dict[s
     out = Path(out)
     from fd.experiment import plan
 
-    graph = stage_jobs(plan(spec, data, out, only=only, max_steps=max_steps), file, data, out,
-                       max_steps, only)
+    def graph() -> tuple[Job, ...]:  # planned from E's records as they are now
+        return stage_jobs(plan(spec, data, out, only=only, max_steps=max_steps), file, data,
+                          out, max_steps, only)
+
     slurm.check_requests(graph, res, out, title=spec.name, launcher=launcher)
-    graph = _jobs(spec, file, data, out, only, max_steps)
+    _jobs(spec, file, data, out, only, max_steps)  # records the grid in E
     return slurm.submit(graph, res, out, title=spec.name, launcher=launcher, echo=echo)
 
 
@@ -83,6 +85,5 @@ def grid_jobs_status(spec: Any, out: Path) -> list[slurm.JobStatus] | None:
     record = read_json(out / "experiment.json", "experiment record")
     data = Path(record.get("data", ".")) if isinstance(record, dict) else Path(".")
     max_steps = record.get("max_steps") if isinstance(record, dict) else None
-    graph = stage_jobs(plan(spec, data, out, max_steps=max_steps), Path(spec.path), data, out,
-                       max_steps)
-    return slurm.status(graph, out)
+    return slurm.status(lambda: stage_jobs(plan(spec, data, out, max_steps=max_steps),
+                                           Path(spec.path), data, out, max_steps), out)

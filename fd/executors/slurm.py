@@ -168,13 +168,24 @@ def _state(job: Job, rec: dict | None, queue: dict[str, tuple[str, str]]) -> Job
     return JobStatus(job.name, state, jid, raw)
 
 
-def status(jobs: Sequence[Job], out: Path) -> list[JobStatus]:
+Graph = Sequence[Job] | Callable[[], Sequence[Job]]
+"""A job graph, or a function planning it from E's stage records as they are now."""
+
+
+def status(jobs: Graph, out: Path) -> list[JobStatus]:
     """Each job's JobStatus (module doc), in dependency order. Reads E and asks squeue (only
-    when a job was ever submitted); writes nothing."""
-    jobs = check_graph(jobs)
+    when a job not done was ever submitted); writes nothing. Give `jobs` as a function: it is
+    planned again after squeue answered, so a job that finished in between is done, not
+    "failed" (Slurm's COMPLETED with the stage's record read before the job wrote it)."""
+    plan = jobs if callable(jobs) else None
+    graph = check_graph(plan() if plan else jobs)
     rec = _read_record(Path(out) / FOLDER)
-    queue = queue_states() if any(j.name in rec and not j.done for j in jobs) else {}
-    return [_state(j, rec.get(j.name), queue) for j in jobs]
+    if not any(j.name in rec and not j.done for j in graph):
+        return [_state(j, rec.get(j.name), {}) for j in graph]
+    queue = queue_states()
+    if plan:  # the records after squeue's snapshot: a stage Slurm saw end is seen done
+        graph = check_graph(plan())
+    return [_state(j, rec.get(j.name), queue) for j in graph]
 
 
 def _sbatch(args: Sequence[str], stdin: str | None = None) -> subprocess.CompletedProcess:
@@ -204,17 +215,17 @@ def _scripts(jobs: Sequence[Job], spec: SlurmSpec, out: Path, title: str, launch
                                   title=title) for j in jobs}
 
 
-def check_requests(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
+def check_requests(jobs: Graph, spec: SlurmSpec, out: Path, *, title: str,
                    launcher: Launcher = DEFAULT_LAUNCHER, cwd: Path | None = None) -> None:
     """Try each distinct request of the jobs to submit with `sbatch --test-only` (nothing is
     submitted or written): a refusal (unknown partition, too many GPUs, …) is Slurm's own
     message as FdInputError."""
     check_tools()
-    jobs = check_graph(jobs)
-    scripts = _scripts(jobs, spec, out, title, launcher, cwd)
+    graph = check_graph(jobs() if callable(jobs) else jobs)
+    scripts = _scripts(graph, spec, out, title, launcher, cwd)
     todo = {s.name for s in status(jobs, out) if not s.queued and s.state != "done"}
     tried: set[SlurmResources] = set()
-    for j in jobs:
+    for j in graph:
         res = spec.for_job(j)
         if j.name in todo and res not in tried:
             tried.add(res)
@@ -224,24 +235,25 @@ def check_requests(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: st
                                    f"{_slurm_error(r.stderr, r.stdout)}")
 
 
-def submit(jobs: Sequence[Job], spec: SlurmSpec, out: Path, *, title: str,
+def submit(jobs: Graph, spec: SlurmSpec, out: Path, *, title: str,
            launcher: Launcher = DEFAULT_LAUNCHER, cwd: Path | None = None,
            echo: Callable[[str], None] = print) -> Submitted:
     """Submit every job of the graph that is neither done nor queued (a failed, timed-out or
     cancelled one again), each after the jobs it needs, once `check_requests` passed (a
-    refusal: FdInputError with nothing submitted or written)."""
-    jobs = check_graph(jobs)
+    refusal: FdInputError with nothing submitted or written). `jobs` as in `status` (a
+    function: a job that finishes while this runs is not submitted again)."""
+    graph = check_graph(jobs() if callable(jobs) else jobs)
     check_requests(jobs, spec, out, title=title, launcher=launcher, cwd=cwd)
     out = Path(out).resolve()
     folder = out / FOLDER
-    scripts = _scripts(jobs, spec, out, title, launcher, cwd)
+    scripts = _scripts(graph, spec, out, title, launcher, cwd)
     with _locked(folder):  # a concurrent submitter waits, then finds these jobs queued
         record = _read_record(folder)
         current = {s.name: s for s in status(jobs, out)}
         (folder / "logs").mkdir(exist_ok=True)
         ids: dict[str, str] = {}
         done = Submitted({}, {})
-        for j in jobs:
+        for j in graph:
             s = current[j.name]
             if s.state == "done":
                 continue
