@@ -60,30 +60,34 @@ def first_line(exc: BaseException) -> str:
 
 
 class StopRequest:
-    """Ctrl-C during training: the first sets `hit` (the loop finishes its step, checkpoints and
-    returns interrupted), a second raises KeyboardInterrupt at once. `install` takes over
-    SIGINT in the main thread only; `restore` gives the previous handler back."""
+    """Ctrl-C (SIGINT) or SIGTERM during training: the first sets `hit` (the loop finishes its
+    step, checkpoints and returns interrupted); a second SIGINT raises KeyboardInterrupt at
+    once, a second SIGTERM changes nothing (Slurm's `scancel` and time limit send SIGTERM to
+    every process of a job, fd's job script passes it on too: docs/cluster.md). `install`
+    takes over both in the main thread only; `restore` gives the previous handlers back."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.hit = False
-        self._old = None
+        self._old: dict = {}
 
     @classmethod
     def install(cls) -> StopRequest:
         req = cls()
         if threading.current_thread() is threading.main_thread():
-            req._old = signal.signal(signal.SIGINT, req._on_sigint)
+            req._old = {s: signal.signal(s, req._on_signal) for s in cls.SIGNALS}
         return req
 
-    def _on_sigint(self, signum, frame) -> None:
-        if self.hit:
+    def _on_signal(self, signum, frame) -> None:
+        if self.hit and signum == signal.SIGINT:
             raise KeyboardInterrupt
         self.hit = True
 
     def restore(self) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old = {}
 
 
 def training_config(cfg, run: Path, resume: bool, read_run_config: Callable[[Path], Any]):

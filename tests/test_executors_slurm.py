@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import time
 import warnings
@@ -18,8 +19,17 @@ import pytest
 from slurm_cluster import ClusterUnavailable, SlurmCluster
 from test_executors import FAKE, TESTS, result, stage
 
-from fd.executors import parse_slurm_table, status, submit
+from fd.executors import (
+    Job,
+    Launcher,
+    SlurmResources,
+    parse_slurm_table,
+    render_script,
+    status,
+    submit,
+)
 from fd.executors import slurm as executor
+from pipeline.checkpoints import StopRequest
 from pipeline.errors import FdInputError
 from pipeline.io import write_json_atomic
 
@@ -168,3 +178,58 @@ def test_job_ending_between_the_records_and_squeue_is_done_not_failed(tmp_path, 
     sub = submit(lambda: [stage(d, "a")], SPEC, d / "E", title="race", launcher=FAKE,
                  echo=lines.append)  # no sbatch is run: nothing is left to submit
     assert not sub.submitted and not sub.queued and not lines
+
+
+SIGNALLED = '''
+import signal, sys, time
+from pathlib import Path
+log = Path(sys.argv[1])
+def on(sig, frame):
+    log.write_text(log.read_text() + signal.Signals(sig).name + "\\n")
+    time.sleep(0.3)  # the checkpoint
+    sys.exit(130)    # fd: interrupted
+for s in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(s, on)
+Path(sys.argv[2]).write_text("up")
+time.sleep(60)
+'''
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_script_passes_a_signal_on_once_and_returns_fds_status(tmp_path, sig):
+    """The job script gets SIGTERM (scancel, a time limit) or SIGINT (scancel --batch
+    --signal=INT): fd gets that signal once, and the job's status is fd's (130), not the
+    shell's 128 + signal."""
+    (tmp_path / "signalled.py").write_text(SIGNALLED)
+    log, up = tmp_path / "signals.log", tmp_path / "up"
+    log.write_text("")
+    job = Job("train-x", (str(log), str(up)), kind="train")
+    script = tmp_path / "job.sbatch"
+    script.write_text(render_script(job, SlurmResources(), Launcher(module="signalled"),
+                                    folder=tmp_path, cwd=tmp_path, title="t"))
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    # a shell started by Slurm has the default handlers (a test run in the background not)
+    proc = subprocess.Popen(["bash", str(script)], env=env, preexec_fn=lambda: [  # noqa: PLW1509
+        signal.signal(s, signal.SIG_DFL) for s in (signal.SIGINT, signal.SIGTERM)])
+    deadline = time.monotonic() + 60
+    while not up.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    assert proc.wait(timeout=60) == 130
+    assert log.read_text().split() == [sig.name]
+
+
+def test_stop_request_sigterm_twice_stops_once_sigint_twice_aborts():
+    """Training's stop request: SIGTERM (Slurm sends it to every process of a job, and the
+    job script passes it on: twice) asks once and never aborts; a second SIGINT aborts."""
+    before = {s: signal.getsignal(s) for s in StopRequest.SIGNALS}
+    req = StopRequest.install()
+    try:
+        signal.raise_signal(signal.SIGTERM)
+        signal.raise_signal(signal.SIGTERM)
+        assert req.hit
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        req.restore()
+    assert {s: signal.getsignal(s) for s in StopRequest.SIGNALS} == before

@@ -3,13 +3,16 @@
 the metrics of one process at the same thread count; on a real one-node Slurm
 (tests/slurm_cluster.py) the jobs and their afterok dependencies give the same metrics, a
 failing variant shows failed while the others finish, a training cancelled with scancel
-mid-way resumes on the rerun with the metrics of an uncancelled run; bad input (--jobs 0, no
+mid-way resumes on the rerun with the metrics of an uncancelled run, a training signalled
+mid-epoch (`scancel --batch --signal=INT`) or past its time limit (`--time 1`: TIMEOUT in
+status) checkpoints the step it was on and the rerun resumes from it; bad input (--jobs 0, no
 sbatch, an unknown partition, a bad [executor.slurm] table) is one line with nothing written
 or submitted."""
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -247,6 +250,8 @@ def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, toy, tmp
           f"{torch_position(ckpt)} of 48")
     assert {states[s] for s in ONLY} == {"cancelled"}  # the others after it: by Slurm
     assert not (e / "state" / "train-futuredet.json").exists()
+    cancelled = (e / "slurm" / "logs" / f"train-futuredet-{st['train-futuredet'].job_id}.out")
+    assert "fd: interrupted" in cancelled.read_text()  # SIGTERM: its step checkpointed
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, *only, *SLURM],
                     capsys)
     assert code == 0, err
@@ -288,3 +293,107 @@ def test_train_stage_under_torchrun(toy, tmp_path):
     rec = __import__("json").loads((e / "state" / "train-faf.json").read_text())
     assert rec["steps"] == 2
     assert not list((e / "state").glob("*running*"))
+
+
+LONG = TINY.replace("epochs = 1, batch_size = 1", "epochs = 50, batch_size = 1")
+FRAMES = 24  # steps per epoch: an epoch long enough to signal a job in the middle of one
+
+
+def train_log(e: Path, job_id: str) -> str:
+    return (e / "slurm" / "logs" / f"train-futuredet-{job_id}.out").read_text() \
+        .replace("\r", "\n")
+
+
+def training(e: Path, job_id: str) -> str | None:
+    """The job's training log once it shows a progress line, else None."""
+    path = e / "slurm" / "logs" / f"train-futuredet-{job_id}.out"
+    log = path.read_text().replace("\r", "\n") if path.exists() else ""
+    return log if re.search(rf"\| *\d+/{FRAMES} ", log) else None
+
+
+def first_position(log: str) -> tuple[int, int]:
+    """(epoch, step in epoch) of a training log's first progress line (tqdm's initial)."""
+    m = re.search(rf"epoch (\d+)/50:.*?\| *(\d+)/{FRAMES} ", log)
+    assert m, log[-2000:]
+    return int(m[1]) - 1, int(m[2])
+
+
+def say(capsys, text: str) -> None:
+    """Print past capsys (which the runs read), to the test's output (-s)."""
+    with capsys.disabled():
+        print(text)
+
+
+def wait_for(what, timeout_s: float = 300.0, poll_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (got := what()):
+            return got
+        time.sleep(poll_s)
+    raise AssertionError(f"not after {timeout_s} s: {what}")
+
+
+@pytest.mark.slow
+def test_slurm_signals_checkpoint_the_step_timeout_shows_and_resumes(slurm, tmp_path,  # noqa: F811
+                                                                      capsys, one_thread):
+    """`scancel --batch --signal=INT` in the middle of an epoch: the training checkpoints the
+    step it was on (not its last epoch end), the job ends failed (fd's exit 130), and the
+    rerun resumes from that very step. A real time limit (`--time 1`: Slurm's SIGTERM, SIGKILL KillWait = 10 s
+    later): the job shows TIMEOUT, its training checkpointed further on, and the next run
+    resubmits it and resumes from there."""
+    from fd.experiment import load_experiment
+    from fd.experiment.run import position
+
+    ws = make_toy_workspace(tmp_path / "toy", **dict(TOY, frames=FRAMES))
+    toml = tmp_path / "long.toml"
+    toml.write_text(LONG)
+    spec = load_experiment(toml)
+    e = tmp_path / "E"
+    argv = ["experiment", "run", toml, "--data", ws, "--out", e, "--only", "futuredet",
+            *SLURM]
+    run_dir, ckpt = e / "runs" / "futuredet", e / "runs" / "futuredet" / "checkpoints" / "last.pt"
+
+    def job(name: str = "train-futuredet"):
+        return {s.name: s for s in grid_jobs_status(spec, e)}[name]
+
+    code, err = run(argv, capsys)
+    assert code == 0, err
+    first = job().job_id
+    wait_for(ckpt.exists)  # epoch 1 done (step 24); a second into epoch 2:
+    time.sleep(1.0)
+    subprocess.run(["scancel", "--batch", "--signal=INT", first], check=True, timeout=60)
+    states = wait_done(toml, e)
+    at_int = position(run_dir)
+    say(capsys, f"scancel --batch --signal=INT {first}: {states}; checkpoint at {at_int}")
+    assert states["train-futuredet"] == "failed" and states["report"] == "cancelled"
+    assert "fd: interrupted" in train_log(e, first)
+    assert at_int["step_in_epoch"] > 0 and at_int["global_step"] > FRAMES  # mid-epoch
+
+    code, err = run([*argv, "--time", "1"], capsys)
+    assert code == 0, err
+    second = job().job_id
+    states = wait_done(toml, e)
+    at_limit = position(run_dir)
+    st = job()
+    say(capsys, f"job {second} (--time 1): {st}; checkpoint at {at_limit}")
+    assert st.state == "timed out" and st.slurm.startswith("TIMEOUT"), st
+    log = train_log(e, second)
+    assert "(resuming)" in log and "fd: interrupted" in log  # SIGTERM: checkpointed, stopped
+    assert first_position(log) == (at_int["epoch"], at_int["step_in_epoch"])
+    assert at_limit["global_step"] > at_int["global_step"]
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "status", str(toml), "--out", str(e)])
+    table = capsys.readouterr().out
+    say(capsys, table)
+    assert exc.value.code == 0
+    assert f"| train-futuredet | {second} | timed out | TIMEOUT (TimeLimit) |" in table, table
+
+    code, err = run(argv, capsys)  # no time limit now
+    assert code == 0 and "train-futuredet: submitted job" in err, err
+    third = job().job_id
+    log = wait_for(lambda: training(e, third))
+    assert "(resuming)" in log
+    assert first_position(log) == (at_limit["epoch"], at_limit["step_in_epoch"])
+    say(capsys, f"job {third}: resumed at {first_position(log)}")
+    subprocess.run(["scancel", third], check=True, timeout=60)  # the rest: as the test above
+    assert wait_done(toml, e)["train-futuredet"] == "cancelled"

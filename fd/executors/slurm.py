@@ -11,9 +11,11 @@ only what is neither done nor queued.
 No accounting database is needed: a job's state is `squeue --states=all`'s while Slurm
 remembers it (MinJobAge) and, once forgotten, "done" if the stage's outputs say so, else
 "failed". A job whose dependency failed is cancelled by Slurm (`--kill-on-invalid-dep`).
-Timeouts: Slurm sends SIGINT to the script 120 s before the limit; the script passes it to
-the fd command, whose training checkpoints and stops (`scancel --batch --signal=INT ID` does
-the same at once).
+Signals: `scancel` and a time limit send SIGTERM to every process of the job (SIGKILL
+KillWait seconds later); `scancel --batch --signal=INT` sends SIGINT to the script alone.
+The script passes either on to the fd command unchanged; a training takes both as a stop
+request (`pipeline.checkpoints.StopRequest`): it finishes its step, checkpoints and exits, so
+the resubmitted job resumes from that step.
 """
 
 from __future__ import annotations
@@ -35,7 +37,6 @@ from pipeline.io import read_json, write_bytes_atomic, write_json_atomic
 
 FOLDER = "slurm"
 RECORD = "jobs.json"
-SIGNAL_GRACE_S = 120
 QUEUED = {"PENDING", "CONFIGURING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
           "RESV_DEL_HOLD", "SPECIAL_EXIT"}
 RUNNING = {"RUNNING", "COMPLETING", "SIGNALING", "STAGE_OUT", "RESIZING", "SUSPENDED",
@@ -84,7 +85,7 @@ def render_script(job: Job, res: SlurmResources, launcher: Launcher, *, folder: 
     head = [f"--job-name=fd-{title}-{job.name}",
             f"--output={folder / 'logs'}/{job.name}-%j.out",
             "--nodes=1", "--ntasks=1", f"--cpus-per-task={res.cpus}",
-            "--kill-on-invalid-dep=yes", f"--signal=B:INT@{SIGNAL_GRACE_S}"]
+            "--kill-on-invalid-dep=yes"]
     head += [f"--partition={res.partition}"] if res.partition else []
     head += [f"--account={res.account}"] if res.account else []
     head += [f"--gres=gpu:{res.gpus}"] if res.gpus else []
@@ -100,13 +101,15 @@ def render_script(job: Job, res: SlurmResources, launcher: Launcher, *, folder: 
              "set -u",
              f"cd {shlex.quote(str(cwd))}",
              f"export OMP_NUM_THREADS={max(1, res.cpus // nproc)}",
-             "# SIGINT / SIGTERM to this script (Slurm's warning before the time limit, or",
-             "# scancel --batch --signal=INT) go on as SIGINT: a training checkpoints, stops",
-             "trap 'kill -INT \"${child:-}\" 2>/dev/null' INT TERM",
+             "# SIGTERM (scancel, the time limit) and SIGINT (scancel --batch --signal=INT)",
+             "# go on to fd unchanged: a training finishes its step, checkpoints and stops",
+             "trap 'kill -TERM \"${child:-}\" 2>/dev/null' TERM",
+             "trap 'kill -INT \"${child:-}\" 2>/dev/null' INT",
              f"{cmd} &",
              "child=$!",
-             "wait \"$child\"; rc=$?",
-             "[ \"$rc\" -gt 128 ] && { wait \"$child\"; rc=$?; }  # woken by a signal",
+             "wait \"$child\"",
+             "while kill -0 \"$child\" 2>/dev/null; do wait \"$child\"; done  # woken by a signal",
+             "wait \"$child\"; rc=$?  # fd's own exit status (bash keeps it)",
              "exit \"$rc\"", ""]
     return "\n".join(lines)
 
