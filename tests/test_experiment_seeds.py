@@ -200,6 +200,13 @@ def test_seeded_grid_records_seeds_and_reports_mean_sd(seeded, capfd):
     r = tiny.run_main(capfd, "report", "--table", "ablation", "--seeds", "--workspace", e,
                       "--format", "csv")
     assert r.returncode == 0 and r.stdout.splitlines()[1].startswith("fdet,(base),"), r.stdout
+    import csv
+    import io
+    abl = {row["Method"]: row for row in csv.DictReader(io.StringIO(r.stdout))}
+    sd1 = next(x["sd"] for x in pq.read_table(e / "eval" / "seed_metrics.parquet").to_pylist()
+               if (x["method"], x["class"], x["metric"], x["subclass"], x["k"],
+                   x["threshold_m"]) == ("fdet", "car", "AP_f", "mean", 1, None))
+    assert abl["fdet"]["sd K=1 mAP_f"] == f"{100 * sd1:.1f}"
     r = tiny.run_main(capfd, "report", "--table", "breakdown", "--seeds", "--workspace", e)
     assert r.returncode == 2 and "--seeds is for --table results or ablation" in r.stderr
     # a complete seeded grid reruns without writing a file

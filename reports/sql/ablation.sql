@@ -19,6 +19,10 @@
 -- @differences: metric_differences
 -- @settings: method_settings
 -- @methods: methods
+-- {sd_ap}, {sd1}, {sd5}: nothing here; ablation_seeds.sql's sd-over-seeds columns
+-- @sd_ap:
+-- @sd1:
+-- @sd5:
 -- @title: Ablation: AP_f against the base
 -- @higher: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f
 -- @decimals 1: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | Δ K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f | Δ K=5 mAP_f
@@ -71,7 +75,7 @@ ap AS (
         max(value) FILTER (WHERE k = 5 AND subclass = 'static') AS f5s,
         max(value) FILTER (WHERE k = 5 AND subclass = 'linear') AS f5l,
         max(value) FILTER (WHERE k = 5 AND subclass = 'nonlinear') AS f5n,
-        max(value) FILTER (WHERE k = 5 AND subclass = 'mean') AS f5m
+        max(value) FILTER (WHERE k = 5 AND subclass = 'mean') AS f5m{sd_ap}
     FROM {metrics}
     WHERE "class" = $class AND threshold_m IS NULL AND metric = 'AP_f'
     GROUP BY method
@@ -100,12 +104,12 @@ SELECT
     method AS "Method",
     CASE WHEN is_base THEN '(base)' ELSE coalesce(changes, '(none)') END AS "Changes",
     round(100 * f1s, 1) AS "K=1 static AP_f", round(100 * f1l, 1) AS "K=1 linear AP_f",
-    round(100 * f1n, 1) AS "K=1 non-linear AP_f", round(100 * f1m, 1) AS "K=1 mAP_f",
+    round(100 * f1n, 1) AS "K=1 non-linear AP_f", round(100 * f1m, 1) AS "K=1 mAP_f",{sd1}
     round(100 * d1, 1) AS "Δ K=1 mAP_f",
     CASE WHEN lo1 IS NOT NULL THEN printf('[%.1f, %.1f]', 100 * lo1, 100 * hi1) END
         AS "95 % CI Δ K=1",
     round(100 * f5s, 1) AS "K=5 static AP_f", round(100 * f5l, 1) AS "K=5 linear AP_f",
-    round(100 * f5n, 1) AS "K=5 non-linear AP_f", round(100 * f5m, 1) AS "K=5 mAP_f",
+    round(100 * f5n, 1) AS "K=5 non-linear AP_f", round(100 * f5m, 1) AS "K=5 mAP_f",{sd5}
     round(100 * d5, 1) AS "Δ K=5 mAP_f",
     CASE WHEN lo5 IS NOT NULL THEN printf('[%.1f, %.1f]', 100 * lo5, 100 * hi5) END
         AS "95 % CI Δ K=5",

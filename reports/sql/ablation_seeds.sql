@@ -1,20 +1,23 @@
 -- Ablation over training seeds (`fd report --table ablation --seeds`, fd experiment's seeds):
 -- ablation.sql's query over the groups (a configuration trained with several seeds, its
 -- methods <group>@s<seed>; a method of one seed is its own group): AP_f per subclass and
--- mAP_f are the means over the group's seeds (`seed_metrics`), Δ is the difference of the
+-- mAP_f are the means over the group's seeds (`seed_metrics`; "sd" their standard deviation
+-- over the seeds, empty for one seed), Δ is the difference of the
 -- means to the base group, "95 % CI Δ" its two-level bootstrap interval (seeds drawn with
 -- replacement, then the evaluation's cluster resamples; paired: every group on the same
 -- cluster resamples, groups of the same seeds on the same seed draws; `seed_differences`) and
 -- "Δ ≠ 0 at 95 %" the K at which it excludes 0. A group's Changes are its settings against
 -- the base group's, train.seed left out (the seeds: `seed_metrics.seeds`, the methods'
--- experiment.seed setting). Standard deviations over seeds: `fd report --table results
--- --seeds`, or `fd query` on seed_metrics.
+-- experiment.seed setting; every cell's sd: `fd report --table results --seeds`).
 -- Parameters: $class (e.g. 'car'), $base (a group or NULL: the group of role base).
 -- @title: Ablation over training seeds: mean AP_f against the base, two-level 95 % intervals
 -- @higher: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f
--- @decimals 1: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | Δ K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f | Δ K=5 mAP_f
+-- @decimals 1: K=1 static AP_f | K=1 linear AP_f | K=1 non-linear AP_f | K=1 mAP_f | sd K=1 mAP_f | Δ K=1 mAP_f | K=5 static AP_f | K=5 linear AP_f | K=5 non-linear AP_f | K=5 mAP_f | sd K=5 mAP_f | Δ K=5 mAP_f
 -- @pivot: ablation
 -- @metrics: seed_metrics
 -- @differences: seed_differences
 -- @settings: (SELECT coalesce(g.value, s.method) AS method, s."key", s.value FROM method_settings s LEFT JOIN method_settings g ON g.method = s.method AND g."key" = 'experiment.group' WHERE s."key" NOT IN ('experiment.group', 'experiment.seed', 'train.seed') QUALIFY dense_rank() OVER (PARTITION BY coalesce(g.value, s.method) ORDER BY s.method) = 1)
+-- @sd_ap: , max(sd) FILTER (WHERE k = 1 AND subclass = 'mean') AS s1m, max(sd) FILTER (WHERE k = 5 AND subclass = 'mean') AS s5m
+-- @sd1:  round(100 * s1m, 1) AS "sd K=1 mAP_f",
+-- @sd5:  round(100 * s5m, 1) AS "sd K=5 mAP_f",
 -- @methods: (SELECT coalesce(g.value, m.method) AS method, m.* EXCLUDE (method, source_method), regexp_replace(m.source_method, '@s[0-9]+', '') AS source_method FROM methods m LEFT JOIN method_settings g ON g.method = m.method AND g."key" = 'experiment.group' QUALIFY row_number() OVER (PARTITION BY coalesce(g.value, m.method) ORDER BY m.method) = 1)
