@@ -11,7 +11,6 @@ from fd import terminal
 from fd.options import SEED_MAX, WORKERS_MAX, csv_list, output
 from pipeline.classes import CLASSES
 from pipeline.errors import FdInputError
-from pipeline.prepare import prepare_workspace
 from pipeline.synth import synthesize
 from pipeline.synth.config import LidarParams, MotionMix, SynthConfig, estimate
 from pipeline.workspace import OutputKind
@@ -108,6 +107,8 @@ def prepare_command(
     overwrite: bool = typer.Option(False, help="Rebuild every scene, replacing existing tables."),
 ) -> None:
     """nuScenes (real or simulated) → Parquet tables with motion subclasses."""
+    from pipeline.prepare import prepare_workspace
+
     result = prepare_workspace(dataroot, version, output(out, OutputKind.WORKSPACE), split=split,
                                scenes=csv_list(scenes, "--scenes") if scenes else None,
                                nsweeps=nsweeps, classes=csv_list(classes, "--classes"),

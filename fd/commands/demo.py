@@ -1,4 +1,5 @@
-"""`fd demo` command."""
+"""`fd demo` command (fd.demo, which loads the reports and the simulator, is imported when
+it runs: every other fd command, a grid's stage jobs among them, starts without it)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ from pathlib import Path
 
 import typer
 
-from fd.demo import DemoConfig, print_summary, run_demo
 from fd.options import SEED_MAX, WORKERS_MAX, output
 from fd.terminal import console as make_console
 from pipeline.workspace import OutputKind
@@ -22,6 +22,8 @@ def demo_command(
                                 help="Parallel workers for synth and prepare."),
 ) -> None:
     """Main job: synth → prepare → simulated detector → baselines → evaluate → report."""
+    from fd.demo import DemoConfig, print_summary, run_demo
+
     console = make_console()
     result = run_demo(DemoConfig(out=output(out, OutputKind.WORKSPACE), scenes=scenes,
                                  duration_s=duration_s, seed=seed,
