@@ -49,7 +49,8 @@ What it is: map-free, closest to the original's nuScenes `int_ee` model (Stanfor
 experiments/nuScenes/models/int_ee: edge encoding, unicycle / single-integrator dynamics, no
 map encoding) without the ego node (the ego vehicle is not an agent). One Gaussian per z, as
 `int_ee` (GMM_components 1), and, since config version 4, its dropout and learned initial
-heading offset (defaults: the original's values; measured in docs/results/tracking.md).
+heading offset (defaults: the original's values; on the default world, two seeds, they
+change forecasting AP by no more than training-seed noise: docs/results/tracking.md).
 Differences from the original's method, kept as fd's choices:
 - the KL weight is a constant `train.kl_weight` (1) with the free-bits floor `kl_min`; the
   original anneals it by a sigmoid from 0 to 100 (crossover 400 steps) and clamps the
