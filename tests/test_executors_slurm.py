@@ -3,7 +3,10 @@ reason where it cannot start): a job graph (tests/fake_stage.py jobs) submitted 
 dependencies runs in order; a failed job shows failed, what needs it is cancelled by Slurm,
 the other jobs finish, and the next submission resubmits exactly the failed and cancelled
 ones; `scancel` of a running job, then a rerun; a rerun while jobs are queued submits
-nothing; an unknown partition is Slurm's own refusal, with nothing submitted or written."""
+nothing; an unknown partition is Slurm's own refusal, with nothing submitted or written.
+Without a cluster: a job that ends between status's two reads (squeue, then the stage
+records) is done, not failed; the job script passes SIGTERM / SIGINT on once and returns
+fd's exit status; training's stop request takes SIGTERM twice as one request."""
 
 from __future__ import annotations
 
