@@ -190,6 +190,11 @@ SLOW: tuple[str, ...] = (
 # Slurm cluster share one worker, so two clusters never start at once on one machine
 
 SLURM_FILES = ("tests/test_executors_slurm.py", "tests/test_experiment_executors.py")
+# the longest chains first (scheduled first, so the many short tests fill the other workers
+# meanwhile instead of a long chain starting last): the README walkthrough (≈ 170 s on its own),
+# the Slurm group (mostly waiting on the scheduler), the demo's module fixture
+FIRST = ("tests/test_docs.py::test_readme_walkthrough_runs_as_written", *SLURM_FILES,
+         "tests/test_demo.py")
 
 
 def _group(item) -> str | None:
@@ -210,3 +215,6 @@ def pytest_collection_modifyitems(config, items):
         group = _group(item)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # every worker sorts alike; one process keeps the order
+        items.sort(key=lambda it: next((i for i, f in enumerate(FIRST)
+                                        if it.nodeid.startswith(f)), len(FIRST)))
