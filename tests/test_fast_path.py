@@ -67,7 +67,8 @@ def _loss(cfg, batch: dict, *, fmt=None, compiled: bool = False) -> tuple[float,
                                     pytest.param(Method.FUTUREDET, marks=pytest.mark.slow)])
 def test_layouts_give_the_same_loss_and_gradients(toy, method):
     """channels_last and NCHW are the same network. The detector: loss to 1e-5 relative and
-    every gradient to 1e-4 of its scale (float sums in another order). FutureDet: loss to
+    every gradient to 2e-3 of its scale (float sums in another order; measured: below 1e-3 with
+    two torch threads, 1.2e-3 with one, as under `pytest -n 2`). FutureDet: loss to
     2e-4 — its warp rounds displacements to whole cells and gates cells by heat, so a sum in
     another order can move a cell's features one cell (measured: 1.3e-4 on this batch)."""
     cfg = small(method=method)
@@ -80,7 +81,7 @@ def test_layouts_give_the_same_loss_and_gradients(toy, method):
         return
     assert a == pytest.approx(b, rel=1e-5)
     for x, y in zip(ga, gb):
-        assert float((x - y).norm()) <= 1e-3 * float(y.norm()) + 1e-8
+        assert float((x - y).norm()) <= 2e-3 * float(y.norm()) + 1e-8
 
 
 def test_auto_layout_follows_the_precision():
