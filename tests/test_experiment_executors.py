@@ -295,25 +295,26 @@ def test_train_stage_under_torchrun(toy, tmp_path):
     assert not list((e / "state").glob("*running*"))
 
 
-LONG = TINY.replace("epochs = 1, batch_size = 1", "epochs = 50, batch_size = 1")
+EPOCHS = 500  # 12,000 steps: far more than a job trains in a minute (~8 steps/s here)
+LONG = TINY.replace("epochs = 1, batch_size = 1", f"epochs = {EPOCHS}, batch_size = 1")
 FRAMES = 24  # steps per epoch: an epoch long enough to signal a job in the middle of one
 
 
 def train_log(e: Path, job_id: str) -> str:
-    return (e / "slurm" / "logs" / f"train-futuredet-{job_id}.out").read_text() \
-        .replace("\r", "\n")
+    """The training job's log ("" before it has one), tqdm's carriage returns as lines."""
+    path = e / "slurm" / "logs" / f"train-futuredet-{job_id}.out"
+    return path.read_text().replace("\r", "\n") if path.exists() else ""
 
 
 def training(e: Path, job_id: str) -> str | None:
     """The job's training log once it shows a progress line, else None."""
-    path = e / "slurm" / "logs" / f"train-futuredet-{job_id}.out"
-    log = path.read_text().replace("\r", "\n") if path.exists() else ""
+    log = train_log(e, job_id)
     return log if re.search(rf"\| *\d+/{FRAMES} ", log) else None
 
 
 def first_position(log: str) -> tuple[int, int]:
     """(epoch, step in epoch) of a training log's first progress line (tqdm's initial)."""
-    m = re.search(rf"epoch (\d+)/50:.*?\| *(\d+)/{FRAMES} ", log)
+    m = re.search(rf"epoch (\d+)/{EPOCHS}:.*?\| *(\d+)/{FRAMES} ", log)
     assert m, log[-2000:]
     return int(m[1]) - 1, int(m[2])
 
@@ -359,8 +360,9 @@ def test_slurm_signals_checkpoint_the_step_timeout_shows_and_resumes(slurm, tmp_
     code, err = run(argv, capsys)
     assert code == 0, err
     first = job().job_id
-    wait_for(ckpt.exists)  # epoch 1 done (step 24); a second into epoch 2:
-    time.sleep(1.0)
+    began = wait_for(lambda: f"epoch 1/{EPOCHS}" in train_log(e, first) and time.monotonic())
+    wait_for(ckpt.exists)  # epoch 1 done (step 24); a third into epoch 2, at any speed:
+    time.sleep((time.monotonic() - began) / 3)
     subprocess.run(["scancel", "--batch", "--signal=INT", first], check=True, timeout=60)
     states = wait_done(toml, e)
     at_int = position(run_dir)
