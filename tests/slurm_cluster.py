@@ -166,6 +166,13 @@ class SlurmCluster:
                               check=False, capture_output=True, text=True, env=self.env,
                               timeout=30).stdout
 
+    def job_ids(self) -> set[str]:
+        """The ids of every job Slurm lists (any state): a submission adds one. (The states
+        are no such check: a job of an earlier test may end meanwhile.)"""
+        r = subprocess.run(["squeue", "--states=all", "-h", "-o", "%i"], check=True,
+                           capture_output=True, text=True, env=self.env, timeout=30)
+        return set(r.stdout.split())
+
     def stop(self) -> None:
         if "slurmctld" in self._started:
             subprocess.run(["scancel", "--user=root"], env=self.env, check=False, capture_output=True,

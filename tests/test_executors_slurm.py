@@ -147,13 +147,13 @@ def test_cancelled_running_job_is_resubmitted_and_queued_jobs_are_not(slurm, tmp
 
 def test_unknown_partition_is_slurms_refusal_nothing_submitted(slurm, tmp_path):
     d = tmp_path
-    before = slurm.queue()
+    before = slurm.job_ids()
     spec = parse_slurm_table({"partition": "nope"})
     with pytest.raises(FdInputError, match="^sbatch refused job a: invalid partition "
                                            "specified: nope$"):
         submit([stage(d, "a")], spec, d / "E", title="p", launcher=FAKE)
     assert not (d / "E").exists()
-    assert slurm.queue() == before
+    assert slurm.job_ids() == before
     gpus = parse_slurm_table({"gpus": 2})  # this node has none
     with pytest.raises(FdInputError, match="sbatch refused job a: "):
         submit([stage(d, "a", kind="train")], gpus, d / "E", title="p", launcher=FAKE)

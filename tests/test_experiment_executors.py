@@ -140,14 +140,14 @@ def test_bad_executor_table_one_line(toy, tmp_path, capsys):
 
 def test_slurm_unknown_partition_relayed_nothing_submitted(slurm, toy, tmp_path, capsys):  # noqa: F811
     ws, toml = toy
-    before = slurm.queue()
+    before = slurm.job_ids()
     e = tmp_path / "E"
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--executor",
                      "slurm", "--partition", "nope"], capsys)
     assert code == 2 and err.count("\n") == 1, err
     assert "fd: error: sbatch refused job train-futuredet: invalid partition specified: nope" \
         in err
-    assert not e.exists() and slurm.queue() == before
+    assert not e.exists() and slurm.job_ids() == before
 
 
 def torch_position(ckpt: Path) -> int:
