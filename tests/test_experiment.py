@@ -172,20 +172,29 @@ def test_runs_are_not_reused_past_max_steps_or_changed(grid, tmp_path, capsys):
     assert mtimes(e) == before
 
 
-def test_max_range_re_evaluates_only(grid, tmp_path, capsys):
-    """experiment.max_range_m reaches fd evaluate; setting it redoes the evaluation and the
-    report, never a training run or an inference."""
+def _rerun_evaluation_only(grid, tmp_path, capsys, setting: str):
+    """A copy of the clean grid rerun with one more [experiment] `setting`: it must redo the
+    evaluation and the report only (no training, the runs and predictions untouched). Returns
+    (E, stderr)."""
     ws, _, clean = grid
     e = tmp_path / "E"
     shutil.copytree(clean, e)
-    capped = tmp_path / "capped.toml"
-    capped.write_text(GRID.replace('name = "tiny"', 'name = "tiny"\nmax_range_m = 6'))
+    toml = tmp_path / "changed.toml"
+    toml.write_text(GRID.replace('name = "tiny"', f'name = "tiny"\n{setting}'))
     kept = {k: v for k, v in mtimes(e).items() if k.startswith(("runs/", "predictions/"))}
-    code, err = run(["experiment", "run", capped, "--data", ws, "--out", e, "--max-steps", "2"],
+    code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2"],
                     capsys)
     assert code == 0, err
     assert "train →" not in err and "evaluate 2 variant(s)" in err, err
     assert {k: v for k, v in mtimes(e).items() if k in kept} == kept
+    return e, err
+
+
+def test_max_range_re_evaluates_only(grid, tmp_path, capsys):
+    """experiment.max_range_m reaches fd evaluate; setting it redoes the evaluation and the
+    report, never a training run or an inference."""
+    _, _, clean = grid
+    e, _ = _rerun_evaluation_only(grid, tmp_path, capsys, "max_range_m = 6")
     cfg = json.loads((e / "eval" / "evaluate.json").read_text())["config"]
     assert [c["range_m"] for c in cfg["classes"]] == [6.0]
     full = json.loads((clean / "eval" / "evaluate.json").read_text())["summary"]
@@ -197,20 +206,11 @@ def test_max_range_re_evaluates_only(grid, tmp_path, capsys):
 def test_bootstrap_key_re_evaluates_only_and_is_recorded(grid, tmp_path, capsys):
     """experiment.bootstrap (default 1000) reaches the evaluation and experiment.json; 0 turns
     the intervals off, redoing the evaluation and the report only."""
-    ws, _, clean = grid
+    _, _, clean = grid
     assert json.loads((clean / "experiment.json").read_text())["bootstrap"] == 1000
-    e = tmp_path / "E"
-    shutil.copytree(clean, e)
-    off = tmp_path / "off.toml"
-    off.write_text(GRID.replace('name = "tiny"', 'name = "tiny"\nbootstrap = 0'))
-    kept = {k: v for k, v in mtimes(e).items() if k.startswith(("runs/", "predictions/"))}
-    code, err = run(["experiment", "run", off, "--data", ws, "--out", e, "--max-steps", "2"],
-                    capsys)
-    assert code == 0, err
+    e, err = _rerun_evaluation_only(grid, tmp_path, capsys, "bootstrap = 0")
     # the toy world is one segment: B = 1000 said "no intervals"; B = 0 does not try
-    assert "train →" not in err and "evaluate 2 variant(s)" in err, err
     assert "no intervals" not in err
-    assert {k: v for k, v in mtimes(e).items() if k in kept} == kept
     assert json.loads((e / "experiment.json").read_text())["bootstrap"] == 0
     assert metrics(e) == metrics(clean)
 
