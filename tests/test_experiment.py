@@ -18,15 +18,14 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from toyworld import make_toy_workspace
+import tiny
 
 from fd.cli import main
 from fd.experiment import parse_experiment, plan, resolve_experiment
 from pipeline.errors import FdInputError
 from reports.query import query_workspace
 
-TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
-       "car_speed_max_mps": 2.0}
+TOY = tiny.TOY
 GRID = """
 [experiment]
 name = "tiny"
@@ -73,14 +72,9 @@ def metrics(e: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     root = tmp_path_factory.mktemp("exp")
-    ws = make_toy_workspace(root / "toy", **TOY)
-    toml = root / "tiny.toml"
-    toml.write_text(GRID)
+    ws, toml = tiny.experiment_world(root, GRID, "tiny.toml")
     e = root / "E"
-    with pytest.raises(SystemExit) as exc:
-        main(["experiment", "run", str(toml), "--data", str(ws), "--out", str(e),
-              "--max-steps", "2"])
-    assert exc.value.code == 0
+    tiny.main_ok("experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2")
     return ws, toml, e
 
 

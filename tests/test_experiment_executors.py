@@ -20,14 +20,13 @@ from pathlib import Path
 
 import pytest
 from test_executors_slurm import slurm  # noqa: F401 (the module-scoped cluster fixture)
+from tiny import TOY, experiment_world
 from toyworld import make_toy_workspace
 
 from fd.cli import main
 from fd.executors.grid import grid_jobs_status
 
 TINY = (Path(__file__).parent / "data" / "table2_tiny.toml").read_text()
-TOY = {"frames": 4, "nsweeps": 2, "cars": 3, "pedestrians": 1, "extent_m": 8,
-       "car_speed_max_mps": 2.0}
 STAGES = {"train-futuredet", "infer-futuredet", "infer-futuredet-paper", "train-faf",
           "infer-faf", "train-voxel", "infer-voxel", "train-detector", "infer-detector",
           "baselines-detector", "track-detector", "train-trajectron", "infer-trajectron",
@@ -62,11 +61,7 @@ def metrics(e: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     """The toy workspace and the tiny table2 TOML."""
-    root = tmp_path_factory.mktemp("tiny")
-    ws = make_toy_workspace(root / "toy", **TOY)
-    toml = root / "table2_tiny.toml"
-    toml.write_text(TINY)
-    return ws, toml
+    return experiment_world(tmp_path_factory.mktemp("tiny"), TINY, "table2_tiny.toml")
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,7 @@ import json
 import pyarrow.parquet as pq
 import pytest
 import tiny
-from test_experiment import GRID, TOY, mtimes
-from toyworld import make_toy_workspace
+from test_experiment import GRID, mtimes
 
 from fd.experiment import parse_experiment, plan, resolve_experiment, select
 from pipeline.errors import FdInputError
@@ -141,9 +140,7 @@ GOLDEN_KEYS = {
 @pytest.fixture(scope="module")
 def seeded(tmp_path_factory):
     root = tmp_path_factory.mktemp("seeds")
-    ws = make_toy_workspace(root / "toy", **TOY)
-    toml = root / "seeds.toml"
-    toml.write_text(SEEDED)
+    ws, toml = tiny.experiment_world(root, SEEDED, "seeds.toml")
     e = root / "E"
     tiny.main_ok("experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2")
     return ws, toml, e

@@ -143,6 +143,17 @@ def files(root: Path) -> dict[str, bytes]:
             if p.is_file()}
 
 
+def experiment_world(root: Path, toml_text: str, name: str = "grid.toml") -> tuple[Path, Path]:
+    """The toy world of `TOY` at root/toy and an experiment TOML root/`name` holding
+    `toml_text`: (workspace, toml)."""
+    from toyworld import make_toy_workspace
+
+    ws = make_toy_workspace(Path(root) / "toy", **TOY)
+    toml = Path(root) / name
+    toml.write_text(toml_text)
+    return ws, toml
+
+
 def main_ok(*args) -> None:
     """`fd ARGS` in-process for a fixture (output left to pytest's capture); fails unless the
     command exits 0."""
