@@ -221,6 +221,14 @@ def read_futuredet_json(path: Path, method: str) -> tuple[pa.Table, dict]:
                    "steps": n_steps or 0, "skipped_classes": skipped}
 
 
+def submission_kind(format: Format) -> str:
+    """The table an imported `format` becomes: detections (nuscenes-json) or predictions."""
+    if format is Format.NUSCENES_TRACKING:
+        raise FdInputError("--format nuscenes-tracking is an export format; import takes "
+                           "nuscenes-json or futuredet-json")
+    return "detections" if format is Format.NUSCENES_JSON else "predictions"
+
+
 def import_submission(file: Path, format: Format, method: str, workspace: Path,
                       out: Path | None = None,
                       provenance: Provenance | None = None) -> tuple[Path, pa.Table, dict]:
@@ -229,11 +237,8 @@ def import_submission(file: Path, format: Format, method: str, workspace: Path,
     record <out stem>.json beside it; record the methods rows (producer `import`, the JSON file as
     source). Returns (path, table, the reader's summary)."""
     check_method_name(method)
-    if format is Format.NUSCENES_TRACKING:
-        raise FdInputError("--format nuscenes-tracking is an export format; import takes "
-                           "nuscenes-json or futuredet-json")
-    reader, kind = ((read_nuscenes_json, "detections") if format is Format.NUSCENES_JSON
-                    else (read_futuredet_json, "predictions"))
+    kind = submission_kind(format)
+    reader = read_nuscenes_json if kind == "detections" else read_futuredet_json
     table, summary = reader(file, method)
     ws = Workspace(Path(workspace))
     if not ws.table_path("samples").exists():
@@ -327,6 +332,7 @@ def write_nuscenes_json(table: pa.Table, sample_tokens: Sequence[str], path: Pat
 __all__ = [
     "Format",
     "import_submission",
+    "submission_kind",
     "read_futuredet_json",
     "read_nuscenes_json",
     "to_nuscenes_json",

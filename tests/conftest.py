@@ -153,8 +153,6 @@ def _module_report(terminalreporter, config) -> None:
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    import os
-
     path = os.environ.get("FD_TEST_CPU")
     if not path:
         yield

@@ -16,7 +16,7 @@ from pipeline.classes import CLASSES, KS
 from pipeline.errors import FdInputError
 from pipeline.evaluate import Profile, evaluate_workspace
 from pipeline.evaluate.config import MAX_K, MAX_RESAMPLES, BootstrapUnit, make_bootstrap
-from pipeline.formats import Format, import_submission, write_nuscenes_json
+from pipeline.formats import Format, import_submission, submission_kind, write_nuscenes_json
 from pipeline.io import read_table, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from pipeline.schemas import HORIZON_STEPS, check_method_name
 from pipeline.workspace import OutputKind, Workspace, resolve_table
@@ -141,7 +141,7 @@ def import_command(
 ) -> None:
     """Read a submission JSON into a `detections` or `predictions` table."""
     check_method_name(method)
-    kind = "detections" if format is Format.NUSCENES_JSON else "predictions"
+    kind = submission_kind(format)
     target = output(out if out is not None else Path(data) / kind / f"{method}.parquet",
                     OutputKind.FILE)
     path, table, summary = import_submission(file, format, method, data, out=target)
