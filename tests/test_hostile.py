@@ -610,8 +610,12 @@ def test_ctrl_c_in_train_exits_130_after_checkpoint(tmp_path):
     saved = torch.load(ckpt, weights_only=True)["position"]  # a whole checkpoint
     # the Ctrl-C save: the step the run reached (without it, last.pt stays at step 12)
     assert saved["global_step"] == reached, (saved, reached)
-    assert saved == {"epoch": reached // 12, "step_in_epoch": reached % 12,
-                     "global_step": reached}
+    # a Ctrl-C after an epoch's last step, before the epoch-end bookkeeping, saves that epoch
+    # with all 12 steps done: the same point as the next epoch at step 0 (seen once, step 36)
+    assert saved in ({"epoch": reached // 12, "step_in_epoch": reached % 12,
+                      "global_step": reached},
+                     {"epoch": reached // 12 - 1, "step_in_epoch": 12, "global_step": reached}), \
+        (saved, reached)
 
 
 @pytest.mark.slow
