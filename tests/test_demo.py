@@ -23,7 +23,8 @@ from reports.query import connect_workspace
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    return run_demo(DemoConfig(out=out))
+    yield run_demo(DemoConfig(out=out))
+    shutil.rmtree(out, ignore_errors=True)  # the default world's LiDAR files: ≈ 4 GB
 
 
 def _metric(con, method, metric, subclass="all", k=1, cls="car"):
