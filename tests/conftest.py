@@ -164,11 +164,13 @@ def pytest_runtest_protocol(item, nextitem):
         s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         return s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime
 
-    (s0, c0), w0 = cpu(), time.monotonic()
+    (s0, c0), w0, t0 = cpu(), time.monotonic(), time.time()
     yield
     (s1, c1), w1 = cpu(), time.monotonic()
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "-")  # with the start: a timeline per worker
     with open(path, "a") as fh:
-        fh.write(f"{item.nodeid}\t{s1 - s0:.2f}\t{c1 - c0:.2f}\t{w1 - w0:.2f}\n")
+        fh.write(f"{item.nodeid}\t{s1 - s0:.2f}\t{c1 - c0:.2f}\t{w1 - w0:.2f}\t{worker}"
+                 f"\t{t0:.2f}\n")
 
 
 # --- slow tests of files other sessions own, marked here (their owners may move the marks in
