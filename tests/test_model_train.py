@@ -74,12 +74,17 @@ def _state(run: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_resume_is_exact(toy, tmp_path):
+@pytest.mark.parametrize("stop_at", [3, 4])  # 4: after an epoch's last step, before its end
+def test_resume_is_exact(toy, tmp_path, stop_at):
+    """Stopped mid-epoch, or at (epoch 0, step 4) — the last step done, the epoch not yet
+    ended (where a Ctrl-C after the last step saves): the resumed run equals the full one."""
     cfg = small("epochs=2", "batch_size=1", "validate=false", "log_every=1")
     full = train(cfg, toy, tmp_path / "full", progress=False)
     assert full.global_step == 8
-    part = train(cfg, toy, tmp_path / "part", max_steps=3, progress=False)
-    assert part.global_step == 3 and part.epochs_done == 0
+    part = train(cfg, toy, tmp_path / "part", max_steps=stop_at, progress=False)
+    assert part.global_step == stop_at and part.epochs_done == 0
+    assert _state(tmp_path / "part")["position"] == {"epoch": 0, "step_in_epoch": stop_at,
+                                                     "global_step": stop_at}
     with pytest.raises(FdInputError, match="--resume"):
         train(cfg, toy, tmp_path / "part", progress=False)
     with pytest.raises(FdInputError, match="differs"):
