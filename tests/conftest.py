@@ -197,6 +197,15 @@ FIRST = ("tests/test_docs.py::test_readme_walkthrough_runs_as_written", *SLURM_F
          "tests/test_demo.py")
 
 
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker per core, and one more (PYTEST_XDIST_AUTO_NUM_WORKERS overrides):
+    the Slurm group's worker mostly waits on the scheduler and its jobs, the real-time limit
+    of one among them (≈ 1.5 min); the extra worker keeps the cores busy meanwhile."""
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return None
+    return len(os.sched_getaffinity(0)) + 1
+
+
 def _group(item) -> str | None:
     path = item.nodeid.split("::", 1)[0]
     if path in SLURM_FILES:

@@ -198,14 +198,21 @@ def test_slurm_failing_variant_others_finish(slurm, toy, tmp_path, capsys, one_t
     toml = tmp_path / "with_bad.toml"
     toml.write_text(TINY + '\n[variants.bad]\nset = { "model.map_channel" = true }\n')
     e = tmp_path / "E"
+    # the failing variant beside two trained ones and a decode-only one (not the whole grid:
+    # every job pays a process start-up)
+    only = ["--only", "bad", "--only", "futuredet-paper", "--only", "faf"]
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
-                     *SLURM], capsys)
+                     *only, *SLURM], capsys)
     assert code == 0, err
     states = wait_done(toml, e)
     print(states)
     assert states["train-bad"] == "failed"
     assert states["infer-bad"] == states["evaluate"] == states["report"] == "cancelled"
-    assert all(states[s] == "done" for s in STAGES - {"evaluate", "report"})
+    others = {"train-futuredet", "infer-futuredet", "infer-futuredet-paper", "train-faf",
+              "infer-faf"}  # what the three selected variants need, the bad one's aside
+    assert {s for s, st in states.items() if st == "done"} == others, states
+    assert {s for s, st in states.items() if st == "not submitted"} == \
+        STAGES - others - {"evaluate", "report"}, states
     log = next((e / "slurm" / "logs").glob("train-bad-*.out")).read_text()
     assert "fd: error: scene table (model.map_channel) not found" in log
     code, err = run(["experiment", "status", toml, "--out", e], capsys)
