@@ -25,6 +25,21 @@ def _split_threads() -> None:
 
 _split_threads()
 
+@pytest.fixture(autouse=True)
+def _torch_threads_kept():
+    """Each test leaves torch's thread count as it found it (a worker left at 2 threads beside
+    another busy worker spins: the overfit test took 52.9 s of CPU after an in-process
+    Trajectron++ training had set 2, 8.8 s at the worker's 1)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    yield
+    torch = sys.modules.get("torch")
+    if torch is not None and before is not None and torch.get_num_threads() != before:
+        torch.set_num_threads(before)
+
+
 REAL_ROOT = Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"
 REAL_VERSION = "v1.0-mini"
 

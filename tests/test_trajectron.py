@@ -15,6 +15,7 @@ import pytest
 import torch
 from toyworld import make_toy_workspace
 
+import trajectron.train as trajectron_train
 from baselines.tracking import TRACKS, write_tracks
 from pipeline.errors import FdInputError
 from pipeline.io import read_table, write_parquet_atomic
@@ -437,6 +438,31 @@ def test_version_1_record_loads_with_the_objective_it_was_trained_with():
 # order into whole steps — a 1.1 % gap seen with the heading offset, 1e-6 with 5 values)
 _LINEAR = _FAST + ["epochs=1", "mutual_info_weight=0", "free_bits=0", "rnn_keep_prob=1",
                    "mlp_keep_prob=1", "latent_values=5"]
+
+
+def test_training_leaves_the_thread_count_as_it_found_it(toy, tmp_path):
+    """`train.threads` holds for the training only: the caller's torch thread count is back
+    afterwards, also when the training fails (a test worker left at 2 threads spun)."""
+    before = torch.get_num_threads()
+    other = 1 if before > 1 else 2
+    seen = []
+    real = trajectron_train.Trajectron
+
+    def spy(cfg):
+        seen.append(torch.get_num_threads())
+        return real(cfg)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trajectron_train, "Trajectron", spy)
+        train(make_config([*_FAST[:-1], f"threads={other}"]), toy, tmp_path / "a", max_steps=1,
+              progress=False)
+    assert seen == [other] and torch.get_num_threads() == before
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trajectron_train, "Trajectron", lambda cfg: 1 / 0)
+        with pytest.raises(ZeroDivisionError):
+            train(make_config([*_FAST[:-1], f"threads={other}"]), toy, tmp_path / "b",
+                  progress=False)
+    assert torch.get_num_threads() == before
 
 
 def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:

@@ -17,6 +17,7 @@ rank 0 alone writes the run folder and validates.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -122,9 +123,27 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     cfg = training_config(cfg, out, resume, read_run_config)
     cfg = cfg.validate()
     tc = cfg.train
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
-    ws = Workspace(Path(data))
+    with torch_threads(tc.threads):
+        return _fit(cfg, Path(data), out, dev, resume, max_steps, progress)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's CPU threads = n for the block (0: unchanged), then as they were: a training
+    called from Python leaves the process's thread count as it found it."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _fit(cfg: Config, data: Path, out: Path, dev: torch.device, resume: bool,
+         max_steps: int | None, progress: bool) -> TrainResult:
+    tc = cfg.train
+    ws = Workspace(data)
     ws.require_dataset()
     train_agents = load_agents(ws, cfg, cfg.data.train_split)
     if len(train_agents) == 0:
