@@ -7,6 +7,7 @@ Session fixtures are read, never written: each fails its teardown when a test ch
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,8 +31,6 @@ def _torch_threads_kept():
     """Each test leaves torch's thread count as it found it (a worker left at 2 threads beside
     another busy worker spins: the overfit test took 52.9 s of CPU after an in-process
     Trajectron++ training had set 2, 8.8 s at the worker's 1)."""
-    import sys
-
     torch = sys.modules.get("torch")
     before = torch.get_num_threads() if torch is not None else None
     yield

@@ -454,13 +454,13 @@ def test_training_leaves_the_thread_count_as_it_found_it(toy, tmp_path):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(trajectron_train, "Trajectron", spy)
-        train(make_config([*_FAST[:-1], f"threads={other}"]), toy, tmp_path / "a", max_steps=1,
+        train(make_config([*_FAST, f"threads={other}"]), toy, tmp_path / "a", max_steps=1,
               progress=False)
     assert seen == [other] and torch.get_num_threads() == before
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(trajectron_train, "Trajectron", lambda cfg: 1 / 0)
         with pytest.raises(ZeroDivisionError):
-            train(make_config([*_FAST[:-1], f"threads={other}"]), toy, tmp_path / "b",
+            train(make_config([*_FAST, f"threads={other}"]), toy, tmp_path / "b",
                   progress=False)
     assert torch.get_num_threads() == before
 
