@@ -10,31 +10,88 @@ with exit code 130. Outputs are written atomically, so a failed command changes 
 from __future__ import annotations
 
 import errno
+import importlib
 import re
 import sys
 
 import typer
+import typer.main
 
-from fd.commands.data import prepare_command, synth_command
-from fd.commands.demo import demo_command
-from fd.commands.detections import detect_command, run_baselines_command, track_command
-from fd.commands.experiment import app as experiment_app
-from fd.commands.models import infer_command, train_command
-from fd.commands.results import query_command, report_command
-from fd.commands.scoring import (
-    evaluate_command,
-    evaluate_tracks_command,
-    export_command,
-    import_command,
-)
 from fd.options import EXIT_INTERRUPTED, FdGroup
 from pipeline import __version__
 from pipeline.errors import FdInputError
 from pipeline.progress import close_open_bars
 
+# In fd's workflow order: name, (module, attribute), help. A command's module is imported when
+# that command runs or shows its help (`fd query` loads neither torch's nor the experiment's
+# modules; each fd process used to import all seven, ≈ 0.25 s).
+_COMMANDS = [
+    ("demo", ("fd.commands.demo", "demo_command"),
+     "Main job: synth → prepare → simulated detector → baselines → evaluate → report."),
+    ("prepare", ("fd.commands.data", "prepare_command"),
+     "nuScenes (real or simulated) → Parquet tables with motion subclasses."),
+    ("synth", ("fd.commands.data", "synth_command"),
+     "Write a simulated nuScenes-format LiDAR world (the embedded default dataset)."),
+    ("import", ("fd.commands.scoring", "import_command"),
+     "nuScenes submission JSON / FutureDet result JSON → prediction table."),
+    ("evaluate", ("fd.commands.scoring", "evaluate_command"),
+     "Forecasting AP and friends → metrics + per-match tables."),
+    ("export", ("fd.commands.scoring", "export_command"),
+     "Prediction table → nuScenes detection submission JSON; tracks → tracking JSON."),
+    ("evaluate-tracks", ("fd.commands.scoring", "evaluate_tracks_command"),
+     "Tracking metrics of tracks tables (nuscenes-devkit TrackingEval: AMOTA, IDS, …)."),
+    ("detect", ("fd.commands.detections", "detect_command"),
+     "Detections table; --simulated: noisy ground truth (seeded)."),
+    ("track", ("fd.commands.detections", "track_command"),
+     "Detections → tracks (CenterPoint's greedy tracker; --oracle: ground-truth identities)."),
+    ("run-baselines", ("fd.commands.detections", "run_baselines_command"),
+     "cp / cp-static / cv / cv-multi forecasts from detections or tracks."),
+    ("report", ("fd.commands.results", "report_command"),
+     "Paper tables (DuckDB SQL over metrics) and PR / BEV plots."),
+    ("query", ("fd.commands.results", "query_command"),
+     ("Read-only SQL over every table of a workspace (values as stored: metrics.value is a "
+      "fraction, 0.412, where reports print percent, 41.2).")),
+    ("train", ("fd.commands.models", "train_command"),
+     "Train a model: detector, FutureDet, FaF* or Trajectron++-style (resumable)."),
+    ("infer", ("fd.commands.models", "infer_command"),
+     "Run a trained model → detections (detector) or predictions (FutureDet, FaF*; "
+     "Trajectron from tracks)."),
+    ("experiment", ("fd.commands.experiment", "app"),
+     "A TOML grid of runs and decodings → one evaluation and a report (resumable)."),
+]
+_BY_NAME = {name: (where, help) for name, where, help in _COMMANDS}
+
+
+def _load_command(name: str):
+    """The click command (or group, for a typer app) of `name`, its module imported now."""
+    (module, attr), help = _BY_NAME[name]
+    obj = getattr(importlib.import_module(module), attr)
+    if isinstance(obj, typer.Typer):
+        cmd = typer.main.get_command(obj)
+    else:
+        one = typer.Typer(add_completion=False)
+        one.command(name, help=help)(obj)
+        cmd = typer.main.get_command(one)  # a one-command app is that command
+    cmd.name, cmd.help = name, help
+    return cmd
+
+
+class _Root(FdGroup):
+    """fd's group: its commands are `_COMMANDS`, each loaded when asked for (click's lazy
+    group)."""
+
+    def list_commands(self, ctx):
+        return [name for name, _, _ in _COMMANDS]
+
+    def get_command(self, ctx, cmd_name):
+        if cmd_name in _BY_NAME and cmd_name not in self.commands:
+            self.add_command(_load_command(cmd_name), cmd_name)
+        return super().get_command(ctx, cmd_name)
+
+
 app = typer.Typer(
     name="fd",
-    cls=FdGroup,
+    cls=_Root,
     help="End-to-end LiDAR detection and forecasting benchmark (FutureDet, CVPR 2022).",
     invoke_without_command=True,
     add_completion=False,
@@ -57,35 +114,6 @@ def _root(
     """End-to-end LiDAR detection and forecasting benchmark (FutureDet, CVPR 2022)."""
     if ctx.invoked_subcommand is None:  # `fd` alone: the help is the answer, not an error
         typer.echo(ctx.get_help())
-
-
-# In fd's workflow order.
-_COMMANDS = [
-    ("demo", demo_command,
-     "Main job: synth → prepare → simulated detector → baselines → evaluate → report."),
-    ("prepare", prepare_command, "nuScenes (real or simulated) → Parquet tables with motion subclasses."),
-    ("synth", synth_command, "Write a simulated nuScenes-format LiDAR world (the embedded default dataset)."),
-    ("import", import_command, "nuScenes submission JSON / FutureDet result JSON → prediction table."),
-    ("evaluate", evaluate_command, "Forecasting AP and friends → metrics + per-match tables."),
-    ("export", export_command, "Prediction table → nuScenes detection submission JSON; tracks → tracking JSON."),
-    ("evaluate-tracks", evaluate_tracks_command, "Tracking metrics of tracks tables (nuscenes-devkit TrackingEval: AMOTA, IDS, …)."),
-    ("detect", detect_command, "Detections table; --simulated: noisy ground truth (seeded)."),
-    ("track", track_command, "Detections → tracks (CenterPoint's greedy tracker; --oracle: ground-truth identities)."),
-    ("run-baselines", run_baselines_command, "cp / cp-static / cv / cv-multi forecasts from detections or tracks."),
-    ("report", report_command, "Paper tables (DuckDB SQL over metrics) and PR / BEV plots."),
-    ("query", query_command, ("Read-only SQL over every table of a workspace (values as "
-                              "stored: metrics.value is a fraction, 0.412, where reports "
-                              "print percent, 41.2).")),
-    ("train", train_command,
-     "Train a model: detector, FutureDet, FaF* or Trajectron++-style (resumable)."),
-    ("infer", infer_command,
-     "Run a trained model → detections (detector) or predictions (FutureDet, FaF*; "
-     "Trajectron from tracks)."),
-]
-for _name, _fn, _help in _COMMANDS:
-    app.command(_name, help=_help)(_fn)
-app.add_typer(experiment_app, name="experiment",
-              help="A TOML grid of runs and decodings → one evaluation and a report (resumable).")
 
 
 EXIT_INPUT = 2  # bad input: options, paths, files given by the user

@@ -35,6 +35,8 @@ from pipeline.schemas import NUM_STEPS, SUBCLASSES, ObjectClass
 
 DB_FILE = "gt_database.parquet"
 DB_POINTS_FILE = "gt_database_points.parquet"
+_PAD_M = 0.01  # slack of a box's reach (the inside test's rounding)
+_CELL_M = 1.0  # cells of the reach pre-filter
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,31 @@ def points_in_moving_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
             & (np.abs(points[:, 2] - box[2]) <= box[5] / 2))
 
 
+def points_in_moving_boxes(points: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
+    """Indices (increasing) of the points (N, 5) inside each of `boxes` (M, 9) moved back by
+    its velocity × point lag: `flatnonzero(points_in_moving_box(points, boxes[j]))` for each j.
+    Only the points in the 1 m cells that some box's reach covers (its half-diagonal plus its
+    speed × the largest lag, padded) are tested, with the same arithmetic; the others cannot
+    be inside any box."""
+    if len(points) == 0 or len(boxes) == 0:
+        return [np.zeros(0, np.int64) for _ in range(len(boxes))]
+    lag = float(max(points[:, 4].max(), 0.0))
+    v = np.nan_to_num(boxes[:, 7:9])
+    reach = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + np.hypot(v[:, 0], v[:, 1]) * lag + _PAD_M
+    lo = (boxes[:, :2] - reach[:, None]).min(0)
+    c0 = np.floor((boxes[:, :2] - reach[:, None] - lo) / _CELL_M).astype(np.int64)
+    c1 = np.floor((boxes[:, :2] + reach[:, None] - lo) / _CELL_M).astype(np.int64)
+    covered = np.zeros(c1.max(0) + 1, bool)
+    for (x0, y0), (x1, y1) in zip(c0.tolist(), c1.tolist()):  # M slices, no point loop
+        covered[x0:x1 + 1, y0:y1 + 1] = True
+    # floor((p - lo) / cell) is monotone in p: a point within a box's reach falls in its cells
+    cell = np.floor((points[:, :2].astype(np.float64) - lo) / _CELL_M).astype(np.int64)
+    ok = ((cell >= 0) & (cell < covered.shape)).all(1)
+    near = np.flatnonzero(ok)[covered[cell[ok, 0], cell[ok, 1]]]
+    sub = points[near]
+    return [near[points_in_moving_box(sub, b)] for b in boxes]
+
+
 def build_database(frames: list[Frame], cfg: Config, progress: bool = False,
                    point_cache: PointCache | None = None) -> TrajectoryDB:
     """Collect the trajectories of `frames` (see the module doc), reading their points
@@ -83,14 +110,13 @@ def build_database(frames: list[Frame], cfg: Config, progress: bool = False,
         if not ok:
             continue
         p = point_cache.load(frame, cfg) if point_cache is not None else load_points(frame, cfg)
-        for i in ok:
-            m = points_in_moving_box(p, frame.boxes[i, 0])
-            if not m.any():
+        for i, inside in zip(ok, points_in_moving_boxes(p, frame.boxes[ok, 0])):
+            if not len(inside):
                 continue
             boxes.append(frame.boxes[i])
             labels.append(frame.labels[i])
             subs.append(SUBCLASSES.index(frame.subclass[i]))
-            pts.append(p[m])
+            pts.append(p[inside])
     bar.close()
     if not boxes:
         return TrajectoryDB(np.zeros((0, NUM_STEPS, 9)), np.zeros(0, np.int64),

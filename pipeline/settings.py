@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import types
 import typing
 from collections.abc import Collection, Iterable
@@ -25,7 +26,10 @@ from pipeline.errors import FdInputError
 T = TypeVar("T")
 
 
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
+    """Field name → type of `cls` (evaluated once per class: a stage resolves hundreds of keys;
+    callers only read the dict)."""
     return typing.get_type_hints(cls)
 
 

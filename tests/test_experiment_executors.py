@@ -1,6 +1,7 @@
 """`fd experiment run --executor local --jobs N | --executor slurm` on the tiny table2 grid
-(tests/data/table2_tiny.toml: every stage kind; toy world; --max-steps 2): `--jobs 2` gives
-the metrics of one process at the same thread count; on a real one-node Slurm
+(tests/data/table2_tiny.toml; toy world; --max-steps 2), on the variants `GRID` selects (every
+stage kind; 11 of its 15 stages: each stage process pays a start-up): `--jobs 2` gives the
+metrics of one process at the same thread count; on a real one-node Slurm
 (tests/slurm_cluster.py) the jobs and their afterok dependencies give the same metrics, a
 failing variant shows failed while the others finish, a training cancelled with scancel
 mid-way resumes on the rerun with the metrics of an uncancelled run, a training signalled
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -31,6 +33,11 @@ STAGES = {"train-futuredet", "infer-futuredet", "infer-futuredet-paper", "train-
           "infer-faf", "train-voxel", "infer-voxel", "train-detector", "infer-detector",
           "baselines-detector", "track-detector", "train-trajectron", "infer-trajectron",
           "evaluate", "report"}
+# a decode-only variant (its base's training), the detector + baselines, the tracker and
+# Trajectron++ on its tracks, evaluate, report: every stage kind (FaF* and the voxel encoder
+# are the same kinds; FaF* runs on Slurm in the failing-variant test)
+GRID = ("--only", "futuredet-paper", "--only", "detector", "--only", "trajectron")
+GRID_STAGES = STAGES - {"train-faf", "infer-faf", "train-voxel", "infer-voxel"}
 
 
 FD = [sys.executable, "-m", "fd.cli"]
@@ -70,7 +77,7 @@ def tiny(toy):
     executor must match; slow tests only)."""
     ws, toml = toy
     e = toml.parent / "E1"
-    fd_one_thread("experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2")
+    fd_one_thread("experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2", *GRID)
     return ws, toml, e
 
 
@@ -86,15 +93,15 @@ def test_jobs_2_gives_the_one_process_metrics(tiny, tmp_path, capsys, one_thread
     e = tmp_path / "E"
     t0 = time.monotonic()
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
-                     "--jobs", "2"], capsys)
+                     *GRID, "--jobs", "2"], capsys)
     print(f"--jobs 2: {time.monotonic() - t0:.1f} s")
     assert code == 0, err
-    assert "15 stage(s) to run, up to 2 at once" in err
+    assert "11 stage(s) to run, up to 2 at once" in err
     assert metrics(e) == metrics(clean)
     assert (e / "report.md").read_text() == (clean / "report.md").read_text()
-    assert {p.stem for p in (e / "local" / "logs").glob("*.log")} == STAGES
+    assert {p.stem for p in (e / "local" / "logs").glob("*.log")} == GRID_STAGES
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
-                     "--jobs", "2"], capsys)
+                     *GRID, "--jobs", "2"], capsys)
     assert code == 0 and "0 stage(s) to run" in err  # complete: nothing reruns
 
 
@@ -174,21 +181,22 @@ def test_slurm_grid_gives_the_local_metrics(slurm, tiny, tmp_path, capsys, one_t
     e = tmp_path / "E"
     t0 = time.monotonic()
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
-                     *SLURM], capsys)
+                     *GRID, *SLURM], capsys)
     assert code == 0, err
     print(err)
     print(slurm.queue())
-    assert err.count("submitted job") == 15
+    assert err.count("submitted job") == 11
     assert "report: submitted job" in err
     states = wait_done(toml, e)
     print(f"slurm grid: {time.monotonic() - t0:.1f} s")
-    assert states == dict.fromkeys(STAGES, "done"), states
+    assert states == {**dict.fromkeys(STAGES, "not submitted"),
+                      **dict.fromkeys(GRID_STAGES, "done")}, states
     assert metrics(e) == metrics(clean)
     assert (e / "report.md").read_text() == (clean / "report.md").read_text()
     code, err = run(["experiment", "status", toml, "--out", e], capsys)
     assert code == 0
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
-                     *SLURM], capsys)
+                     *GRID, *SLURM], capsys)
     assert code == 0 and "submitted" not in err  # all done: nothing submitted
 
 
@@ -321,6 +329,26 @@ def first_position(log: str) -> tuple[int, int]:
     return int(m[1]) - 1, int(m[2])
 
 
+def last_global_step(log: str) -> int:
+    """The global step of a training log's last progress line."""
+    found = re.findall(rf"epoch (\d+)/{EPOCHS}:.*?\| *(\d+)/{FRAMES} ", log)
+    return (int(found[-1][0]) - 1) * FRAMES + int(found[-1][1]) if found else -1
+
+
+def stage_pids(e: Path, stage: str) -> list[int]:
+    """PIDs of the fd processes running `--stage STAGE` of grid E (read from /proc)."""
+    want = {b"fd.cli", b"--stage", stage.encode(), str(e.resolve()).encode()}
+    pids = []
+    for d in Path("/proc").iterdir():
+        try:
+            argv = set((d / "cmdline").read_bytes().split(b"\0")) if d.name.isdigit() else set()
+        except OSError:  # the process ended
+            continue
+        if want <= argv:
+            pids.append(int(d.name))
+    return pids
+
+
 def say(capsys, text: str) -> None:
     """Print past capsys (which the runs read), to the test's output (-s)."""
     with capsys.disabled():
@@ -343,7 +371,9 @@ def test_slurm_signals_checkpoint_the_step_timeout_shows_and_resumes(slurm, tmp_
     step it was on (not its last epoch end), the job ends failed (fd's exit 130), and the
     rerun resumes from that very step. A real time limit (`--time 1`: Slurm's SIGTERM, SIGKILL KillWait = 10 s
     later): the job shows TIMEOUT, its training checkpointed further on, and the next run
-    resubmits it and resumes from there."""
+    resubmits it and resumes from there. The time-limited training waits for its limit
+    stopped (SIGSTOP, two steps past its resume point; slurmd sends SIGCONT before SIGTERM), so
+    that the minute costs no CPU."""
     from fd.experiment import load_experiment
     from fd.experiment.run import position
 
@@ -376,6 +406,14 @@ def test_slurm_signals_checkpoint_the_step_timeout_shows_and_resumes(slurm, tmp_
     code, err = run([*argv, "--time", "1"], capsys)
     assert code == 0, err
     second = job().job_id
+    # once it has trained two steps past its resume point, the training waits for the limit
+    # stopped (SIGSTOP), not burning a core for a minute: at the limit slurmd sends SIGCONT,
+    # then SIGTERM, as to any job (a stopped one could not checkpoint otherwise)
+    wait_for(lambda: (log := training(e, second)) and "(resuming)" in log
+             and last_global_step(log) >= at_int["global_step"] + 2)
+    pids = stage_pids(e, "train-futuredet")
+    assert len(pids) == 1, pids
+    os.kill(pids[0], signal.SIGSTOP)
     states = wait_done(toml, e)
     at_limit = position(run_dir)
     st = job()

@@ -13,6 +13,7 @@ from futuredet.copypaste import (
     load_database,
     paste,
     points_in_moving_box,
+    points_in_moving_boxes,
     save_database,
 )
 from futuredet.data import FrameDataset
@@ -64,6 +65,35 @@ def test_database_entries(world, tmp_path):
 
 def _bev(b):
     return (b[:, 0], b[:, 1], b[:, 3], b[:, 4], b[:, 6])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_points_in_moving_boxes_equals_one_box_at_a_time(seed):
+    """The reach pre-filter changes nothing: each box's indices are exactly the brute-force
+    mask's, for fast boxes, lagged sweep points, boxes on the same x and points on the
+    slices' edges."""
+    rng = np.random.default_rng(seed)
+    n, m = 4000, 40
+    pts = np.zeros((n, 5), np.float32)
+    pts[:, :3] = rng.uniform([-20, -20, -1], [20, 20, 3], (n, 3))
+    pts[:, 4] = rng.choice([0.0, 0.05, 0.3, 0.45], n)
+    boxes = np.zeros((m, 9))
+    boxes[:, :3] = rng.uniform([-20, -20, 0], [20, 20, 1.5], (m, 3))
+    boxes[:, 3:6] = rng.uniform([0.5, 0.5, 1.0], [3, 6, 2.5], (m, 3))
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, m)
+    boxes[:, 7:9] = rng.uniform(-15, 15, (m, 2)) * (rng.random((m, 1)) < 0.7)
+    boxes[::7, 7:9] = np.nan  # a box with no velocity: not moved
+    boxes[1::5, 0] = boxes[0, 0]
+    pts[:200, :2] = boxes[rng.integers(0, m, 200), :2]  # points on box centres
+    got = points_in_moving_boxes(pts, boxes)
+    want = [np.flatnonzero(points_in_moving_box(pts, b)) for b in boxes]
+    assert [g.tolist() for g in got] == [w.tolist() for w in want]
+    assert sum(len(w) for w in want) > 200
+    # hits that only the speed × lag term of the reach finds
+    far = [np.hypot(*(pts[w, :2] - b[:2]).T) > 0.5 * np.hypot(b[3], b[4]) for w, b in
+           zip(want, boxes)]
+    assert sum(int(f.sum()) for f in far) > 20
+    assert [len(g) for g in points_in_moving_boxes(pts[:0], boxes[:3])] == [0, 0, 0]
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -17,7 +17,8 @@ from pipeline.errors import FdInputError
 from pipeline.workspace import OutputKind
 
 app = typer.Typer(help="A TOML grid of training runs and decodings → one evaluation and "
-                       "E/report.md (resumable).", invoke_without_command=True)
+                       "E/report.md (resumable).", invoke_without_command=True,
+                  add_completion=False)
 _console = Console(stderr=True)
 
 
