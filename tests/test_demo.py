@@ -27,6 +27,16 @@ def demo(tmp_path_factory):
     shutil.rmtree(out, ignore_errors=True)  # the default world's LiDAR files: ≈ 4 GB
 
 
+SMALL = {"scenes": 3, "duration_s": 6.0}  # one val scene of 13 keyframes
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A clean demo of a small world (read only: a test that writes copies it)."""
+    out = tmp_path_factory.mktemp("small") / "ws"
+    return run_demo(DemoConfig(out=out, **SMALL))
+
+
 def _metric(con, method, metric, subclass="all", k=1, cls="car"):
     rows = con.execute(
         "SELECT value FROM metrics WHERE method = ? AND metric = ? AND subclass = ? AND k = ? "
@@ -82,15 +92,14 @@ def test_methods_rows(demo):
     assert split == [("val",)]
 
 
-def test_rerun_reuses_every_stage(tmp_path):
-    """A small world of its own (the module's demo is never written to after it is made)."""
-    small = DemoConfig(out=tmp_path / "ws", scenes=3, duration_s=6.0)
-    first = run_demo(small)
-    assert first.skipped == []
+def test_rerun_reuses_every_stage(small, tmp_path):
+    """The small clean demo, copied (a moved workspace is reused as well)."""
+    assert small.skipped == []
     metrics = (small.out / "eval" / "metrics.parquet").read_bytes()
     # one val scene of 13 keyframes: 2 segments, so intervals (AP cells "v [low, high]")
     assert re.search(r"\d \[\d+\.\d, \d+\.\d\]", (small.out / "reports" / "breakdown_car.md")
                      .read_text())
+    small = DemoConfig(out=shutil.copytree(small.out, tmp_path / "ws"), **SMALL)
     again = run_demo(small)
     assert set(again.skipped) == {"synth", "prepare", "detect (simulated)", "baselines",
                                   "evaluate", "report"}
@@ -113,14 +122,14 @@ def test_rerun_reuses_every_stage(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", ["prepare"])
-def test_kill_9_inside_a_stage_then_rerun_equals_a_clean_run(tmp_path, stage):
+def test_kill_9_inside_a_stage_then_rerun_equals_a_clean_run(small, tmp_path, stage):
     """`fd demo` killed with -9 while a stage runs (its .running.json is there, its record not):
     the rerun keeps the stages before it, reruns it and those after, and the metrics equal a
     clean run's to the byte."""
     import signal
     import time
 
-    args = ["--scenes", "3", "--duration-s", "6"]
+    args = ["--scenes", str(SMALL["scenes"]), "--duration-s", str(SMALL["duration_s"])]
     killed = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "fd.cli", "demo", "--out", killed, *args],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -134,13 +143,12 @@ def test_kill_9_inside_a_stage_then_rerun_equals_a_clean_run(tmp_path, stage):
     assert not (killed / "state" / f"{stage}.json").exists()
     assert not (killed / "eval" / "metrics.parquet").exists()
     order = [s.name for s in demo_stages(DemoConfig(out=killed))]
-    rerun = run_demo(DemoConfig(out=killed, scenes=3, duration_s=6.0))
+    rerun = run_demo(DemoConfig(out=killed, **SMALL))
     assert rerun.skipped == [LABELS[n] for n in order[:order.index(stage)]]
     assert not running.exists()
-    clean = run_demo(DemoConfig(out=tmp_path / "clean", scenes=3, duration_s=6.0))
-    assert clean.skipped == []
+    assert small.skipped == []  # the clean run
     assert ((killed / "eval" / "metrics.parquet").read_bytes()
-            == (tmp_path / "clean" / "eval" / "metrics.parquet").read_bytes())
+            == (small.out / "eval" / "metrics.parquet").read_bytes())
 
 
 def test_demo_keys_follow_every_setting_but_workers(tmp_path):

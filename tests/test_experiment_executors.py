@@ -206,9 +206,9 @@ def test_slurm_failing_variant_others_finish(slurm, toy, tmp_path, capsys, one_t
     toml = tmp_path / "with_bad.toml"
     toml.write_text(TINY + '\n[variants.bad]\nset = { "model.map_channel" = true }\n')
     e = tmp_path / "E"
-    # the failing variant beside two trained ones and a decode-only one (not the whole grid:
-    # every job pays a process start-up)
-    only = ["--only", "bad", "--only", "futuredet-paper", "--only", "faf"]
+    # the failing variant beside another trained one, FaF* (not the whole grid: every job pays
+    # a process start-up; the grid test above runs the other stage kinds)
+    only = ["--only", "bad", "--only", "faf"]
     code, err = run(["experiment", "run", toml, "--data", ws, "--out", e, "--max-steps", "2",
                      *only, *SLURM], capsys)
     assert code == 0, err
@@ -216,8 +216,7 @@ def test_slurm_failing_variant_others_finish(slurm, toy, tmp_path, capsys, one_t
     print(states)
     assert states["train-bad"] == "failed"
     assert states["infer-bad"] == states["evaluate"] == states["report"] == "cancelled"
-    others = {"train-futuredet", "infer-futuredet", "infer-futuredet-paper", "train-faf",
-              "infer-faf"}  # what the three selected variants need, the bad one's aside
+    others = {"train-faf", "infer-faf"}  # what the selected variants need, the bad one's aside
     assert {s for s, st in states.items() if st == "done"} == others, states
     assert {s for s, st in states.items() if st == "not submitted"} == \
         STAGES - others - {"evaluate", "report"}, states
@@ -227,7 +226,7 @@ def test_slurm_failing_variant_others_finish(slurm, toy, tmp_path, capsys, one_t
     assert code == 0
 
 
-ONLY = ("train-futuredet", "infer-futuredet", "infer-futuredet-paper", "evaluate", "report")
+ONLY = ("train-futuredet", "infer-futuredet", "evaluate", "report")
 CANCEL = TINY.replace("epochs = 1, batch_size = 1", "epochs = 12, batch_size = 1")
 
 
@@ -237,7 +236,7 @@ def test_slurm_cancelled_training_resumes_with_identical_metrics(slurm, toy, tmp
     ws, _ = toy
     toml = tmp_path / "long.toml"
     toml.write_text(CANCEL)
-    only = ["--only", "futuredet-paper"]  # the base's training (48 steps) and its decodings
+    only = ["--only", "futuredet"]  # the base's training (48 steps), its decoding
     ref = tmp_path / "ref"
     fd_one_thread("experiment", "run", toml, "--data", ws, "--out", ref, *only)
     e = tmp_path / "E"

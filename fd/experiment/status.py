@@ -30,11 +30,15 @@ def experiment_status(spec: ExperimentSpec, out: Path) -> list[dict[str, str]]:
         if not v.trains:
             trained = f"run of {v.run}"
         elif (run / CHECKPOINT).is_file():
-            pos = position(run)
+            done = grid.trained(owner)
+            # a finished training's record holds its steps; only an unfinished one's checkpoint
+            # is read (which loads torch, ≈ 2 s)
+            steps = done["steps"] if done is not None and "steps" in done else \
+                position(run)["global_step"]
             total = planned_steps(v, record.get("data") if isinstance(record, dict) else None,
                                    max_steps)
-            trained = f"{pos['global_step']}/{total if total is not None else '?'}" \
-                + (" done" if grid.trained(owner) is not None else "")
+            trained = f"{steps}/{total if total is not None else '?'}" \
+                + (" done" if done is not None else "")
         else:
             trained = "no"
         final = grid.final_stage(v)
