@@ -26,6 +26,19 @@ def _split_threads() -> None:
 
 _split_threads()
 
+# Third-party packages pytest marks for assertion rewriting because they ship a pytest plugin:
+# dash (open3d imports it; its plugin is off, `-p no:dash`) and hypothesis. Rewriting their
+# ≈ 290 modules costs each worker ≈ 4 s of CPU whenever bytecode is not cached
+# (PYTHONDONTWRITEBYTECODE), and their asserts are not ours to report.
+UNREWRITTEN = ("dash", "hypothesis")
+
+
+def pytest_configure(config):
+    hook = getattr(config.pluginmanager, "rewrite_hook", None)
+    marked = getattr(hook, "_must_rewrite", None)
+    if isinstance(marked, set):  # pytest's marks (private; without them: rewritten, slower)
+        marked.difference_update(UNREWRITTEN)
+
 @pytest.fixture(autouse=True)
 def _torch_threads_kept():
     """Each test leaves torch's thread count as it found it (a worker left at 2 threads beside
