@@ -24,7 +24,8 @@ from pipeline.progress import close_open_bars
 
 # In fd's workflow order: name, (module, attribute), help. A command's module is imported when
 # that command runs or shows its help (`fd query` loads neither torch's nor the experiment's
-# modules; each fd process used to import all seven, ≈ 0.25 s).
+# modules; each fd process used to import all seven: 0.09–0.19 s of CPU more,
+# benchmarks/startup.py).
 _COMMANDS = [
     ("demo", ("fd.commands.demo", "demo_command"),
      "Main job: synth → prepare → simulated detector → baselines → evaluate → report."),
@@ -54,8 +55,8 @@ _COMMANDS = [
     ("train", ("fd.commands.models", "train_command"),
      "Train a model: detector, FutureDet, FaF* or Trajectron++-style (resumable)."),
     ("infer", ("fd.commands.models", "infer_command"),
-     "Run a trained model → detections (detector) or predictions (FutureDet, FaF*; "
-     "Trajectron from tracks)."),
+     ("Run a trained model → detections (detector) or predictions (FutureDet, FaF*; "
+      "Trajectron from tracks).")),
     ("experiment", ("fd.commands.experiment", "app"),
      "A TOML grid of runs and decodings → one evaluation and a report (resumable)."),
 ]

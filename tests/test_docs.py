@@ -74,8 +74,9 @@ def test_walkthrough_covers_the_flow():
 
 @pytest.mark.slow
 def test_readme_walkthrough_runs_as_written(tmp_path):
-    """Every command of the README's walkthrough, as written, in a fresh folder (≈ 10 min on
-    2 idle cores; its world is 4 scenes × 10 s and every training stops at --max-steps)."""
+    """Every command of the README's walkthrough, as written, in a fresh folder (≈ 2 min on
+    2 idle cores, docs/results/walkthrough.md; its world is 4 scenes × 10 s and every training
+    stops at --max-steps)."""
     proc, walls = run_walkthrough(tmp_path, walkthrough(README.read_text()))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(walls) == len(walkthrough(README.read_text()))

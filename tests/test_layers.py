@@ -32,3 +32,29 @@ def test_checker_sees_an_upward_import_and_a_cycle(tmp_path):
     assert "import cycle: futuredet.data ↔ futuredet.model" in bad
     assert "pipeline.schemas imports pipeline.evaluate (the ground may import only the ground)" in bad
     assert len(bad) == 4
+
+
+_LOADED = """
+import sys
+from fd.cli import main
+print("BEFORE", sorted(m for m in sys.modules if m.startswith("fd.commands.")),
+      "torch" in sys.modules)
+try:
+    main(sys.argv[1:])
+except SystemExit:
+    pass
+print("AFTER", sorted(m for m in sys.modules if m.startswith("fd.commands.")),
+      "torch" in sys.modules, "duckdb" in sys.modules, "fd.experiment" in sys.modules)
+"""
+
+
+def test_a_command_loads_only_its_own_module():
+    """`fd query --help` in a fresh process: fd.cli alone imports no command module; the
+    command imports its own (fd.commands.results: DuckDB), not torch's or the experiment's."""
+    proc = subprocess.run([sys.executable, "-c", _LOADED, "query", "--help"],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    lines = {ln.split(" ", 1)[0]: ln.split(" ", 1)[1] for ln in proc.stdout.splitlines()
+             if ln.startswith(("BEFORE ", "AFTER "))}
+    assert lines["BEFORE"] == "[] False"
+    assert lines["AFTER"] == "['fd.commands.results'] False True False"
