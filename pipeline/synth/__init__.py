@@ -207,8 +207,10 @@ def synthesize(config: SynthConfig, out: Path, workers: int = 1, *, overwrite: b
         task = bar.add_task("sweeps", total=sweeps_total,
                             completed=(config.scenes - len(todo)) * config.n_sweeps)
         if workers == 1 or len(todo) <= 1:
+            # one ray-casting thread: open3d's all-core casting of a sweep's 32,000 rays was no
+            # faster here (3.48 vs 3.56 s a scene) and cost 18 % more CPU
             for i in todo:
-                save(i, _scene_part(config, i, tmp, 0, lambda n: bar.advance(task, n)))
+                save(i, _scene_part(config, i, tmp, 1, lambda n: bar.advance(task, n)))
         else:
             ctx = get_context("spawn")
             queue = ctx.Queue()  # progress ticks; inherited by the workers at spawn
