@@ -16,13 +16,12 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 from test_executors_slurm import slurm  # noqa: F401 (the module-scoped cluster fixture)
-from tiny import TOY, experiment_world
+from tiny import TOY, experiment_world, main_ok
 from toyworld import make_toy_workspace
 
 from fd.cli import main
@@ -40,16 +39,18 @@ GRID = ("--only", "futuredet-paper", "--only", "detector", "--only", "trajectron
 GRID_STAGES = STAGES - {"train-faf", "infer-faf", "train-voxel", "infer-voxel"}
 
 
-FD = [sys.executable, "-m", "fd.cli"]
-
-
 def fd_one_thread(*argv) -> None:
-    """`fd ARGV` in a subprocess with one torch thread (this process's count is fixed)."""
-    env = dict(os.environ, OMP_NUM_THREADS="1",
-               PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    proc = subprocess.run([*FD, *map(str, argv)], capture_output=True, text=True,
-                          timeout=1200, check=False, env=env)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    """`fd ARGV` in this process with one torch thread (the executors' runs are compared at
+    one thread; the worker's count is restored after). In-process: a subprocess would add
+    only its start-up."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        main_ok(*argv)
+    finally:
+        torch.set_num_threads(before)
 
 
 def run(argv, capsys) -> tuple[int, str]:
