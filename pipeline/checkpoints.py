@@ -9,6 +9,7 @@ the two leaves a log ahead of its checkpoint, whose extra rows `resumed_log_rows
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -51,6 +52,19 @@ def resolve_device(device: str | None) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise FdInputError("--device cuda requested but CUDA is not available")
     return dev
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's CPU threads = n for the block (0: unchanged), then as they were: a training
+    called from Python leaves the process's thread count as it found it."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def first_line(exc: BaseException) -> str:

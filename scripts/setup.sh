@@ -68,8 +68,9 @@ fi
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
 # fd's own modules as bytecode, as pip compiles a regular install's (not an editable one's):
 # where PYTHONDONTWRITEBYTECODE is set, every fd process would compile them again (≈ 0.1 s of
-# CPU each). Changed files only; a source edited later is compiled in memory as usual.
-"$VENV/bin/python" -m compileall -q pipeline fd futuredet baselines trajectron reports >/dev/null
+# CPU each). Changed files only, hidden folders (.venv, .git) left out; a source edited later
+# is compiled in memory as usual.
+"$VENV/bin/python" -m compileall -q -x '/\.' . >/dev/null
 CUDA_TAG=""
 if [ "$CUDA" = 1 ]; then CUDA_TAG="[cuda]"; fi
 stamp="$VENV/.fd-setup-stamp$EXTRA$CUDA_TAG"

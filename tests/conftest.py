@@ -39,6 +39,7 @@ def pytest_configure(config):
     if isinstance(marked, set):  # pytest's marks (private; without them: rewritten, slower)
         marked.difference_update(UNREWRITTEN)
 
+
 @pytest.fixture(autouse=True)
 def _torch_threads_kept():
     """Each test leaves torch's thread count as it found it (a worker left at 2 threads beside

@@ -43,14 +43,10 @@ def fd_one_thread(*argv) -> None:
     """`fd ARGV` in this process with one torch thread (the executors' runs are compared at
     one thread; the worker's count is restored after). In-process: a subprocess would add
     only its start-up."""
-    import torch
+    from pipeline.checkpoints import torch_threads
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         main_ok(*argv)
-    finally:
-        torch.set_num_threads(before)
 
 
 def run(argv, capsys) -> tuple[int, str]:
@@ -322,17 +318,23 @@ def training(e: Path, job_id: str) -> str | None:
     return log if re.search(rf"\| *\d+/{FRAMES} ", log) else None
 
 
+def positions(log: str) -> list[tuple[int, int]]:
+    """(epoch, step in epoch) of each progress line of a training log, in order."""
+    return [(int(e) - 1, int(k)) for e, k in
+            re.findall(rf"epoch (\d+)/{EPOCHS}:.*?\| *(\d+)/{FRAMES} ", log)]
+
+
 def first_position(log: str) -> tuple[int, int]:
-    """(epoch, step in epoch) of a training log's first progress line (tqdm's initial)."""
-    m = re.search(rf"epoch (\d+)/{EPOCHS}:.*?\| *(\d+)/{FRAMES} ", log)
-    assert m, log[-2000:]
-    return int(m[1]) - 1, int(m[2])
+    """The first progress line's position (tqdm's initial: where the training started)."""
+    found = positions(log)
+    assert found, log[-2000:]
+    return found[0]
 
 
 def last_global_step(log: str) -> int:
-    """The global step of a training log's last progress line."""
-    found = re.findall(rf"epoch (\d+)/{EPOCHS}:.*?\| *(\d+)/{FRAMES} ", log)
-    return (int(found[-1][0]) - 1) * FRAMES + int(found[-1][1]) if found else -1
+    """The global step of a training log's last progress line (-1: none yet)."""
+    found = positions(log)
+    return found[-1][0] * FRAMES + found[-1][1] if found else -1
 
 
 def stage_pids(e: Path, stage: str) -> list[int]:

@@ -17,7 +17,6 @@ rank 0 alone writes the run folder and validates.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,6 +33,7 @@ from pipeline.checkpoints import (
     resolve_device,
     resume_state,
     start_run,
+    torch_threads,
     training_config,
 )
 from pipeline.errors import FdInputError
@@ -125,19 +125,6 @@ def train(cfg: Config | None, data: Path, out: Path, *, resume: bool = False,
     tc = cfg.train
     with torch_threads(tc.threads):
         return _fit(cfg, Path(data), out, dev, resume, max_steps, progress)
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """torch's CPU threads = n for the block (0: unchanged), then as they were: a training
-    called from Python leaves the process's thread count as it found it."""
-    before = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _fit(cfg: Config, data: Path, out: Path, dev: torch.device, resume: bool,

@@ -138,16 +138,18 @@ def _init_worker(queue) -> None:
     _QUEUE = queue
 
 
-def _scene_part(config: SynthConfig, index: int, root: Path, nthreads: int, tick) -> bytes:
+def _scene_part(config: SynthConfig, index: int, root: Path, tick) -> bytes:
     """Generate scene `index` → its part file: the JSON-encoded share of each scene table
     (`table_chunk`), record counts and stats. Encoding here keeps it parallel over workers."""
-    tables, stats = generate_scene(config, index, root, nthreads=nthreads, tick=tick)
+    # one ray-casting thread, in a worker or not: open3d's all-core casting of a sweep's
+    # 32,000 rays was no faster here (3.48 vs 3.56 s a scene) and cost 18 % more CPU
+    tables, stats = generate_scene(config, index, root, nthreads=1, tick=tick)
     part = {"chunks": {n: table_chunk(tables[n]) for n in SCENE_TABLES},
             "counts": {n: len(tables[n]) for n in SCENE_TABLES}, "stats": to_jsonable(stats)}
     return json.dumps(part).encode()
 
 
-def _run_scene(config: SynthConfig, index: int, root: str, nthreads: int):
+def _run_scene(config: SynthConfig, index: int, root: str):
     pending = [0]
 
     def tick(n):
@@ -156,7 +158,7 @@ def _run_scene(config: SynthConfig, index: int, root: str, nthreads: int):
             _QUEUE.put(pending[0])
             pending[0] = 0
 
-    part = _scene_part(config, index, Path(root), nthreads, tick)
+    part = _scene_part(config, index, Path(root), tick)
     if pending[0] and _QUEUE is not None:
         _QUEUE.put(pending[0])
     return index, part
@@ -207,16 +209,14 @@ def synthesize(config: SynthConfig, out: Path, workers: int = 1, *, overwrite: b
         task = bar.add_task("sweeps", total=sweeps_total,
                             completed=(config.scenes - len(todo)) * config.n_sweeps)
         if workers == 1 or len(todo) <= 1:
-            # one ray-casting thread: open3d's all-core casting of a sweep's 32,000 rays was no
-            # faster here (3.48 vs 3.56 s a scene) and cost 18 % more CPU
             for i in todo:
-                save(i, _scene_part(config, i, tmp, 1, lambda n: bar.advance(task, n)))
+                save(i, _scene_part(config, i, tmp, lambda n: bar.advance(task, n)))
         else:
             ctx = get_context("spawn")
             queue = ctx.Queue()  # progress ticks; inherited by the workers at spawn
             with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx,
                                      initializer=_init_worker, initargs=(queue,)) as pool:
-                futures = {pool.submit(_run_scene, config, i, str(tmp), 1) for i in todo}
+                futures = {pool.submit(_run_scene, config, i, str(tmp)) for i in todo}
                 while futures:
                     done, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
                     try:
